@@ -1,0 +1,55 @@
+"""Plain data records that flow from the patrol loop to the recorders.
+
+The patrol loop fills these; recorders (`sim/recorders/`) only read them and never steer.
+All positions are metres in the world frame (x east, y north), yaw in radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Buildings:
+    """Static box buildings of the scene."""
+
+    center_xy: np.ndarray  # (B, 2) m
+    half_size_xy: np.ndarray  # (B, 2) m
+    height: np.ndarray  # (B,) m
+
+
+@dataclass(frozen=True)
+class PoseFrame:
+    """Where every robot is at simulated time `t` (logged at the recording rate)."""
+
+    t: float  # s of simulated time
+    task_xy: np.ndarray  # (N, 2)
+    task_yaw: np.ndarray  # (N,)
+    relay_xy: np.ndarray  # (M, 2)
+    relay_yaw: np.ndarray  # (M,)
+    relay_active: np.ndarray  # (M,) bool: False once a relay failed or is parked
+
+
+@dataclass(frozen=True)
+class PlanFrame:
+    """One high-level planning tick (every 0.5 s of simulated time)."""
+
+    t: float  # s of simulated time
+    tick: int
+    power_dbm: float
+    task_xy: np.ndarray  # (N, 2) measured task positions
+    relay_xy: np.ndarray  # (M, 2) measured positions of every relay (active or not)
+    relay_active: np.ndarray  # (M,) bool
+    target_xy: np.ndarray  # (K, 2) planner targets, K ≤ active relays
+    links: np.ndarray  # (E, 2) int index pairs into [task_xy; relay_xy] with rate > 0
+    link_rate: np.ndarray  # (E,) rate in (0, 1]
+    lambda2: float  # λ2 of the measured team (task + active relays)
+    connected: bool  # lambda2 > 5e-4
+    relays_in_use: int  # K
+    relays_needed: int  # what the planner asked for before capping to the available count
+    planner_ms: float  # wall time of the planner call
+    input_image: np.ndarray | None = None  # (H, W) in [0, 1], planner input (ConvAE only)
+    output_image: np.ndarray | None = None  # (H, W) in [0, 1], planner output (ConvAE only)
+    events: list[str] = field(default_factory=list)  # e.g. "relay 3 failed"

@@ -1,0 +1,215 @@
+"""Radio model and algebraic connectivity of a robot team.
+
+Implements the piecewise channel model of Mox, Kumar & Ribeiro, "Learning
+Connectivity-Maximizing Network Configurations", RA-L 7(2), 2022 (Eqs. 1-3), after
+Fink et al. 2011, and the algebraic connectivity λ2 of the weighted communication graph
+(Fiedler 1973). Everything here is the *world*: it imports nothing from `controllers`.
+
+Conventions: positions `xy` are `(N, 2)` arrays in metres; distances and rates are
+elementwise; transmit power is in dBm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.special import erf, erfinv
+
+CONNECTED_TOL = 5e-4
+"""λ2 above this counts as connected (the paper's evaluation threshold)."""
+
+POWER_RANGE_DBM = (-30.0, 40.0)
+"""Transmit powers accepted by the model; outside it the constants stop being physical."""
+
+CUTOFF_RATE = 0.2320007930054694
+"""Fixed rate r_t at the transition distance d_t (reproduces the paper's figures)."""
+
+
+def check_positions(xy: np.ndarray, name: str = "xy", min_agents: int = 0) -> np.ndarray:
+    """Validate and return `xy` as a float `(N, 2)` array, else raise a one-line ValueError."""
+    arr = np.asarray(xy, dtype=float)
+    if arr.ndim == 1 and arr.size == 0:
+        arr = arr.reshape(0, 2)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise ValueError(f"{name} must have shape (N, 2) in metres, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf; pass finite positions in metres")
+    if arr.shape[0] < min_agents:
+        raise ValueError(f"{name} needs at least {min_agents} agents, got {arr.shape[0]}")
+    return arr
+
+
+def check_power(power_dbm: float) -> float:
+    """Validate a transmit power in dBm."""
+    p = float(power_dbm)
+    lo, hi = POWER_RANGE_DBM
+    if not np.isfinite(p) or not lo <= p <= hi:
+        raise ValueError(f"transmit power {power_dbm!r} dBm is outside the supported range [{lo}, {hi}] dBm")
+    return p
+
+
+@dataclass(frozen=True)
+class ChannelModel:
+    """Piecewise channel model R(d) of the paper's Eq. 3.
+
+    Below the transition distance d_t the rate is R̄(d) = erf(sqrt(P_R / N0)) with
+    P_R = P_T K d^-n (Eqs. 1-2); between d_t and d_c it continues linearly with R̄'s
+    slope at d_t; past the zero crossing d_c it is 0.
+    """
+
+    power_dbm: float = 0.0
+    path_loss_db: float = -53.0  # L0 = 10 log10(K), K = 5.01e-6
+    noise_dbm: float = -70.0  # N0
+    decay: float = 2.52  # n
+    cutoff_rate: float = CUTOFF_RATE
+    _c: float = field(init=False, repr=False)
+    _dt: float = field(init=False, repr=False)
+    _slope: float = field(init=False, repr=False)
+    _dc: float = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        check_power(self.power_dbm)
+        snr_1m = 10.0 ** ((self.power_dbm + self.path_loss_db - self.noise_dbm) / 10.0)
+        c = np.sqrt(snr_1m)
+        dt = (snr_1m / erfinv(self.cutoff_rate) ** 2) ** (1.0 / self.decay)
+        slope = float(self._rbar_slope(np.asarray(dt), c))
+        object.__setattr__(self, "_c", float(c))
+        object.__setattr__(self, "_dt", float(dt))
+        object.__setattr__(self, "_slope", slope)
+        object.__setattr__(self, "_dc", float(dt - self.cutoff_rate / slope))
+
+    def _rbar(self, d: np.ndarray, c: float) -> np.ndarray:
+        """Eq. 1: R̄(d) = erf(C d^(-n/2))."""
+        return erf(c * d ** (-self.decay / 2.0))
+
+    def _rbar_slope(self, d: np.ndarray, c: float) -> np.ndarray:
+        """dR̄/dd, negative for d > 0."""
+        u = c * d ** (-self.decay / 2.0)
+        return -(2.0 / np.sqrt(np.pi)) * np.exp(-(u**2)) * (self.decay / 2.0) * u / d
+
+    @property
+    def transition_distance(self) -> float:
+        """d_t (m): where R̄ equals the cutoff rate and the linear tail begins."""
+        return self._dt
+
+    @property
+    def cutoff_distance(self) -> float:
+        """d_c (m): the rate is zero at and beyond this distance."""
+        return self._dc
+
+    @property
+    def comm_range(self) -> float:
+        """Longest hop the MST seed accepts (m): 29 m at 0 dBm, just under d_c, scaled with power."""
+        return 29.0 * 10.0 ** (self.power_dbm / (10.0 * self.decay))
+
+    def rate(self, d: np.ndarray) -> np.ndarray:
+        """Eq. 3: normalized rate R(d) in [0, 1], elementwise over distances `d` (m)."""
+        d = np.asarray(d, dtype=float)
+        safe = np.maximum(d, 1e-9)  # R̄ -> 1 as d -> 0; avoid 0 ** negative
+        near = self._rbar(np.minimum(safe, self._dt), self._c)
+        tail = np.maximum(self.cutoff_rate + self._slope * (d - self._dt), 0.0)
+        return np.where(d <= self._dt, near, tail)
+
+    def rate_slope(self, d: np.ndarray) -> np.ndarray:
+        """dR/dd elementwise (≤ 0); zero past d_c, where a link carries no gradient."""
+        d = np.asarray(d, dtype=float)
+        safe = np.maximum(d, 1e-9)
+        near = self._rbar_slope(np.minimum(safe, self._dt), self._c)
+        return np.where(d <= self._dt, near, np.where(d < self._dc, self._slope, 0.0))
+
+    def distance_scale(self, reference: "ChannelModel") -> float:
+        """Factor s = d_c(reference) / d_c(self) with rate_self(d) == rate_reference(s d).
+
+        Transmit power only rescales distance (d_c ∝ 10^(P / 10n)): a planner built for
+        `reference` serves this channel on positions multiplied by s, outputs divided by s.
+        """
+        return reference.cutoff_distance / self.cutoff_distance
+
+    def with_power(self, power_dbm: float) -> "ChannelModel":
+        """The same radio at another transmit power."""
+        return ChannelModel(power_dbm, self.path_loss_db, self.noise_dbm, self.decay, self.cutoff_rate)
+
+
+def pairwise_distances(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (diff: (N, N, 2) with diff[i, j] = x_i - x_j, dist: (N, N))."""
+    diff = xy[:, None, :] - xy[None, :, :]
+    return diff, np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+
+
+def adjacency(xy: np.ndarray, channel: ChannelModel) -> np.ndarray:
+    """Weighted adjacency A_ij = R(|x_i - x_j|), A_ii = 0; `(N, N)`."""
+    xy = check_positions(xy)
+    _, dist = pairwise_distances(xy)
+    a = channel.rate(dist)
+    np.fill_diagonal(a, 0.0)
+    return a
+
+
+def laplacian(a: np.ndarray) -> np.ndarray:
+    """Graph Laplacian L = diag(A 1) - A of a weighted adjacency `(N, N)`."""
+    return np.diag(a.sum(axis=1)) - a
+
+
+def fiedler(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.ndarray]:
+    """λ2 of L(x) and a unit Fiedler vector `(N,)`."""
+    xy = check_positions(xy, min_agents=2)
+    w, v = np.linalg.eigh(laplacian(adjacency(xy, channel)))
+    return float(w[1]), v[:, 1]
+
+
+def algebraic_connectivity(xy: np.ndarray, channel: ChannelModel) -> float:
+    """λ2, the second smallest eigenvalue of the team's Laplacian (0 if disconnected)."""
+    xy = check_positions(xy, min_agents=2)
+    return float(np.linalg.eigvalsh(laplacian(adjacency(xy, channel)))[1])
+
+
+def connected(xy: np.ndarray, channel: ChannelModel, tol: float = CONNECTED_TOL) -> bool:
+    """True when λ2 exceeds the paper's connectivity tolerance (5e-4)."""
+    return algebraic_connectivity(xy, channel) > tol
+
+
+def rate_gradient(xy: np.ndarray, channel: ChannelModel) -> np.ndarray:
+    """∂A_ij/∂x_i as `(N, N, 2)`: R'(d_ij) (x_i - x_j) / d_ij (∂A_ij/∂x_j is its negative)."""
+    xy = check_positions(xy)
+    diff, dist = pairwise_distances(xy)
+    safe = np.where(dist > 0, dist, 1.0)
+    g = (channel.rate_slope(dist) / safe)[:, :, None] * diff
+    g[dist == 0] = 0.0
+    return g
+
+
+def lambda2_gradient(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.ndarray]:
+    """λ2 and its gradient with respect to every position, `(N, 2)`.
+
+    For a simple eigenvalue, dλ2 = vᵀ dL v = Σ_{i<j} dA_ij (v_i - v_j)², so
+    ∂λ2/∂x_i = Σ_j (v_i - v_j)² ∂A_ij/∂x_i.
+    """
+    lam, v = fiedler(xy, channel)
+    dv2 = (v[:, None] - v[None, :]) ** 2
+    return lam, np.einsum("ij,ijk->ik", dv2, rate_gradient(xy, channel))
+
+
+def power_to_connect(xy: np.ndarray, channel: ChannelModel | None = None, step_db: float = 0.2,
+                     start_dbm: float = 0.0, max_dbm: float = POWER_RANGE_DBM[1]) -> float:
+    """Lowest power start + k·step (dBm) at which the team is connected (paper §III).
+
+    Returns `inf` if even `max_dbm` does not connect it. Powers below the one whose d_c
+    spans the longest minimum-spanning-tree edge cannot connect, so the search starts there.
+    """
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    base = channel or ChannelModel()
+    xy = check_positions(xy, min_agents=2)
+    _, dist = pairwise_distances(xy)
+    bottleneck = float(minimum_spanning_tree(dist).toarray().max()) if len(xy) > 1 else 0.0
+    dc0 = base.with_power(start_dbm).cutoff_distance
+    # d_c(P) = d_c(start) 10^((P - start) / (10 n)); first step whose d_c exceeds the bottleneck
+    need_db = 10.0 * base.decay * np.log10(max(bottleneck, 1e-9) / dc0)
+    k = max(0, int(np.floor(need_db / step_db)))
+    while start_dbm + k * step_db <= max_dbm + 1e-9:
+        p = round(start_dbm + k * step_db, 10)
+        if connected(xy, base.with_power(p)):
+            return p
+        k += 1
+    return float("inf")
