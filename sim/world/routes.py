@@ -1,0 +1,185 @@
+"""Patrol routes for the task robots, along the streets of `assets/city/city.xml`.
+
+The default scenario is the dynamic patrol of Mox, Kumar & Ribeiro (RA-L 2022, §V-D and
+Fig. 8): task robots patrol the perimeter of a city block about 500 m across at 21 dBm
+(d_c ≈ 203 m), so neighbours are out of direct range and relays are needed. Here the
+block is the district inside the ring road (street centreline |x|, |y| = 195 m); robots
+drive 3 m right of the centreline, so the patrolled loop is a 396 m square with rounded
+corners, 1,560 m around, and five robots run 312 m apart along it (the paper's robots sit
+210-260 m from the centre, ours 198-280 m). With that spacing the minimum-spanning-tree
+seed (every task-team MST edge longer than the comm range split by evenly spaced relays,
+DESIGN.md §2) needs exactly 4 relays at every phase of the patrol (`mst_relay_count`;
+tests/test_patrol.py checks it), one under the 5 relays deployed.
+
+Why not a bigger block: measured with the λ2-ascent expert along the patrol, a 486 m loop
+(384 m spacing) also needs 4 relays but leaves the longest link within 10 m of d_c
+(λ2 ≈ 0.011): a relay lagging its moving target by a few metres disconnects the team. The
+396 m loop keeps every link at least ~27 m short of d_c (λ2 ≈ 0.10-0.11).
+
+Routes are *timed*: robot k is due at arc length `phase_k + speed_k · t` of its loop, so the
+team's geometry is a function of time alone and the same seed gives the same patrol.
+
+Other team sizes: `default_routes(n)` spaces n robots evenly on the same loop;
+`seeded_routes(n, seed)` draws one rectangular loop per robot on the street grid.
+World module: imports nothing from `controllers/`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse.csgraph import minimum_spanning_tree
+
+from sim.radio import ChannelModel, check_positions, pairwise_distances
+
+RING = 195.0  # m, ring road centreline half-size (assets/city/make_city.py)
+GRID = (-195.0, -97.5, 0.0, 97.5, 195.0)  # m, district street and avenue centrelines, both axes
+LANE = 3.0  # m, drive right of the centreline so opposite directions pass
+CORNER_RADIUS = 12.0  # m; at 4 m/s the lateral acceleration is 1.3 m/s^2
+PATROL_SPEED = 4.0  # m/s
+SAMPLE_STEP = 0.5  # m between polyline vertices along arcs
+
+
+@dataclass(frozen=True)
+class Route:
+    """A closed loop sampled as a polyline with a timing along it."""
+
+    points: np.ndarray  # (P, 2) m; points[-1] == points[0]
+    arc: np.ndarray  # (P,) m cumulative arc length; arc[0] = 0, arc[-1] = length
+    speed: float  # m/s along the loop
+    phase: float  # m of arc length at t = 0
+
+    @property
+    def length(self) -> float:
+        """Loop length (m)."""
+        return float(self.arc[-1])
+
+    def point_at(self, s: np.ndarray) -> np.ndarray:
+        """Points `(K, 2)` at arc lengths `s` `(K,)` (wrapped around the loop)."""
+        s = np.mod(np.atleast_1d(np.asarray(s, dtype=float)), self.length)
+        return np.stack([np.interp(s, self.arc, self.points[:, 0]),
+                         np.interp(s, self.arc, self.points[:, 1])], axis=1)
+
+    def heading_at(self, s: np.ndarray, ds: float = 1.0) -> np.ndarray:
+        """Direction of travel (rad) `(K,)` at arc lengths `s`, by a central difference."""
+        d = self.point_at(np.asarray(s) + ds) - self.point_at(np.asarray(s) - ds)
+        return np.arctan2(d[:, 1], d[:, 0])
+
+    def due_arc(self, t: float) -> float:
+        """Arc length (m) the robot is due at at time t (s), unwrapped."""
+        return self.phase + self.speed * t
+
+
+def rounded_rectangle(x0: float, x1: float, y0: float, y1: float, radius: float,
+                      step: float = SAMPLE_STEP) -> np.ndarray:
+    """Closed counter-clockwise loop `(P, 2)` around a rectangle with circular corners."""
+    radius = min(radius, 0.5 * (x1 - x0), 0.5 * (y1 - y0))
+    centres = np.array([[x1 - radius, y0 + radius], [x1 - radius, y1 - radius],
+                        [x0 + radius, y1 - radius], [x0 + radius, y0 + radius]])  # (4, 2)
+    starts = np.array([-0.5, 0.0, 0.5, 1.0]) * np.pi  # each corner sweeps a quarter turn
+    n_arc = max(2, int(np.ceil(0.5 * np.pi * radius / step)))
+    sweep = np.linspace(0.0, 0.5 * np.pi, n_arc)  # (A,)
+    ang = starts[:, None] + sweep[None, :]  # (4, A)
+    pts = centres[:, None, :] + radius * np.stack([np.cos(ang), np.sin(ang)], axis=-1)  # (4, A, 2)
+    pts = pts.reshape(-1, 2)
+    return np.vstack([pts, pts[:1]])  # straight sides are the chords between corners
+
+
+def _densify(points: np.ndarray, step: float = SAMPLE_STEP) -> np.ndarray:
+    """Insert vertices along long straight segments so interpolation stays cheap and uniform."""
+    seg = np.diff(points, axis=0)  # (P-1, 2)
+    n = np.maximum(1, np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / step).astype(int))
+    out = [points[i] + seg[i] * np.linspace(0.0, 1.0, n[i], endpoint=False)[:, None] for i in range(len(seg))]
+    return np.vstack(out + [points[-1:]])
+
+
+def make_route(points: np.ndarray, speed: float, phase: float) -> Route:
+    """A Route through a closed polyline `(P, 2)` (last vertex equal to the first)."""
+    pts = _densify(np.asarray(points, dtype=float))
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    return Route(points=pts, arc=arc, speed=float(speed), phase=float(phase) % float(arc[-1]))
+
+
+def street_loop(x0: float, x1: float, y0: float, y1: float, clockwise: bool,
+                lane: float = LANE, radius: float = CORNER_RADIUS) -> np.ndarray:
+    """Closed loop `(P, 2)` around the street rectangle (centrelines x0..x1, y0..y1), in its right lane.
+
+    Driving on the right puts the lane outside a counter-clockwise loop and inside a
+    clockwise one, so two robots on the same street in opposite directions are 2·lane apart.
+    """
+    off = lane if not clockwise else -lane
+    loop = rounded_rectangle(x0 - off, x1 + off, y0 - off, y1 + off, radius + off)
+    return loop[::-1].copy() if clockwise else loop
+
+
+def default_routes(n_task: int, speed: float = PATROL_SPEED) -> list[Route]:
+    """Fig. 8 patrol: `n_task` robots evenly spaced, counter-clockwise, around the ring road."""
+    loop = street_loop(-RING, RING, -RING, RING, clockwise=False)
+    base = make_route(loop, speed, 0.0)
+    return [Route(base.points, base.arc, speed, k * base.length / max(n_task, 1)) for k in range(n_task)]
+
+
+def seeded_routes(n_task: int, seed: int, speed: float = PATROL_SPEED) -> list[Route]:
+    """One random rectangular street loop per robot, deterministic from `seed`.
+
+    Each robot draws two distinct x and two distinct y street lines from GRID, a direction
+    and a starting phase; all drive at the same speed so that robots sharing a lane never
+    close in on each other.
+    """
+    rng = np.random.default_rng(seed)
+    grid = np.asarray(GRID)
+    routes = []
+    for _ in range(n_task):
+        xs = np.sort(rng.choice(grid, size=2, replace=False))
+        ys = np.sort(rng.choice(grid, size=2, replace=False))
+        clockwise = bool(rng.integers(0, 2))
+        loop = street_loop(xs[0], xs[1], ys[0], ys[1], clockwise)
+        route = make_route(loop, speed, 0.0)
+        routes.append(Route(route.points, route.arc, speed, float(rng.uniform(0.0, route.length))))
+    return routes
+
+
+def routes_for(n_task: int, seed: int | None = None, speed: float = PATROL_SPEED) -> list[Route]:
+    """The default Fig. 8 routes when `seed` is None, else seeded street loops."""
+    return default_routes(n_task, speed) if seed is None else seeded_routes(n_task, seed, speed)
+
+
+def due_positions(routes: list[Route], t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where each robot is due at time t: positions `(N, 2)` m and headings `(N,)` rad."""
+    if not routes:
+        return np.zeros((0, 2)), np.zeros(0)
+    s = [r.due_arc(t) for r in routes]
+    xy = np.vstack([r.point_at(si) for r, si in zip(routes, s)])
+    yaw = np.concatenate([r.heading_at(si) for r, si in zip(routes, s)])
+    return xy, yaw
+
+
+def carrots(routes: list[Route], t: float, lookahead: float) -> np.ndarray:
+    """Goal points `(N, 2)`: `lookahead` metres of arc ahead of each robot's due point."""
+    if not routes:
+        return np.zeros((0, 2))
+    return np.vstack([r.point_at(r.due_arc(t) + lookahead) for r in routes])
+
+
+def mst_relay_count(task_xy: np.ndarray, channel: ChannelModel) -> int:
+    """Relays the MST seed deploys: Σ over task-team MST edges of ceil(d / comm_range) - 1.
+
+    Every MST edge longer than the comm range is split into equal hops no longer than it
+    (DESIGN.md §2); this is the relay count the expert starts from.
+    """
+    xy = check_positions(task_xy, "task_xy")
+    if len(xy) < 2:
+        return 0
+    _, dist = pairwise_distances(xy)
+    edges = minimum_spanning_tree(dist).toarray()
+    edges = edges[edges > 0]
+    return int(np.sum(np.ceil(edges / channel.comm_range) - 1.0))
+
+
+def mst_relay_counts_along(routes: list[Route], channel: ChannelModel, duration: float,
+                           dt: float = 0.5) -> np.ndarray:
+    """`mst_relay_count` of the due positions every `dt` seconds over `duration`, `(T,)`."""
+    times = np.arange(0.0, duration + 1e-9, dt)
+    return np.array([mst_relay_count(due_positions(routes, t)[0], channel) for t in times], dtype=int)
