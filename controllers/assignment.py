@@ -1,0 +1,74 @@
+"""Assign relay robots to planned relay positions (linear assignment, Hungarian method).
+
+The planner returns K relay positions but not which robot goes where. We choose the
+assignment that minimizes the *sum of Euclidean travel distances* (Kuhn 1955; solved by
+`scipy.optimize.linear_sum_assignment`). With plain (not squared) distances an optimal
+assignment never has two straight-line paths that cross: uncrossing two crossing paths
+shortens their sum by the triangle inequality. Relays driving straight to their targets
+therefore do not cut across each other's paths, which keeps them from colliding.
+
+Relays that are failed are never assigned. Relays left over (more available than targets)
+are *parked*: they stay where they are, stopped, until a later plan needs them. Parking in
+place costs no travel and keeps them out of the way of relays that are moving.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from sim.radio import check_positions
+
+
+def travel_cost(relay_xy: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
+    """Distances `(M, K)` from every relay `(M, 2)` to every target `(K, 2)`."""
+    diff = relay_xy[:, None, :] - target_xy[None, :, :]
+    return np.sqrt(np.einsum("mkd,mkd->mk", diff, diff))
+
+
+def assign_relays(relay_xy: np.ndarray, available: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
+    """Relay index for each target, `(K,)` int, minimizing total travel.
+
+    relay_xy (M, 2) measured positions; available (M,) bool (not failed); target_xy (K, 2)
+    with K <= available.sum() (cap the plan first). Raises ValueError otherwise.
+    """
+    relay_xy = check_positions(relay_xy, "relay_xy")
+    target_xy = check_positions(target_xy, "target_xy")
+    avail = np.flatnonzero(np.asarray(available, dtype=bool))
+    if len(target_xy) > len(avail):
+        raise ValueError(f"{len(target_xy)} targets but only {len(avail)} relays available; cap the plan first")
+    if len(target_xy) == 0:
+        return np.zeros(0, dtype=int)
+    cost = travel_cost(relay_xy[avail], target_xy)  # (A, K)
+    rows, cols = linear_sum_assignment(cost)
+    out = np.empty(len(target_xy), dtype=int)
+    out[cols] = avail[rows]
+    return out
+
+
+def total_travel(relay_xy: np.ndarray, target_xy: np.ndarray, target_relay: np.ndarray) -> float:
+    """Sum of straight-line distances (m) of an assignment (for tests and logs)."""
+    if len(target_relay) == 0:
+        return 0.0
+    d = relay_xy[target_relay] - target_xy
+    return float(np.sum(np.hypot(d[:, 0], d[:, 1])))
+
+
+def crossing_pairs(relay_xy: np.ndarray, target_xy: np.ndarray, target_relay: np.ndarray) -> int:
+    """Number of pairs of straight relay paths that properly intersect (0 for an optimal assignment).
+
+    Vectorized orientation test over all path pairs; used by tests, not on the hot path.
+    """
+    a = relay_xy[target_relay]  # (K, 2) path starts
+    b = np.asarray(target_xy, dtype=float)  # (K, 2) path ends
+
+    def orient(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                       - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    A, B = a[:, None, :], b[:, None, :]  # path i
+    C, D = a[None, :, :], b[None, :, :]  # path j
+    o1, o2 = orient(A, B, C), orient(A, B, D)
+    o3, o4 = orient(C, D, A), orient(C, D, B)
+    cross = (o1 * o2 < 0) & (o3 * o4 < 0)
+    return int(np.triu(cross, k=1).sum())

@@ -1,0 +1,130 @@
+"""Low-level differential-drive waypoint tracking, vectorized over robots.
+
+A unicycle point-tracking law (heading proportional control with speed scaled by the
+cosine of the heading error, as in Siegwart & Nourbakhsh, *Introduction to Autonomous
+Mobile Robots*, §3.6) with the limits a wheeled robot in the MuJoCo world needs:
+
+- speed and yaw-rate limits;
+- a longitudinal acceleration limit relative to the *measured* speed (no wheel slip);
+- a lateral-acceleration cap |v ω| <= a_lat, applied to the measured speed as well as the
+  command, because the ball caster tips in tight fast turns (MEASURED.md: turning at
+  5 m/s on a 3 m radius flipped robots; 2.6 m/s^2 was fine).
+
+Unicycle to wheels: ω_L = (v - ω W / 2) / r, ω_R = (v + ω W / 2) / r (W track, r radius).
+
+Pure functions on arrays: every input is `(R, ...)` for R robots, nothing is stored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """Limits and gains of the drive controller (defaults match assets/robots/diffbot)."""
+
+    wheel_radius: float = 0.15  # m
+    track_width: float = 0.70  # m, wheel centre to wheel centre
+    max_speed: float = 6.0  # m/s
+    max_yaw_rate: float = 1.5  # rad/s
+    max_lat_accel: float = 2.0  # m/s^2, cap on |v ω|
+    max_accel: float = 2.0  # m/s^2, change of the forward speed command per second
+    k_heading: float = 2.5  # 1/s, yaw rate per radian of heading error
+    k_dist: float = 0.6  # 1/s, approach speed per metre of distance to the goal
+    k_along: float = 0.8  # 1/s, catch-up speed per metre of gap behind a moving carrot
+    arrive_tol: float = 0.5  # m; inside it the robot stops (no hunting around a parked goal)
+    turn_in_place: float = 1.2  # rad; beyond this heading error drive speed is zero
+
+    def wheel_speed_limit(self) -> float:
+        """Largest wheel angular velocity the limits can ask for (rad/s)."""
+        return (self.max_speed + self.max_yaw_rate * self.track_width / 2) / self.wheel_radius
+
+
+@dataclass(frozen=True)
+class DriveCommand:
+    """Output of one control tick for R robots."""
+
+    v: np.ndarray  # (R,) m/s forward speed command
+    omega: np.ndarray  # (R,) rad/s yaw-rate command
+    wheel: np.ndarray  # (R, 2) rad/s wheel angular velocity (left, right)
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped into [-π, π)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def unicycle_to_wheels(v: np.ndarray, omega: np.ndarray, cfg: DriveConfig) -> np.ndarray:
+    """Wheel angular velocities `(R, 2)` (left, right) for body speed `v` and yaw rate `omega`."""
+    half = 0.5 * cfg.track_width * np.asarray(omega)
+    return np.stack([(v - half) / cfg.wheel_radius, (v + half) / cfg.wheel_radius], axis=1)
+
+
+def limit_lateral(v: np.ndarray, omega: np.ndarray, v_meas: np.ndarray, cfg: DriveConfig
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Enforce |v ω| <= a_lat for both the commanded and the measured speed.
+
+    The turn rate is capped by a_lat / |v_meas| (the robot cannot shed speed instantly), then
+    the speed command by a_lat / |ω|: in a tight turn the robot slows down rather than
+    cutting the corner.
+    """
+    a = cfg.max_lat_accel
+    w_cap = a / np.maximum(np.abs(v_meas), 1e-6)
+    omega = np.clip(omega, -w_cap, w_cap)
+    v_cap = a / np.maximum(np.abs(omega), 1e-6)
+    return np.clip(v, -v_cap, v_cap), omega
+
+
+def track(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal_xy: np.ndarray,
+          cfg: DriveConfig, dt: float, speed_ref: np.ndarray | None = None,
+          standoff: np.ndarray | None = None) -> DriveCommand:
+    """One control tick: drive each robot toward its goal point.
+
+    xy (R, 2) m, yaw (R,) rad, v_meas (R,) m/s measured forward speed, goal_xy (R, 2) m,
+    dt the control period (s). Two uses of the same law:
+    - a fixed goal (relays): speed_ref = 0, standoff = 0, speed = k_dist · distance, and
+      the robot stops within `arrive_tol`;
+    - a moving carrot (task robots on a route): the goal runs `standoff` metres ahead of the
+      robot's timed reference point at `speed_ref`; speed = speed_ref + k_along · (distance -
+      standoff), so the robot settles on its reference point.
+    """
+    xy = np.asarray(xy, dtype=float)
+    r = xy.shape[0]
+    speed_ref = np.zeros(r) if speed_ref is None else np.broadcast_to(np.asarray(speed_ref, float), (r,))
+    standoff = np.zeros(r) if standoff is None else np.broadcast_to(np.asarray(standoff, float), (r,))
+    delta = np.asarray(goal_xy, dtype=float) - xy  # (R, 2)
+    dist = np.hypot(delta[:, 0], delta[:, 1])  # (R,)
+    heading_err = wrap_angle(np.arctan2(delta[:, 1], delta[:, 0]) - yaw)  # (R,)
+
+    moving = speed_ref > 0
+    v_des = np.where(moving, speed_ref + cfg.k_along * (dist - standoff), cfg.k_dist * dist)
+    v_des = np.clip(v_des, 0.0, cfg.max_speed)
+    # slow down for heading error: full speed straight ahead, zero beyond turn_in_place
+    align = np.clip(np.cos(heading_err * (np.pi / 2) / cfg.turn_in_place), 0.0, 1.0)
+    v_des = np.where(np.abs(heading_err) < cfg.turn_in_place, v_des * align, 0.0)
+    omega = np.clip(cfg.k_heading * heading_err, -cfg.max_yaw_rate, cfg.max_yaw_rate)
+
+    arrived = (~moving) & (dist < cfg.arrive_tol)
+    v_des = np.where(arrived, 0.0, v_des)
+    omega = np.where(arrived, 0.0, omega)
+
+    step = cfg.max_accel * dt  # speed change allowed this tick, relative to what was measured
+    v_cmd = np.clip(v_des, v_meas - step, v_meas + step)
+    v_cmd, omega = limit_lateral(v_cmd, omega, v_meas, cfg)
+    return DriveCommand(v=v_cmd, omega=omega, wheel=unicycle_to_wheels(v_cmd, omega, cfg))
+
+
+def brake(v_meas: np.ndarray, cfg: DriveConfig, dt: float) -> DriveCommand:
+    """Come to a stop at the acceleration limit, heading held (parked or failed robots).
+
+    A zero wheel command at speed is a wheel lock-up: the robot skids and pitches; ramping
+    the speed down at `max_accel` stops it in v / a_max seconds instead.
+    """
+    v_meas = np.asarray(v_meas, dtype=float)
+    step = cfg.max_accel * dt
+    v = np.where(np.abs(v_meas) <= step, 0.0, v_meas - np.sign(v_meas) * step)
+    omega = np.zeros_like(v)
+    return DriveCommand(v=v, omega=omega, wheel=unicycle_to_wheels(v, omega, cfg))
