@@ -1,0 +1,500 @@
+"""`python -m sim.patrol`: the dynamic patrol of Mox, Kumar & Ribeiro (RA-L 2022, §V-D, Fig. 8).
+
+N task robots patrol city streets in MuJoCo; every 0.5 s of simulated time a planner
+(ConvAE or expert) places relays to keep the team connected, the high-level controller
+assigns relay robots to the planned positions, and differential-drive controllers steer
+every robot. λ2, links and poses go to a rerun recording (.rrd) and an MCAP file.
+
+Three rates, as in mujoco_playground: physics every `sim_dt`, drive control every
+`ctrl_dt`, planning every `plan_dt`; poses are recorded every `record_dt`.
+Data flows one way: world (measured state) → planner → controllers → world (wheel
+commands); recorders only watch.
+
+Exit status: 0 success; 1 `--assert-connected` saw λ2 <= 5e-4 at a planning tick;
+2 bad input (one line on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from controllers.drive import DriveConfig, brake, track
+from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
+from sim.frames import PlanFrame, PoseFrame
+from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power
+from sim.world.routes import PATROL_SPEED, Route, carrots, due_positions, routes_for
+from sim.world.scene import DRIVABLE_BOX, PARK_XY, SceneConfig, World, build_world
+
+
+class InputError(Exception):
+    """Bad command-line input: reported as one line on stderr, exit status 2."""
+
+
+@dataclass(frozen=True)
+class PatrolConfig:
+    """Everything a patrol run depends on (defaults: the paper's Fig. 8 scenario)."""
+
+    n_task: int = 5
+    n_relay: int = 5
+    power_dbm: float = 21.0  # d_c ≈ 203 m
+    duration: float = 180.0  # s of simulated time
+    seed: int | None = None  # None: the Fig. 8 ring-road patrol; K: seeded street loops
+    planner: str = "convae"  # "convae" | "expert"
+    raw: bool = False  # ConvAE without the refinement step
+    out_dir: Path = Path("recordings")
+    name: str | None = None  # recording base name; default from the settings
+    assert_connected: bool = False
+    failures: tuple[tuple[int, float], ...] = ()  # (relay id, time s)
+    sim_dt: float = 0.01  # s, physics timestep
+    ctrl_dt: float = 0.05  # s, drive control period (20 Hz)
+    plan_dt: float = 0.5  # s, planning period (2 Hz, paper §V-D)
+    record_dt: float = 0.1  # s, pose recording period
+    task_speed: float = PATROL_SPEED  # m/s along the route
+    lookahead: float = 5.0  # m, carrot distance ahead of a task robot's due point
+    task_drive: DriveConfig = DriveConfig(max_speed=5.5)
+    relay_drive: DriveConfig = DriveConfig(max_speed=6.0)
+    progress: bool = True  # tqdm bar on stderr
+
+    def run_name(self) -> str:
+        """Recording base name, e.g. `patrol-5task-5relay-21dBm-convae`."""
+        if self.name:
+            return self.name
+        planner = self.planner + ("-raw" if self.raw and self.planner == "convae" else "")
+        seed = "" if self.seed is None else f"-seed{self.seed}"
+        return f"patrol-{self.n_task}task-{self.n_relay}relay-{self.power_dbm:g}dBm-{planner}{seed}"
+
+
+@dataclass
+class Timing:
+    """Wall-clock seconds spent per stage of the loop."""
+
+    physics: float = 0.0  # mj_step
+    control: float = 0.0  # routes + drive controllers + reading state
+    planning: float = 0.0  # planner + assignment + λ2 and links
+    recording: float = 0.0  # recorder calls
+    setup: float = 0.0  # building the world, loading the planner, opening recorders
+
+    @property
+    def loop(self) -> float:
+        """Seconds in the simulation loop (excludes setup)."""
+        return self.physics + self.control + self.planning + self.recording
+
+
+@dataclass
+class PatrolResult:
+    """Summary of a run (what `main` prints and tests check)."""
+
+    config: PatrolConfig
+    times: np.ndarray  # (T,) planning tick times, s
+    lambda2: np.ndarray  # (T,) measured λ2 at each tick
+    relays_in_use: np.ndarray  # (T,) K
+    relays_needed: np.ndarray  # (T,)
+    task_xy: np.ndarray  # (S, N, 2) at every record tick
+    relay_xy: np.ndarray  # (S, M, 2)
+    timing: Timing
+    wall: float  # s of wall clock in the loop
+    paths: dict[str, Path] = field(default_factory=dict)
+    events: list[tuple[float, str]] = field(default_factory=list)
+    warnings: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    min_upright: float = 1.0
+
+    @property
+    def connected_share(self) -> float:
+        """Fraction of planning ticks with λ2 > 5e-4."""
+        return float(np.mean(self.lambda2 > CONNECTED_TOL)) if len(self.lambda2) else 1.0
+
+    @property
+    def always_connected(self) -> bool:
+        """True when every planning tick was connected."""
+        return bool(np.all(self.lambda2 > CONNECTED_TOL))
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated seconds per wall-clock second of the loop."""
+        return self.config.duration / max(self.wall, 1e-9)
+
+
+# ---- planner and recorders ------------------------------------------------------------------
+
+def make_planner(cfg: PatrolConfig) -> Planner:
+    """The planner the config names; missing or corrupt ConvAE weights are InputError."""
+    try:
+        from controllers.planner import ConvAEPlanner, ExpertPlanner
+    except ImportError:
+        return _stand_in_planner()
+
+    if cfg.planner == "expert":
+        return ExpertPlanner()
+    if cfg.planner == "convae":
+        try:
+            return ConvAEPlanner.load(refine=not cfg.raw)
+        except (FileNotFoundError, ValueError) as exc:
+            raise InputError(str(exc).strip().splitlines()[0] if str(exc).strip() else "cannot load ConvAE weights") from None
+    raise InputError(f"unknown planner {cfg.planner!r}; use convae or expert")
+
+
+def _stand_in_planner() -> Planner:
+    """TEMPORARY: MST seed + λ2 gradient ascent until controllers/planner.py lands."""
+    from types import SimpleNamespace
+
+    from controllers.expert import optimize
+
+    class _StandIn:
+        def plan_detailed(self, task_xy: np.ndarray, power_dbm: float = 21.0, max_relays: int | None = None) -> Any:
+            res = optimize(task_xy, channel=ChannelModel(power_dbm), method="gradient")
+            k = len(res.relay_xy) if max_relays is None else min(max_relays, len(res.relay_xy))
+            return SimpleNamespace(relay_xy=res.relay_xy[:k], relays_needed=len(res.relay_xy),
+                                   input_image=None, output_image=None)
+
+    return _StandIn()
+
+
+class _NoRecorders:
+    """Stand-in while sim/recorders has no `open_recorders` (records nothing)."""
+
+    paths: dict[str, Path] = {}
+
+    def log_poses(self, frame: PoseFrame) -> None:
+        """Drop the frame."""
+
+    def log_plan(self, frame: PlanFrame) -> None:
+        """Drop the frame."""
+
+    def log_event(self, t: float, text: str) -> None:
+        """Drop the event."""
+
+
+@contextlib.contextmanager
+def _open_recorders(out_dir: Path, name: str, world: World) -> Iterator[Any]:
+    """`sim.recorders.open_recorders` when it exists, else the no-op stand-in."""
+    try:
+        from sim.recorders import open_recorders
+    except ImportError:
+        yield _NoRecorders()
+        return
+    with open_recorders(out_dir, name, buildings=world.buildings(), n_task=world.n_task,
+                        n_relay=world.n_relay) as rec:
+        yield rec
+
+
+# ---- one patrol -----------------------------------------------------------------------------
+
+def _ratio(a: float, b: float, what: str) -> int:
+    """a / b as a positive integer, or InputError (the rates must nest exactly)."""
+    k = round(a / b)
+    if k < 1 or abs(k * b - a) > 1e-9 * max(a, 1.0):
+        raise InputError(f"{what}: {a:g} s is not a whole multiple of {b:g} s")
+    return int(k)
+
+
+def links_of(xy: np.ndarray, channel: ChannelModel) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs `(E, 2)` with rate > 0 and their rates `(E,)` (upper triangle of A)."""
+    a = adjacency(xy, channel)
+    i, j = np.nonzero(np.triu(a, k=1) > 0.0)
+    return np.stack([i, j], axis=1).astype(int), a[i, j]
+
+
+def measured_lambda2(task_xy: np.ndarray, relay_xy: np.ndarray, active: np.ndarray,
+                     channel: ChannelModel) -> float:
+    """λ2 of the measured team: task robots `(N, 2)` plus active relays."""
+    team = np.vstack([task_xy, relay_xy[active]])
+    return algebraic_connectivity(team, channel) if len(team) >= 2 else 1.0
+
+
+def park_positions(n_relay: int) -> np.ndarray:
+    """Waiting spots `(M, 2)` for relays the first plan does not use: a row in the district's SW lawn."""
+    x0, y0 = PARK_XY
+    return np.stack([x0 + 4.0 * np.arange(n_relay), np.full(n_relay, y0)], axis=1)
+
+
+def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResult:
+    """Simulate one patrol and record it; raises InputError on bad settings."""
+    t_setup = time.perf_counter()
+    per_ctrl = _ratio(cfg.ctrl_dt, cfg.sim_dt, "ctrl_dt")
+    per_plan = _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
+    per_record = _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
+    n_ctrl = int(math.ceil(cfg.duration / cfg.ctrl_dt - 1e-9))
+    channel = ChannelModel(cfg.power_dbm)
+
+    try:
+        world = build_world(cfg.n_task, cfg.n_relay, SceneConfig(sim_dt=cfg.sim_dt))
+    except (FileNotFoundError, ValueError) as exc:
+        raise InputError(str(exc)) from None
+    planner = planner if planner is not None else make_planner(cfg)
+    hl = HighLevelController(planner, cfg.n_relay,
+                             HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX))
+    routes: list[Route] = routes_for(cfg.n_task, cfg.seed, cfg.task_speed)
+    n, m = cfg.n_task, cfg.n_relay
+    task_idx, relay_idx = np.arange(n), n + np.arange(m)
+
+    xy0, yaw0 = due_positions(routes, 0.0)
+    world.set_poses(xy0, yaw0, robots=task_idx)
+    timing = Timing()
+    t0 = time.perf_counter()
+    first, relay_start = hl.start(world.task_xy(), park_positions(m))
+    timing.planning += time.perf_counter() - t0
+    world.set_poses(relay_start, np.zeros(m), robots=relay_idx)
+
+    failures = sorted(((round(t / cfg.ctrl_dt), r) for r, t in cfg.failures))
+    fail_ptr = 0
+    ticks: list[float] = []
+    lam_hist: list[float] = []
+    k_hist: list[int] = []
+    need_hist: list[int] = []
+    task_rec: list[np.ndarray] = []
+    relay_rec: list[np.ndarray] = []
+    events: list[tuple[float, str]] = []
+    pending: list[str] = []
+    min_up = 1.0
+    tick_result: TickResult | None = first
+    speed_ref = np.full(n, cfg.task_speed)
+    standoff = np.full(n, cfg.lookahead)
+
+    progress = _progress(cfg)
+    with _open_recorders(cfg.out_dir, cfg.run_name(), world) as rec:
+        timing.setup = time.perf_counter() - t_setup
+        wall0 = time.perf_counter()
+        for k in range(n_ctrl + 1):
+            t = k * cfg.ctrl_dt
+            while fail_ptr < len(failures) and failures[fail_ptr][0] <= k:
+                text = hl.fail(failures[fail_ptr][1])
+                fail_ptr += 1
+                events.append((t, text))
+                pending.append(text)
+                tr = time.perf_counter()
+                rec.log_event(t, text)
+                timing.recording += time.perf_counter() - tr
+
+            if k % per_plan == 0:
+                tp = time.perf_counter()
+                task_xy, relay_xy = world.task_xy(), world.relay_xy()
+                active = hl.active.copy()  # relays serving the network now (before replanning)
+                lam = measured_lambda2(task_xy, relay_xy, active, channel)
+                team_xy = np.vstack([task_xy, relay_xy])
+                mask = np.concatenate([np.ones(n, bool), active])
+                links, rates = links_of(team_xy[mask], channel)
+                links = np.flatnonzero(mask)[links] if len(links) else links.reshape(0, 2)
+                result = tick_result if tick_result is not None else hl.tick(t, task_xy, relay_xy)
+                tick_result = None
+                timing.planning += time.perf_counter() - tp
+                evs = pending + result.events
+                pending = []
+                events += [(t, e) for e in result.events]
+                ticks.append(t)
+                lam_hist.append(lam)
+                k_hist.append(len(result.target_xy))
+                need_hist.append(result.relays_needed)
+                frame = PlanFrame(
+                    t=t, tick=len(ticks) - 1, power_dbm=cfg.power_dbm, task_xy=task_xy, relay_xy=relay_xy,
+                    relay_active=active, target_xy=result.target_xy, links=links, link_rate=rates,
+                    lambda2=lam, connected=bool(lam > CONNECTED_TOL), relays_in_use=len(result.target_xy),
+                    relays_needed=result.relays_needed, planner_ms=result.planner_ms,
+                    input_image=result.input_image, output_image=result.output_image, events=evs)
+                tr = time.perf_counter()
+                for e in result.events:
+                    rec.log_event(t, e)
+                rec.log_plan(frame)
+                timing.recording += time.perf_counter() - tr
+                progress.update(cfg.plan_dt if k > 0 else 0.0)
+
+            if k % per_record == 0:
+                tc = time.perf_counter()
+                xy, yaw = world.xy(), world.yaw()
+                min_up = min(min_up, float(world.uprightness().min()) if world.n_robots else 1.0)
+                task_rec.append(xy[:n])
+                relay_rec.append(xy[n:])
+                timing.control += time.perf_counter() - tc
+                tr = time.perf_counter()
+                rec.log_poses(PoseFrame(t=t, task_xy=xy[:n], task_yaw=yaw[:n], relay_xy=xy[n:],
+                                        relay_yaw=yaw[n:], relay_active=hl.active.copy()))
+                timing.recording += time.perf_counter() - tr
+
+            if k == n_ctrl:
+                break
+            tc = time.perf_counter()
+            wheel = _drive(world, hl, routes, t, cfg, speed_ref, standoff)
+            world.set_wheel_speeds(wheel)
+            tpz = time.perf_counter()
+            timing.control += tpz - tc
+            world.step(per_ctrl)
+            timing.physics += time.perf_counter() - tpz
+        wall = time.perf_counter() - wall0
+        paths = dict(getattr(rec, "paths", {}) or {})
+    progress.close()
+    return PatrolResult(config=cfg, times=np.array(ticks), lambda2=np.array(lam_hist),
+                        relays_in_use=np.array(k_hist), relays_needed=np.array(need_hist),
+                        task_xy=np.array(task_rec).reshape(-1, n, 2), relay_xy=np.array(relay_rec).reshape(-1, m, 2),
+                        timing=timing, wall=wall, paths=paths, events=events, warnings=world.warnings(),
+                        min_upright=min_up)
+
+
+def _drive(world: World, hl: HighLevelController, routes: list[Route], t: float, cfg: PatrolConfig,
+           speed_ref: np.ndarray, standoff: np.ndarray) -> np.ndarray:
+    """Wheel commands `(N + M, 2)`: task robots chase their route carrots, active relays their targets."""
+    n = world.n_task
+    xy, yaw, v = world.xy(), world.yaw(), world.forward_speed()
+    wheel = np.zeros((world.n_robots, 2))
+    if n:
+        cmd = track(xy[:n], yaw[:n], v[:n], carrots(routes, t, cfg.lookahead), cfg.task_drive, cfg.ctrl_dt,
+                    speed_ref=speed_ref, standoff=standoff)
+        wheel[:n] = cmd.wheel
+    if world.n_relay:
+        go = hl.active  # parked and failed relays hold still
+        cmd = track(xy[n:], yaw[n:], v[n:], hl.goal_xy, cfg.relay_drive, cfg.ctrl_dt)
+        wheel[n:] = np.where(go[:, None], cmd.wheel, brake(v[n:], cfg.relay_drive, cfg.ctrl_dt).wheel)
+    return wheel
+
+
+class _NoBar:
+    """tqdm stand-in when the bar is off."""
+
+    def update(self, n: float) -> None:
+        """Nothing to draw."""
+
+    def close(self) -> None:
+        """Nothing to close."""
+
+
+def _progress(cfg: PatrolConfig) -> Any:
+    """A tqdm bar over simulated seconds (stderr), or a silent stand-in."""
+    if not cfg.progress:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=cfg.duration, unit="sim s", desc="patrol", dynamic_ncols=True,
+                bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} sim s [{elapsed}<{remaining}, {rate_fmt}]")
+
+
+# ---- command line ---------------------------------------------------------------------------
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage dump) and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        """Print one line and exit 2."""
+        print(f"sim.patrol: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _failure(text: str) -> tuple[int, float]:
+    """Parse `ID@T` (relay id, time in s)."""
+    rid, sep, when = text.partition("@")
+    try:
+        out = int(rid), float(when)
+    except ValueError:
+        out = None
+    if not sep or out is None or out[0] < 0 or not math.isfinite(out[1]) or out[1] < 0:
+        raise argparse.ArgumentTypeError(f"--fail-relay wants ID@T with ID >= 0 and T >= 0 seconds, got {text!r}")
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    p = _Parser(prog="python -m sim.patrol", description=__doc__.splitlines()[0])
+    p.add_argument("--agents", type=int, default=5, help="task robots (default 5)")
+    p.add_argument("--power", type=float, default=21.0, help="transmit power in dBm (default 21)")
+    p.add_argument("--relays", type=int, default=5, help="relay robots available (default 5)")
+    p.add_argument("--duration", type=float, default=180.0, help="simulated seconds (default 180)")
+    p.add_argument("--seed", type=int, default=None, help="seeded street routes instead of the Fig. 8 ring patrol")
+    p.add_argument("--planner", choices=("convae", "expert"), default="convae")
+    p.add_argument("--raw", action="store_true", help="ConvAE without refinement")
+    p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
+    p.add_argument("--name", default=None, help="recording base name")
+    p.add_argument("--assert-connected", action="store_true", help="exit 1 if λ2 <= 5e-4 at any planning tick")
+    p.add_argument("--fail-relay", type=_failure, action="append", default=[], metavar="ID@T",
+                   help="relay ID stops working at T seconds (repeatable)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
+    """Parse and validate the command line into a PatrolConfig (InputError on bad values)."""
+    a = build_parser().parse_args(argv)
+    if a.agents < 2:
+        raise InputError(f"--agents must be at least 2 task robots, got {a.agents}")
+    if a.relays < 0:
+        raise InputError(f"--relays must be >= 0, got {a.relays}")
+    if not math.isfinite(a.duration) or a.duration <= 0:
+        raise InputError(f"--duration must be a positive number of seconds, got {a.duration:g}")
+    try:
+        check_power(a.power)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    for rid, _ in a.fail_relay:
+        if rid >= a.relays:
+            raise InputError(f"--fail-relay {rid}: there are only {a.relays} relays (ids 0..{a.relays - 1})")
+    _check_writable(a.out)
+    return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
+                        planner=a.planner, raw=a.raw, out_dir=a.out, name=a.name,
+                        assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
+                        progress=not a.no_progress)
+
+
+def _check_writable(out: Path) -> None:
+    """Create `out` if needed and prove a file can be written there."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".patrol-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise InputError(f"--out {out}: not writable ({exc.strerror or exc})") from None
+
+
+def summary(res: PatrolResult) -> str:
+    """Human-readable end-of-run report."""
+    cfg, tm = res.config, res.timing
+    lines = []
+    for kind, path in res.paths.items():
+        lines.append(f"recording ({kind}): {path}")
+    if not res.paths:
+        lines.append("recording: none (sim.recorders.open_recorders not available)")
+    i = int(np.argmin(res.lambda2)) if len(res.lambda2) else 0
+    lines += [
+        f"planner {cfg.planner}{' raw' if cfg.raw else ''}, {cfg.n_task} task + {cfg.n_relay} relay robots, "
+        f"{cfg.power_dbm:g} dBm (d_c {ChannelModel(cfg.power_dbm).cutoff_distance:.0f} m), {cfg.duration:g} s simulated",
+        f"min λ2 {res.lambda2.min():.4g} at t = {res.times[i]:.1f} s; connected at "
+        f"{100 * res.connected_share:.1f}% of {len(res.lambda2)} planning ticks",
+        f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}); "
+        f"planner wanted more than available at {int(np.sum(res.relays_needed > res.relays_in_use))} ticks "
+        f"(max needed {res.relays_needed.max()})",
+        f"real-time factor {res.real_time_factor:.1f}x ({res.wall:.1f} s wall for {cfg.duration:g} s); "
+        f"physics {tm.physics:.1f} s, planning {tm.planning:.1f} s, recording {tm.recording:.1f} s, "
+        f"control {tm.control:.1f} s; setup {tm.setup:.1f} s",
+    ]
+    if np.any(res.warnings):
+        lines.append(f"MuJoCo warnings: {res.warnings.tolist()}")
+    if res.min_upright < 0.5:
+        lines.append(f"a robot tipped over (min uprightness {res.min_upright:.2f})")
+    for t, e in res.events:
+        lines.append(f"event t = {t:.1f} s: {e}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    try:
+        cfg = config_from_args(argv)
+        res = run_patrol(cfg)
+    except InputError as exc:
+        print(f"sim.patrol: error: {exc}", file=sys.stderr)
+        return 2
+    print(summary(res))
+    if cfg.assert_connected and not res.always_connected:
+        bad = res.times[res.lambda2 <= CONNECTED_TOL]
+        print(f"sim.patrol: NOT CONNECTED at {len(bad)} planning ticks (first t = {bad[0]:.1f} s)", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
