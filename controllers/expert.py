@@ -19,13 +19,12 @@ from __future__ import annotations
 
 import functools
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import cvxpy as cp
 import numpy as np
 from scipy.linalg import null_space
-from scipy.optimize import minimize
 from scipy.sparse.csgraph import minimum_spanning_tree
 
 from sim.radio import (
@@ -57,6 +56,7 @@ class ExpertConfig:
     stall_iters: int = 10  # stop when λ2 rose by < stall_rtol over this many steps
     stall_rtol: float = 1e-5
     max_iters: int = 400
+    polish_iters: int = 40  # SDP steps after the quasi-Newton phase in method="hybrid"
 
 
 @dataclass
@@ -168,27 +168,72 @@ def _sdp_step(n_total: int, n_relay: int) -> SdpStep:
     return SdpStep(n_total, n_relay)
 
 
+def _lbfgs_direction(grad: np.ndarray, mem_s: list[np.ndarray], mem_y: list[np.ndarray]) -> np.ndarray:
+    """L-BFGS two-loop recursion for *ascent*: approximately -H⁻¹ g of -λ2, `(2M,)`."""
+    q = grad.copy()
+    alphas = []
+    for s, y in zip(reversed(mem_s), reversed(mem_y)):
+        a = (s @ q) / (y @ s)
+        alphas.append(a)
+        q -= a * y
+    if mem_s:
+        q *= (mem_s[-1] @ mem_y[-1]) / (mem_y[-1] @ mem_y[-1])
+    for (s, y), a in zip(zip(mem_s, mem_y), reversed(alphas)):
+        q += (a - (y @ q) / (y @ s)) * s
+    return q
+
+
 def _quasi_newton(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel, cfg: ExpertConfig,
-                  history: list[float]) -> tuple[np.ndarray, int]:
-    """Maximize the exact λ2 over relay positions with L-BFGS-B and the analytic gradient.
+                  history: list[float], memory: int = 8) -> tuple[np.ndarray, int]:
+    """Maximize the exact λ2 over relay positions with L-BFGS and a backtracking line search.
 
     Plain steepest ascent zig-zags along relay chains (their coordinates are strongly
-    coupled); a quasi-Newton model converges in tens of evaluations at ~0.1 ms each.
+    coupled); a quasi-Newton model converges in tens of evaluations at ~0.2 ms each.
+    Steps are capped at `max_trust_region` metres per coordinate so that the linear
+    model never leaps across a link's cutoff. (Written out rather than calling SciPy's
+    L-BFGS-B, whose per-iteration overhead of milliseconds would dominate these tiny problems.)
     """
     n_task = len(task_xy)
 
-    def neg_lambda2(z: np.ndarray) -> tuple[float, np.ndarray]:
+    def evaluate(z: np.ndarray) -> tuple[float, np.ndarray]:
         lam, grad = lambda2_gradient(np.vstack([task_xy, z.reshape(-1, 2)]), channel)
-        history.append(lam)
-        return -lam, -grad[n_task:].ravel()
+        return lam, grad[n_task:].ravel()
 
-    res = minimize(neg_lambda2, relay_xy.ravel(), jac=True, method="L-BFGS-B",
-                   options={"maxiter": cfg.max_iters, "ftol": 1e-12, "gtol": 1e-10})
-    best = res.x.reshape(-1, 2)
-    # L-BFGS-B returns its last iterate; never hand back less than the seed had
-    if algebraic_connectivity(np.vstack([task_xy, best]), channel) < history[0]:
-        best = relay_xy
-    return best, int(res.nit)
+    z = relay_xy.ravel().copy()
+    lam, g = evaluate(z)
+    mem_s: list[np.ndarray] = []
+    mem_y: list[np.ndarray] = []
+    window = [lam]
+    it = 0
+    for it in range(1, cfg.max_iters + 1):
+        d = _lbfgs_direction(g, mem_s, mem_y) if mem_s else g * (cfg.trust_region / max(np.abs(g).max(), 1e-300))
+        if g @ d <= 0:  # not an ascent direction: forget the curvature model
+            mem_s.clear(), mem_y.clear()
+            d = g * (cfg.trust_region / max(np.abs(g).max(), 1e-300))
+        d *= min(1.0, cfg.max_trust_region / max(np.abs(d).max(), 1e-300))
+        t, slope = 1.0, g @ d
+        while t > 1e-6:
+            lam_new, g_new = evaluate(z + t * d)
+            if lam_new >= lam + 1e-4 * t * slope:
+                break
+            t *= 0.5
+        else:
+            if not mem_s:
+                break
+            mem_s.clear(), mem_y.clear()
+            continue
+        s, y = t * d, g - g_new  # y is the gradient change of the minimized function -λ2
+        if s @ y > 1e-12 * (s @ s):
+            mem_s.append(s), mem_y.append(y)
+            if len(mem_s) > memory:
+                mem_s.pop(0), mem_y.pop(0)
+        z, lam, g = z + s, lam_new, g_new
+        history.append(lam)
+        window.append(lam)
+        if len(window) > cfg.stall_iters:
+            if lam - window.pop(0) <= cfg.stall_rtol * max(lam, 1e-12):
+                break
+    return z.reshape(-1, 2), it
 
 
 def _sdp_ascent(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel, cfg: ExpertConfig,
@@ -264,8 +309,12 @@ def optimize(task_xy: np.ndarray, relay_xy: np.ndarray | None = None, channel: C
     if method in ("gradient", "hybrid"):
         relays, n = _quasi_newton(task_xy, relays, channel, cfg, history)
         its += n
-    if method == "sdp" or (method == "hybrid" and _near_repeated(np.vstack([task_xy, relays]), channel)):
+    if method == "sdp":
         relays, n = _sdp_ascent(task_xy, relays, channel, cfg, history)
+        its += n
+    elif method == "hybrid" and _near_repeated(np.vstack([task_xy, relays]), channel):
+        polish = replace(cfg, max_iters=min(cfg.max_iters, cfg.polish_iters))
+        relays, n = _sdp_ascent(task_xy, relays, channel, polish, history)
         its += n
     lam = algebraic_connectivity(np.vstack([task_xy, relays]), channel)
     return ExpertResult(relays, lam, its, seed, history)
