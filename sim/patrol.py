@@ -31,7 +31,7 @@ from controllers.drive import DriveConfig, brake, track
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
 from sim.frames import PlanFrame, PoseFrame
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power
-from sim.world.routes import PATROL_SPEED, Route, carrots, due_positions, routes_for
+from sim.world.routes import PATROL_SPEED, RouteSet, carrots, due_positions, routes_for
 from sim.world.scene import DRIVABLE_BOX, PARK_XY, SceneConfig, World, build_world
 
 
@@ -60,8 +60,7 @@ class PatrolConfig:
     record_dt: float = 0.1  # s, pose recording period
     task_speed: float = PATROL_SPEED  # m/s along the route
     lookahead: float = 5.0  # m, carrot distance ahead of a task robot's due point
-    task_drive: DriveConfig = DriveConfig(max_speed=5.5)
-    relay_drive: DriveConfig = DriveConfig(max_speed=6.0)
+    drive: DriveConfig = DriveConfig()  # one robot model, so one set of limits for both teams
     progress: bool = True  # tqdm bar on stderr
 
     def run_name(self) -> str:
@@ -232,7 +231,7 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     planner = planner if planner is not None else make_planner(cfg)
     hl = HighLevelController(planner, cfg.n_relay,
                              HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX))
-    routes: list[Route] = routes_for(cfg.n_task, cfg.seed, cfg.task_speed)
+    routes: RouteSet = routes_for(cfg.n_task, cfg.seed, cfg.task_speed)
     n, m = cfg.n_task, cfg.n_relay
     task_idx, relay_idx = np.arange(n), n + np.arange(m)
 
@@ -256,8 +255,8 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     pending: list[str] = []
     min_up = 1.0
     tick_result: TickResult | None = first
-    speed_ref = np.full(n, cfg.task_speed)
-    standoff = np.full(n, cfg.lookahead)
+    speed_ref = np.concatenate([np.full(n, cfg.task_speed), np.zeros(m)])  # (N + M,) relays: fixed goals
+    standoff = np.concatenate([np.full(n, cfg.lookahead), np.zeros(m)])
 
     progress = _progress(cfg)
     with _open_recorders(cfg.out_dir, cfg.run_name(), world) as rec:
@@ -337,21 +336,18 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
                         min_upright=min_up)
 
 
-def _drive(world: World, hl: HighLevelController, routes: list[Route], t: float, cfg: PatrolConfig,
+def _drive(world: World, hl: HighLevelController, routes: RouteSet, t: float, cfg: PatrolConfig,
            speed_ref: np.ndarray, standoff: np.ndarray) -> np.ndarray:
-    """Wheel commands `(N + M, 2)`: task robots chase their route carrots, active relays their targets."""
+    """Wheel commands `(N + M, 2)`: task robots chase their route carrots, active relays their
+    targets, parked and failed relays brake to a stop. One vectorized `track` call for all."""
     n = world.n_task
-    xy, yaw, v = world.xy(), world.yaw(), world.forward_speed()
-    wheel = np.zeros((world.n_robots, 2))
-    if n:
-        cmd = track(xy[:n], yaw[:n], v[:n], carrots(routes, t, cfg.lookahead), cfg.task_drive, cfg.ctrl_dt,
-                    speed_ref=speed_ref, standoff=standoff)
-        wheel[:n] = cmd.wheel
-    if world.n_relay:
-        go = hl.active  # parked and failed relays hold still
-        cmd = track(xy[n:], yaw[n:], v[n:], hl.goal_xy, cfg.relay_drive, cfg.ctrl_dt)
-        wheel[n:] = np.where(go[:, None], cmd.wheel, brake(v[n:], cfg.relay_drive, cfg.ctrl_dt).wheel)
-    return wheel
+    xy, yaw, v = world.state()
+    goal = np.vstack([carrots(routes, t, cfg.lookahead), hl.goal_xy])  # (N + M, 2)
+    cmd = track(xy, yaw, v, goal, cfg.drive, cfg.ctrl_dt, speed_ref=speed_ref, standoff=standoff)
+    idle = np.concatenate([np.zeros(n, bool), ~hl.active])  # (N + M,)
+    if not idle.any():
+        return cmd.wheel
+    return np.where(idle[:, None], brake(v, cfg.drive, cfg.ctrl_dt).wheel, cmd.wheel)
 
 
 class _NoBar:

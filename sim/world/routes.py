@@ -114,14 +114,64 @@ def street_loop(x0: float, x1: float, y0: float, y1: float, clockwise: bool,
     return loop[::-1].copy() if clockwise else loop
 
 
-def default_routes(n_task: int, speed: float = PATROL_SPEED) -> list[Route]:
+@dataclass(frozen=True)
+class RouteSet:
+    """The N task robots' routes, resampled at uniform arc spacing for vectorized lookup.
+
+    Evaluating every robot's due point is then one gather, `(N,)` in and `(N, 2)` out,
+    instead of a per-robot interpolation (the patrol does it 20 times per simulated second).
+    """
+
+    points: np.ndarray  # (N, P + 1, 2) m; row n holds n_seg[n] + 1 samples, then padding
+    n_seg: np.ndarray  # (N,) samples per loop
+    length: np.ndarray  # (N,) m
+    speed: np.ndarray  # (N,) m/s
+    phase: np.ndarray  # (N,) m at t = 0
+
+    @staticmethod
+    def of(routes: list[Route], step: float = SAMPLE_STEP) -> "RouteSet":
+        """Resample `routes` every ~`step` metres of arc."""
+        n = len(routes)
+        n_seg = np.array([max(4, int(np.ceil(r.length / step))) for r in routes], dtype=int)
+        p = int(n_seg.max()) if n else 4
+        pts = np.zeros((n, p + 1, 2))
+        for k, r in enumerate(routes):  # once, at set-up
+            s = np.linspace(0.0, r.length, n_seg[k] + 1)
+            pts[k, : n_seg[k] + 1] = r.point_at(s[:-1]).tolist() + [r.points[0].tolist()]
+            pts[k, n_seg[k] + 1:] = r.points[0]
+        return RouteSet(points=pts, n_seg=n_seg, length=np.array([r.length for r in routes]),
+                        speed=np.array([r.speed for r in routes]), phase=np.array([r.phase for r in routes]))
+
+    def __len__(self) -> int:
+        return len(self.length)
+
+    def due_arc(self, t: float) -> np.ndarray:
+        """Arc length each robot is due at at time t, `(N,)` m (unwrapped)."""
+        return self.phase + self.speed * t
+
+    def point_at(self, s: np.ndarray) -> np.ndarray:
+        """Point of route n at arc length s[n], `(N,)` -> `(N, 2)`."""
+        u = np.mod(s, self.length) / self.length * self.n_seg  # (N,) in samples
+        i = np.minimum(u.astype(int), self.n_seg - 1)
+        f = (u - i)[:, None]
+        rows = np.arange(len(self.length))
+        return (1.0 - f) * self.points[rows, i] + f * self.points[rows, i + 1]
+
+    def heading_at(self, s: np.ndarray, ds: float = 1.0) -> np.ndarray:
+        """Direction of travel (rad) `(N,)` at arc lengths s `(N,)`."""
+        d = self.point_at(s + ds) - self.point_at(s - ds)
+        return np.arctan2(d[:, 1], d[:, 0])
+
+
+def default_routes(n_task: int, speed: float = PATROL_SPEED) -> RouteSet:
     """Fig. 8 patrol: `n_task` robots evenly spaced, counter-clockwise, around the ring road."""
     loop = street_loop(-RING, RING, -RING, RING, clockwise=False)
     base = make_route(loop, speed, 0.0)
-    return [Route(base.points, base.arc, speed, k * base.length / max(n_task, 1)) for k in range(n_task)]
+    return RouteSet.of([Route(base.points, base.arc, speed, k * base.length / max(n_task, 1))
+                        for k in range(n_task)])
 
 
-def seeded_routes(n_task: int, seed: int, speed: float = PATROL_SPEED) -> list[Route]:
+def seeded_routes(n_task: int, seed: int, speed: float = PATROL_SPEED) -> RouteSet:
     """One random rectangular street loop per robot, deterministic from `seed`.
 
     Each robot draws two distinct x and two distinct y street lines from GRID, a direction
@@ -138,29 +188,23 @@ def seeded_routes(n_task: int, seed: int, speed: float = PATROL_SPEED) -> list[R
         loop = street_loop(xs[0], xs[1], ys[0], ys[1], clockwise)
         route = make_route(loop, speed, 0.0)
         routes.append(Route(route.points, route.arc, speed, float(rng.uniform(0.0, route.length))))
-    return routes
+    return RouteSet.of(routes)
 
 
-def routes_for(n_task: int, seed: int | None = None, speed: float = PATROL_SPEED) -> list[Route]:
+def routes_for(n_task: int, seed: int | None = None, speed: float = PATROL_SPEED) -> RouteSet:
     """The default Fig. 8 routes when `seed` is None, else seeded street loops."""
     return default_routes(n_task, speed) if seed is None else seeded_routes(n_task, seed, speed)
 
 
-def due_positions(routes: list[Route], t: float) -> tuple[np.ndarray, np.ndarray]:
+def due_positions(routes: RouteSet, t: float) -> tuple[np.ndarray, np.ndarray]:
     """Where each robot is due at time t: positions `(N, 2)` m and headings `(N,)` rad."""
-    if not routes:
-        return np.zeros((0, 2)), np.zeros(0)
-    s = [r.due_arc(t) for r in routes]
-    xy = np.vstack([r.point_at(si) for r, si in zip(routes, s)])
-    yaw = np.concatenate([r.heading_at(si) for r, si in zip(routes, s)])
-    return xy, yaw
+    s = routes.due_arc(t)
+    return routes.point_at(s), routes.heading_at(s)
 
 
-def carrots(routes: list[Route], t: float, lookahead: float) -> np.ndarray:
+def carrots(routes: RouteSet, t: float, lookahead: float) -> np.ndarray:
     """Goal points `(N, 2)`: `lookahead` metres of arc ahead of each robot's due point."""
-    if not routes:
-        return np.zeros((0, 2))
-    return np.vstack([r.point_at(r.due_arc(t) + lookahead) for r in routes])
+    return routes.point_at(routes.due_arc(t) + lookahead)
 
 
 def mst_relay_count(task_xy: np.ndarray, channel: ChannelModel) -> int:
@@ -178,7 +222,7 @@ def mst_relay_count(task_xy: np.ndarray, channel: ChannelModel) -> int:
     return int(np.sum(np.ceil(edges / channel.comm_range) - 1.0))
 
 
-def mst_relay_counts_along(routes: list[Route], channel: ChannelModel, duration: float,
+def mst_relay_counts_along(routes: RouteSet, channel: ChannelModel, duration: float,
                            dt: float = 0.5) -> np.ndarray:
     """`mst_relay_count` of the due positions every `dt` seconds over `duration`, `(T,)`."""
     times = np.arange(0.0, duration + 1e-9, dt)

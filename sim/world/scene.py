@@ -159,6 +159,14 @@ class World:
         """`(M,)` rad."""
         return self.yaw()[self.n_task:]
 
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions `(R, 2)`, headings `(R,)` and forward speeds `(R,)` in one gather (control hot path)."""
+        q, v = self.data.qpos, self.data.qvel
+        xy = np.stack([q[self._qadr], q[self._qadr + 1]], axis=1)
+        yaw = _yaw_from_quat(q[self._qadr[:, None] + np.arange(3, 7)])
+        fwd = v[self._vadr] * np.cos(yaw) + v[self._vadr + 1] * np.sin(yaw)
+        return xy, yaw, fwd
+
     def forward_speed(self) -> np.ndarray:
         """Speed along each robot's heading `(N + M,)` m/s (free-joint linear velocity is in the world frame)."""
         v = self.data.qvel

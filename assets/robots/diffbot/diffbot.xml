@@ -30,7 +30,7 @@
       </default>
       <default class="wheel">
         <joint type="hinge" axis="0 1 0" armature="0.1" damping="0.05"/>
-        <geom type="cylinder" size="0.15 0.04" euler="1.5707963 0 0" group="3"
+        <geom type="sphere" size="0.15" group="3"
               friction="1.0 0.005 0.0001" condim="3"/>
         <velocity kv="10" forcerange="-20 20" ctrlrange="-45 45"/>
         <default class="wheel_visual">
