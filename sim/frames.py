@@ -53,3 +53,4 @@ class PlanFrame:
     input_image: np.ndarray | None = None  # (H, W) in [0, 1], planner input (ConvAE only)
     output_image: np.ndarray | None = None  # (H, W) in [0, 1], planner output (ConvAE only)
     events: list[str] = field(default_factory=list)  # e.g. "relay 3 failed"
+    target_relay: np.ndarray | None = None  # (K,) int: relay index assigned to each target_xy row

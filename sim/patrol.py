@@ -32,7 +32,7 @@ from controllers.high_level import HighLevelConfig, HighLevelController, Planner
 from sim.frames import PlanFrame, PoseFrame
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power
 from sim.world.routes import PATROL_SPEED, RouteSet, carrots, due_positions, routes_for
-from sim.world.scene import DRIVABLE_BOX, PARK_XY, SceneConfig, World, build_world
+from sim.world.scene import CITY_XML, DRIVABLE_BOX, PARK_XY, ROBOT_XML, SceneConfig, World, build_world
 
 
 class InputError(Exception):
@@ -50,6 +50,7 @@ class PatrolConfig:
     seed: int | None = None  # None: the Fig. 8 ring-road patrol; K: seeded street loops
     planner: str = "convae"  # "convae" | "expert"
     raw: bool = False  # ConvAE without the refinement step
+    weights: Path | None = None  # ConvAE weights; None: the shipped model
     out_dir: Path = Path("recordings")
     name: str | None = None  # recording base name; default from the settings
     assert_connected: bool = False
@@ -62,6 +63,8 @@ class PatrolConfig:
     lookahead: float = 5.0  # m, carrot distance ahead of a task robot's due point
     drive: DriveConfig = DriveConfig()  # one robot model, so one set of limits for both teams
     progress: bool = True  # tqdm bar on stderr
+    city_xml: Path = CITY_XML
+    robot_xml: Path = ROBOT_XML
 
     def run_name(self) -> str:
         """Recording base name, e.g. `patrol-5task-5relay-21dBm-convae`."""
@@ -135,6 +138,8 @@ def make_planner(cfg: PatrolConfig) -> Planner:
         return ExpertPlanner()
     if cfg.planner == "convae":
         try:
+            if cfg.weights is not None:
+                return ConvAEPlanner.load(cfg.weights, refine=not cfg.raw)
             return ConvAEPlanner.load(refine=not cfg.raw)
         except (FileNotFoundError, ValueError) as exc:
             raise InputError(str(exc).strip().splitlines()[0] if str(exc).strip() else "cannot load ConvAE weights") from None
@@ -225,7 +230,8 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     channel = ChannelModel(cfg.power_dbm)
 
     try:
-        world = build_world(cfg.n_task, cfg.n_relay, SceneConfig(sim_dt=cfg.sim_dt))
+        world = build_world(cfg.n_task, cfg.n_relay,
+                            SceneConfig(city_xml=cfg.city_xml, robot_xml=cfg.robot_xml, sim_dt=cfg.sim_dt))
     except (FileNotFoundError, ValueError) as exc:
         raise InputError(str(exc)) from None
     planner = planner if planner is not None else make_planner(cfg)
@@ -297,7 +303,8 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
                     relay_active=active, target_xy=result.target_xy, links=links, link_rate=rates,
                     lambda2=lam, connected=bool(lam > CONNECTED_TOL), relays_in_use=len(result.target_xy),
                     relays_needed=result.relays_needed, planner_ms=result.planner_ms,
-                    input_image=result.input_image, output_image=result.output_image, events=evs)
+                    input_image=result.input_image, output_image=result.output_image, events=evs,
+                    target_relay=result.target_relay)
                 tr = time.perf_counter()
                 for e in result.events:
                     rec.log_event(t, e)
@@ -403,6 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="seeded street routes instead of the Fig. 8 ring patrol")
     p.add_argument("--planner", choices=("convae", "expert"), default="convae")
     p.add_argument("--raw", action="store_true", help="ConvAE without refinement")
+    p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: the shipped model)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
     p.add_argument("--name", default=None, help="recording base name")
     p.add_argument("--assert-connected", action="store_true", help="exit 1 if λ2 <= 5e-4 at any planning tick")
@@ -428,9 +436,13 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
     for rid, _ in a.fail_relay:
         if rid >= a.relays:
             raise InputError(f"--fail-relay {rid}: there are only {a.relays} relays (ids 0..{a.relays - 1})")
+    if a.weights is not None and not a.weights.is_file():
+        raise InputError(f"--weights {a.weights}: model file not found")
+    if a.weights is not None and a.planner != "convae":
+        raise InputError("--weights only applies to --planner convae")
     _check_writable(a.out)
     return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
-                        planner=a.planner, raw=a.raw, out_dir=a.out, name=a.name,
+                        planner=a.planner, raw=a.raw, weights=a.weights, out_dir=a.out, name=a.name,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
                         progress=not a.no_progress)
 

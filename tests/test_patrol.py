@@ -1,0 +1,209 @@
+"""Patrol: routes, relay assignment, the high-level controller, and `python -m sim.patrol` end to end.
+
+Properties, not snapshots: the default Fig. 8 route needs relays but never more than five
+(MST seed count, DESIGN.md §2); routes stay on streets; the Hungarian assignment is optimal
+and its paths do not cross; a failed relay is never planned for; a headless expert patrol
+stays connected (λ2 > 5e-4 at every planning tick); same seed, same trajectory; bad input
+exits 2 with one line on stderr.
+"""
+
+from __future__ import annotations
+
+import itertools
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from controllers.assignment import assign_relays, crossing_pairs, total_travel
+from controllers.high_level import HighLevelConfig, HighLevelController
+from sim import patrol
+from sim.radio import ChannelModel
+from sim.world.routes import GRID, RING, default_routes, due_positions, mst_relay_counts_along, seeded_routes
+from sim.world.scene import DRIVABLE_BOX
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ---- routes -------------------------------------------------------------------------------
+
+def test_default_route_needs_relays_but_at_most_five() -> None:
+    """Along one full period of the patrol, the MST seed needs 1..5 relays at 21 dBm."""
+    routes = default_routes(5)
+    period = routes.length[0] / 5 / routes.speed[0]  # the team's geometry repeats after this
+    counts = mst_relay_counts_along(routes, ChannelModel(21.0), duration=period, dt=0.25)
+    assert counts.min() >= 1, "neighbours in direct range: the scenario would need no relays"
+    assert counts.max() <= 5
+
+
+def test_default_route_is_on_the_ring_road() -> None:
+    routes = default_routes(5)
+    for t in np.linspace(0.0, routes.length[0] / routes.speed[0], 97):
+        xy, _ = due_positions(routes, t)
+        off_ring = np.min(np.abs(np.abs(xy) - RING), axis=1)  # distance to the nearer ring side
+        assert np.all(off_ring <= 4.0)
+        assert np.all(np.abs(xy) <= DRIVABLE_BOX[1])
+
+
+def test_seeded_routes_are_deterministic_and_on_streets() -> None:
+    a, b, c = seeded_routes(6, 3), seeded_routes(6, 3), seeded_routes(6, 4)
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.phase, b.phase)
+    assert not np.array_equal(a.phase, c.phase)
+    grid = np.asarray(GRID)
+    for t in np.linspace(0.0, 600.0, 61):
+        xy, _ = due_positions(a, t)
+        to_line = np.min(np.abs(xy[:, :, None] - grid[None, None, :]), axis=2)  # (N, 2) per axis
+        assert np.all(to_line.min(axis=1) <= 10.0)  # on some street (half-width 10 m)
+
+
+def test_routes_are_reordering_invariant() -> None:
+    """The MST relay count is a property of the team, not of the robot order."""
+    routes = seeded_routes(6, 11)
+    ch = ChannelModel(21.0)
+    from sim.world.routes import mst_relay_count
+
+    for t in (0.0, 50.0, 123.0):
+        xy, _ = due_positions(routes, t)
+        assert mst_relay_count(xy, ch) == mst_relay_count(xy[::-1], ch)
+
+
+# ---- assignment ---------------------------------------------------------------------------
+
+def test_assignment_is_optimal_and_uncrossed() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        relay = rng.uniform(-100, 100, (5, 2))
+        target = rng.uniform(-100, 100, (4, 2))
+        got = assign_relays(relay, np.ones(5, bool), target)
+        best = min(total_travel(relay, target, np.array(p)) for p in itertools.permutations(range(5), 4))
+        assert total_travel(relay, target, got) == pytest.approx(best)
+        assert crossing_pairs(relay, target, got) == 0
+
+
+def test_failed_relays_are_never_assigned() -> None:
+    relay = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
+    target = np.array([[0.5, 0.0], [19.0, 0.0]])
+    got = assign_relays(relay, np.array([False, True, True]), target)
+    assert 0 not in got and sorted(got.tolist()) == [1, 2]
+    with pytest.raises(ValueError):
+        assign_relays(relay, np.array([False, False, True]), target)
+
+
+# ---- high-level controller ----------------------------------------------------------------
+
+class _Scripted:
+    """Planner stand-in for unit tests: returns scripted relay positions, honours max_relays."""
+
+    def __init__(self, plans: list[np.ndarray], needed: int | None = None) -> None:
+        self.plans, self.needed, self.calls = plans, needed, []
+
+    def plan_detailed(self, task_xy, power_dbm=21.0, max_relays=None):
+        self.calls.append(max_relays)
+        xy = self.plans[min(len(self.calls) - 1, len(self.plans) - 1)]
+        need = len(xy) if self.needed is None else self.needed
+        return SimpleNamespace(relay_xy=xy[:max_relays], relays_needed=need, input_image=None, output_image=None)
+
+
+def test_failure_caps_the_plan_and_records_the_shortfall() -> None:
+    plan = np.array([[0.0, 0.0], [50.0, 0.0], [100.0, 0.0]])
+    planner = _Scripted([plan])
+    hl = HighLevelController(planner, 3, HighLevelConfig())
+    tasks = np.array([[-50.0, 0.0], [150.0, 0.0]])
+    first, start = hl.start(tasks, np.zeros((3, 2)))
+    np.testing.assert_allclose(start, plan)
+    assert first.relay_active.all() and planner.calls == [3]
+    hl.fail(1)
+    res = hl.tick(0.5, tasks, start)
+    assert planner.calls[-1] == 2  # planned with the relays that remain
+    assert 1 not in res.target_relay and len(res.target_xy) == 2
+    assert res.relays_needed == 3
+    assert any("needs 3 relays, 2 available" in e for e in res.events)
+
+
+def test_released_relay_holds_until_the_new_plan_is_in_place() -> None:
+    """Make-before-break: a relay the new plan drops stays active until the others arrive."""
+    a = np.array([[0.0, 0.0], [100.0, 0.0]])
+    b = np.array([[0.0, 0.0], [0.0, 150.0]])  # the second post moves far away
+    hl = HighLevelController(_Scripted([a, b, b, b]), 3, HighLevelConfig(settle_tol=5.0))
+    tasks = np.zeros((2, 2))
+    _, start = hl.start(tasks, np.array([[0.0, 0.0], [100.0, 0.0], [0.0, 140.0]]))
+    res = hl.tick(0.5, tasks, start)  # relay 2 (parked near the new post) takes it
+    assert res.target_relay.tolist() == [0, 2]
+    assert res.relay_holding.tolist() == [False, True, False] and res.relay_active.all()
+    arrived = start.copy()
+    arrived[2] = b[1]
+    res = hl.tick(1.0, tasks, arrived)
+    assert not res.relay_holding.any() and res.relay_active.tolist() == [True, False, True]
+
+
+# ---- the command --------------------------------------------------------------------------
+
+def test_expert_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """120 s of the Fig. 8 patrol with the expert planner, --assert-connected: exit 0."""
+    code = patrol.main(["--agents", "5", "--power", "21", "--duration", "120", "--planner", "expert",
+                        "--assert-connected", "--out", str(tmp_path), "--no-progress"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "connected at 100.0%" in out
+    for line in out.splitlines():
+        if line.startswith("recording ("):
+            assert Path(line.split(": ", 1)[1]).is_file()
+
+
+def test_same_seed_same_trajectory(tmp_path: Path) -> None:
+    cfg = patrol.PatrolConfig(n_task=4, n_relay=4, duration=8.0, seed=5, planner="expert", progress=False,
+                              out_dir=tmp_path)
+    a = patrol.run_patrol(cfg)
+    b = patrol.run_patrol(replace(cfg, name="again"))
+    np.testing.assert_array_equal(a.task_xy, b.task_xy)
+    np.testing.assert_array_equal(a.relay_xy, b.relay_xy)
+    np.testing.assert_array_equal(a.lambda2, b.lambda2)
+    assert not np.any(a.warnings) and a.min_upright > 0.9
+
+
+@pytest.mark.parametrize("args", [
+    ["--agents", "0"],
+    ["--duration", "-5"],
+    ["--power", "45"],
+    ["--power", "-31"],
+    ["--fail-relay", "9@3"],
+    ["--fail-relay", "x@y"],
+    ["--agents", "five"],
+])
+def test_bad_input_exits_2_with_one_line(args: list[str], tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        raise SystemExit(patrol.main(args + ["--out", str(tmp_path), "--no-progress"]))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in err[0]
+
+
+def test_unwritable_out_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert patrol.main(["--out", str(blocker / "sub"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not writable" in err[0]
+
+
+def test_missing_model_file_is_input_error(tmp_path: Path) -> None:
+    cfg = patrol.PatrolConfig(duration=1.0, planner="expert", progress=False, out_dir=tmp_path,
+                              city_xml=tmp_path / "nope.xml")
+    with pytest.raises(patrol.InputError, match="not found"):
+        patrol.run_patrol(cfg)
+
+
+def test_missing_weights_exit_2_from_the_shell(tmp_path: Path) -> None:
+    """The real command line: missing ConvAE weights give exit 2 and one line, no traceback."""
+    proc = subprocess.run([sys.executable, "-m", "sim.patrol", "--weights", str(tmp_path / "none.pt"),
+                           "--duration", "1", "--out", str(tmp_path), "--no-progress"],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr
