@@ -1,0 +1,90 @@
+"""Colours, marker heights and small geometry helpers shared by both recorders.
+
+One palette for the rerun and the Foxglove views, so a robot looks the same in both.
+Colours were picked to stay apart from one another and from the link colormap, which lets
+the headless viewer test find robots in a screenshot by their pixel colour.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.frames import Buildings
+
+# RGBA, 0-255.
+TASK_RGBA = (235, 40, 235, 255)  # magenta spheres
+RELAY_RGBA = (0, 150, 255, 255)  # blue boxes
+RELAY_OFF_RGBA = (110, 110, 110, 255)  # failed or parked relay: grey
+TARGET_RGBA = (255, 255, 255, 255)  # planner targets: small white dots
+HEADING_RGBA = (250, 250, 250, 255)
+BUILDING_RGBA = (168, 160, 148, 150)  # translucent: robots behind buildings stay visible
+GROUND_RGBA = (52, 55, 60, 255)  # asphalt: everything that is not a building is street
+
+# Link rate colormap anchors, rate 0 -> 1: red, amber, yellow-green, green.
+_RATE_STOPS = np.array([0.0, 0.35, 0.7, 1.0])
+_RATE_RGB = np.array([[220, 40, 40], [245, 170, 30], [200, 230, 60], [40, 200, 90]], dtype=float)
+
+LAMBDA2_THRESHOLD = 5e-4  # the team counts as connected when λ2 exceeds this
+
+# On-screen sizes in the rerun viewer (negative radius = UI points, constant at any zoom).
+UI_TASK_RADIUS = -9.0
+UI_TARGET_RADIUS = -3.5
+UI_LINK_RADIUS = -1.6
+UI_HEADING_RADIUS = -1.4
+
+# Heights (m) at which each layer is drawn, so links float above robots above the ground.
+Z_ROBOT = 1.0
+Z_LINK = 2.0
+Z_TARGET = 0.3
+
+
+def rate_rgba(rate: np.ndarray) -> np.ndarray:
+    """Map link rates (E,) in [0, 1] to colours (E, 4) uint8; piecewise-linear, vectorized."""
+    r = np.clip(np.asarray(rate, dtype=float), 0.0, 1.0)
+    rgb = np.stack([np.interp(r, _RATE_STOPS, _RATE_RGB[:, c]) for c in range(3)], axis=-1)  # (E, 3)
+    out = np.empty((r.shape[0], 4), dtype=np.uint8)
+    out[:, :3] = np.rint(rgb).astype(np.uint8)
+    out[:, 3] = 255
+    return out
+
+
+def relay_rgba(active: np.ndarray) -> np.ndarray:
+    """Colours (M, 4) uint8 for relays: blue when active, grey when failed or parked."""
+    return np.where(np.asarray(active, dtype=bool)[:, None], RELAY_RGBA, RELAY_OFF_RGBA).astype(np.uint8)
+
+
+def yaw_quat_xyzw(yaw: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4) as x, y, z, w for rotations `yaw` (...) rad about +z."""
+    half = 0.5 * np.asarray(yaw, dtype=np.float64)
+    q = np.zeros(half.shape + (4,), dtype=np.float64)
+    q[..., 2] = np.sin(half)
+    q[..., 3] = np.cos(half)
+    return q
+
+
+def with_z(xy: np.ndarray, z: float) -> np.ndarray:
+    """Lift planar points (..., 2) to (..., 3) float32 at height z."""
+    xy = np.asarray(xy, dtype=np.float32)
+    out = np.empty(xy.shape[:-1] + (3,), dtype=np.float32)
+    out[..., :2] = xy
+    out[..., 2] = z
+    return out
+
+
+def scene_extent(buildings: Buildings | None, margin: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (2,) and half extent (2,) of the area worth showing: the buildings plus a margin."""
+    if buildings is None or len(buildings.center_xy) == 0:
+        return np.zeros(2), np.full(2, 100.0)
+    lo = (buildings.center_xy - buildings.half_size_xy).min(axis=0) - margin  # (2,)
+    hi = (buildings.center_xy + buildings.half_size_xy).max(axis=0) + margin  # (2,)
+    return (lo + hi) / 2.0, (hi - lo) / 2.0
+
+
+def marker_size(half_extent: np.ndarray) -> float:
+    """Robot marker size (m): robots are ~1 m but must stay visible on a city-sized map."""
+    return float(np.clip(np.max(half_extent) / 30.0, 1.5, 12.0))
+
+
+def image_u8(img: np.ndarray) -> np.ndarray:
+    """(H, W) floats in [0, 1] -> (H, W) uint8: 4x smaller than float32 and what viewers expect."""
+    return np.rint(np.clip(np.asarray(img, dtype=np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
