@@ -1,0 +1,439 @@
+"""Log a patrol to an MCAP file that Foxglove plays back and the rerun viewer opens.
+
+Channels (log_time = simulated time in ns from the patrol's start):
+| topic | encoding | schema | rate |
+|---|---|---|---|
+| /scene/buildings | protobuf | foxglove.SceneUpdate | once (buildings, ground) |
+| /scene/robots | protobuf | foxglove.SceneUpdate | every PoseFrame |
+| /robots/points | protobuf | foxglove.PointCloud | every PoseFrame (robots, coloured; what rerun shows in 3D) |
+| /scene/links | protobuf | foxglove.SceneUpdate | every PlanFrame (links, targets) |
+| /team/metrics | protobuf | relaynet.TeamMetrics | every PlanFrame (plottable λ2 etc.) |
+| /team/state | json | jsonschema | every PlanFrame (positions, λ2, power) |
+| /planner/input_image, /planner/output_image | protobuf | foxglove.RawImage | when present |
+| /events | protobuf | foxglove.Log | events |
+
+Why: Foxglove protobuf schemas because both Foxglove and the rerun viewer understand them
+(rerun ignores JSON channels). rerun 0.41 turns PointCloud, RawImage and Log into its own
+archetypes but shows SceneUpdate only as decoded fields, hence the robots' point cloud; `/team/state` stays JSON so a script can read the team's
+state with nothing but `mcap` and `json`. One low-level `mcap.writer.Writer` carries both
+encodings; protobuf schemas are registered from each message's FileDescriptorSet
+(`mcap_protobuf.schema.register_schema`).
+
+Crash bound: chunks are at most `chunk_bytes` (256 KiB) and the writer closes its chunk and
+flushes the file every `flush_sim_s` of simulated time or `flush_wall_s` of wall time. After
+a SIGKILL every message in a completed chunk is recoverable by a stream reader
+(`readback.read_team_state` does it); the file has no summary then, so indexed readers
+reject it. Every other exit path (close, `with`, atexit, Ctrl-C, SIGTERM) writes the summary.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf import timestamp_pb2  # noqa: F401  (registers google/protobuf/timestamp.proto)
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import register_schema
+
+from sim.frames import Buildings, PlanFrame, PoseFrame
+from sim.recorders import lifecycle
+from sim.recorders import palette as pal
+
+T_BUILDINGS = "/scene/buildings"
+T_ROBOTS = "/scene/robots"
+T_ROBOT_POINTS = "/robots/points"
+T_LINKS = "/scene/links"
+T_METRICS = "/team/metrics"
+T_STATE = "/team/state"
+T_IMG_IN = "/planner/input_image"
+T_IMG_OUT = "/planner/output_image"
+T_EVENTS = "/events"
+FRAME = "world"
+
+TEAM_STATE_SCHEMA: dict[str, Any] = {
+    "title": "relaynet.TeamState",
+    "description": "Team state at one planning tick; positions in metres, world frame (x east, y north).",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "simulated time, s"},
+        "tick": {"type": "integer"},
+        "task_xy": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+        "relay_xy": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+        "relay_active": {"type": "array", "items": {"type": "boolean"}},
+        "lambda2": {"type": "number"},
+        "connected": {"type": "boolean"},
+        "power_dbm": {"type": "number"},
+        "relays_in_use": {"type": "integer"},
+    },
+    "required": ["t", "task_xy", "relay_xy", "lambda2", "connected", "power_dbm"],
+}
+
+
+def _team_metrics_class() -> type:
+    """A small protobuf message with numeric fields, for Foxglove's Plot panel and rerun.
+
+    Built at import from a descriptor (no generated code to keep in sync); registered in
+    the default pool next to google.protobuf.Timestamp, which it uses for its stamp.
+    """
+    name = "relaynet/TeamMetrics.proto"
+    pool = descriptor_pool.Default()
+    try:
+        desc = pool.FindMessageTypeByName("relaynet.TeamMetrics")
+    except KeyError:
+        f = descriptor_pb2.FileDescriptorProto(name=name, package="relaynet", syntax="proto3")
+        f.dependency.append("google/protobuf/timestamp.proto")
+        m = f.message_type.add(name="TeamMetrics")
+        fd = descriptor_pb2.FieldDescriptorProto
+        fields = [
+            ("timestamp", fd.TYPE_MESSAGE, ".google.protobuf.Timestamp"),
+            ("t", fd.TYPE_DOUBLE, None),
+            ("tick", fd.TYPE_INT64, None),
+            ("lambda2", fd.TYPE_DOUBLE, None),
+            ("lambda2_threshold", fd.TYPE_DOUBLE, None),
+            ("connected", fd.TYPE_BOOL, None),
+            ("relays_in_use", fd.TYPE_INT32, None),
+            ("relays_needed", fd.TYPE_INT32, None),
+            ("planner_ms", fd.TYPE_DOUBLE, None),
+            ("power_dbm", fd.TYPE_DOUBLE, None),
+        ]
+        for number, (fname, ftype, tname) in enumerate(fields, start=1):
+            field = m.field.add(name=fname, number=number, type=ftype, label=fd.LABEL_OPTIONAL)
+            if tname:
+                field.type_name = tname
+        pool.Add(f)
+        desc = pool.FindMessageTypeByName("relaynet.TeamMetrics")
+    return message_factory.GetMessageClass(desc)
+
+
+TeamMetrics = _team_metrics_class()
+
+
+def _ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
+def _set_color(c: Color, rgba: tuple[int, ...] | np.ndarray) -> None:
+    c.r, c.g, c.b, c.a = (float(v) / 255.0 for v in rgba)
+
+
+class _RobotsTemplate:
+    """The robots' SceneUpdate serialized once; each frame patches its pose bytes in place.
+
+    Why: protobuf has no batch setters, and filling ~30 primitives per frame attribute by
+    attribute cost ~100 µs (0.6 s of a 600 s patrol). Every varying number here is a double,
+    which protobuf stores as a tag plus 8 fixed bytes, so the template is built with unique
+    non-zero sentinels (proto3 would omit zeros), their byte offsets are found once, and a
+    frame is one vectorized write of (R, 10) doubles. Writing an explicit 0.0 later is still
+    valid protobuf. The template is rebuilt when a relay's colour (active flag) changes.
+    Entity timestamps are left out (a varint of varying length); Foxglove then uses the
+    message's log time, which is the simulated time.
+    """
+
+    N_SLOTS = 10  # per robot: cube x, y, qz, qw; arrow x, y, qz, qw; label x, y
+
+    def __init__(self, n_task: int, n_relay: int, marker: float, relay_active: np.ndarray) -> None:
+        self.n_task, self.n_relay, self.marker = n_task, n_relay, marker
+        self.active = np.asarray(relay_active, dtype=bool).copy()
+        n = n_task + n_relay
+        # Sentinels: distinct, non-zero, and not a plausible coordinate.
+        sentinels = -1.0e300 * (1.0 + np.arange(n * self.N_SLOTS, dtype=np.float64) / 1e6)  # (R*10,)
+        msg = self._build(sentinels.reshape(n, self.N_SLOTS))
+        raw = msg.SerializeToString()
+        offsets = [raw.find(v.tobytes()) for v in sentinels]
+        if min(offsets) < 0 or any(raw.count(v.tobytes()) != 1 for v in sentinels):
+            raise RuntimeError("robot SceneUpdate template: a pose slot was not found exactly once")
+        self.buf = np.frombuffer(bytearray(raw), dtype=np.uint8).copy()  # (bytes,)
+        self.index = np.asarray(offsets, dtype=np.int64)[:, None] + np.arange(8)  # (R*10, 8)
+
+    def _build(self, slots: np.ndarray) -> SceneUpdate:
+        """The message with `slots` (R, 10) in the varying fields; constants filled normally."""
+        m, z = self.marker, pal.Z_ROBOT
+        msg = SceneUpdate()
+        task = msg.entities.add(id="task_robots", frame_id=FRAME)
+        relay = msg.entities.add(id="relay_robots", frame_id=FRAME)
+        colors = [pal.TASK_RGBA] * self.n_task + [tuple(c) for c in pal.relay_rgba(self.active)]
+        labels = [f"T{i}" for i in range(self.n_task)] + [f"R{j}" for j in range(self.n_relay)]
+        for r, s in enumerate(slots.tolist()):
+            e = task if r < self.n_task else relay
+            c = e.cubes.add()
+            c.pose.position.x, c.pose.position.y, c.pose.position.z = s[0], s[1], z
+            c.pose.orientation.z, c.pose.orientation.w = s[2], s[3]
+            c.size.x, c.size.y, c.size.z = 1.6 * m, 1.0 * m, 0.8 * m
+            _set_color(c.color, colors[r])
+            a = e.arrows.add(shaft_length=1.5 * m, shaft_diameter=0.25 * m, head_length=0.6 * m, head_diameter=0.6 * m)
+            a.pose.position.x, a.pose.position.y, a.pose.position.z = s[4], s[5], z + 0.5 * m
+            a.pose.orientation.z, a.pose.orientation.w = s[6], s[7]
+            _set_color(a.color, pal.HEADING_RGBA)
+            tx = e.texts.add(text=labels[r], billboard=True, font_size=14.0, scale_invariant=True)
+            tx.pose.position.x, tx.pose.position.y, tx.pose.position.z = s[8], s[9], z + 1.5 * m
+            tx.pose.orientation.w = 1.0
+            _set_color(tx.color, (255, 255, 255, 255))
+        return msg
+
+    def fits(self, f: PoseFrame) -> bool:
+        """Same team sizes and relay colours as the template."""
+        return (
+            len(f.task_xy) == self.n_task
+            and len(f.relay_xy) == self.n_relay
+            and np.array_equal(np.asarray(f.relay_active, dtype=bool), self.active)
+        )
+
+    def fill(self, f: PoseFrame) -> bytes:
+        """Serialized SceneUpdate for frame f: one vectorized write of all pose doubles."""
+        xy = np.concatenate([f.task_xy, f.relay_xy]).astype(np.float64)  # (R, 2)
+        q = pal.yaw_quat_xyzw(np.concatenate([f.task_yaw, f.relay_yaw]))  # (R, 4)
+        slots = np.column_stack([xy, q[:, 2:], xy, q[:, 2:], xy])  # (R, 10)
+        self.buf[self.index] = slots.astype("<f8").reshape(-1, 1).view(np.uint8)  # (R*10, 8)
+        return self.buf.tobytes()
+
+
+class McapRecorder:
+    """Writes a patrol to `path` (.mcap). Call `close()` (or use `with`) to write the summary."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        buildings: Buildings | None = None,
+        chunk_bytes: int = 256 * 1024,
+        flush_sim_s: float = 5.0,
+        flush_wall_s: float = 0.25,
+    ) -> None:
+        self.path = Path(path)
+        self._flush_sim_s = float(flush_sim_s)
+        self._flush_wall_s = float(flush_wall_s)
+        self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._writer = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="relaynet")
+        self._channels: dict[str, int] = {}
+        self._register_channels()
+        self._closed = False
+        self._chunk_t0: float | None = None
+        self._last_flush_wall = time.monotonic()
+        self._tick = 0
+        self._logged_events: set[str] = set()  # texts sent through log_event since the last plan
+        self._robots: _RobotsTemplate | None = None
+        self._marker = pal.marker_size(pal.scene_extent(buildings)[1])
+        f32, u8 = PackedElementField.FLOAT32, PackedElementField.UINT8
+        self._point_fields = [
+            PackedElementField(name=name, offset=off, type=typ)
+            for name, off, typ in [("x", 0, f32), ("y", 4, f32), ("z", 8, f32),
+                                   ("red", 12, u8), ("green", 13, u8), ("blue", 14, u8), ("alpha", 15, u8)]
+        ]  # fmt: skip
+        lifecycle.register(self.close)
+        if buildings is not None:
+            self.log_buildings(buildings)
+
+    def _register_channels(self) -> None:
+        w = self._writer
+        proto = {
+            T_BUILDINGS: SceneUpdate, T_ROBOTS: SceneUpdate, T_ROBOT_POINTS: PointCloud, T_LINKS: SceneUpdate, T_METRICS: TeamMetrics,
+            T_IMG_IN: RawImage, T_IMG_OUT: RawImage, T_EVENTS: Log,
+        }  # fmt: skip
+        schema_ids: dict[str, int] = {}
+        for topic, cls in proto.items():
+            name = cls.DESCRIPTOR.full_name
+            if name not in schema_ids:
+                schema_ids[name] = register_schema(w, cls)
+            self._channels[topic] = w.register_channel(topic, "protobuf", schema_ids[name])
+        sid = w.register_schema("relaynet.TeamState", "jsonschema", json.dumps(TEAM_STATE_SCHEMA).encode())
+        self._channels[T_STATE] = w.register_channel(T_STATE, "json", sid)
+
+    def _write(self, topic: str, t: float, data: bytes) -> None:
+        ns = _ns(t)
+        self._writer.add_message(self._channels[topic], log_time=ns, data=data, publish_time=ns)
+
+    # ---- content --------------------------------------------------------------------
+
+    def log_buildings(self, buildings: Buildings) -> None:
+        """Buildings as cubes and the street ground as one flat cube, on their own topic (latched)."""
+        self._check_open()
+        msg = SceneUpdate()
+        e = msg.entities.add(id="buildings", frame_id=FRAME)
+        centers = np.asarray(buildings.center_xy, dtype=float).tolist()  # (B, 2)
+        halves = np.asarray(buildings.half_size_xy, dtype=float).tolist()  # (B, 2)
+        heights = np.asarray(buildings.height, dtype=float).tolist()  # (B,)
+        for (cx, cy), (hx, hy), h in zip(centers, halves, heights):
+            c = e.cubes.add()
+            c.pose.position.x, c.pose.position.y, c.pose.position.z = cx, cy, h / 2.0
+            c.pose.orientation.w = 1.0
+            c.size.x, c.size.y, c.size.z = 2 * hx, 2 * hy, h
+            _set_color(c.color, pal.BUILDING_RGBA)
+        gc, gh = pal.scene_extent(buildings)
+        g = msg.entities.add(id="ground", frame_id=FRAME).cubes.add()
+        g.pose.position.x, g.pose.position.y, g.pose.position.z = float(gc[0]), float(gc[1]), -0.25
+        g.pose.orientation.w = 1.0
+        g.size.x, g.size.y, g.size.z = float(2 * gh[0]), float(2 * gh[1]), 0.5
+        _set_color(g.color, pal.GROUND_RGBA)
+        self._write(T_BUILDINGS, 0.0, msg.SerializeToString())
+
+    def log_poses(self, frame: PoseFrame) -> None:
+        """Robots as cubes with heading arrows and labels; failed relays grey."""
+        self._check_open()
+        n, m = len(frame.task_xy), len(frame.relay_xy)
+        r = self._robots
+        if r is None or not r.fits(frame):
+            r = self._robots = _RobotsTemplate(n, m, self._marker, frame.relay_active)
+        self._write(T_ROBOTS, frame.t, r.fill(frame))
+        self._write(T_ROBOT_POINTS, frame.t, self._robot_points(frame))
+        self._maybe_flush(frame.t)
+
+    _POINT = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgba", "u1", (4,))])  # 16 bytes
+
+    def _robot_points(self, f: PoseFrame) -> bytes:
+        """All robots as one packed foxglove.PointCloud (x, y, z float32; red..alpha uint8), vectorized."""
+        n, m = len(f.task_xy), len(f.relay_xy)
+        pts = np.zeros(n + m, dtype=self._POINT)  # (R,)
+        xy = np.concatenate([f.task_xy, f.relay_xy])  # (R, 2)
+        pts["x"], pts["y"], pts["z"] = xy[:, 0], xy[:, 1], pal.Z_ROBOT
+        pts["rgba"][:n] = pal.TASK_RGBA
+        pts["rgba"][n:] = pal.relay_rgba(f.relay_active)
+        msg = PointCloud(frame_id=FRAME, point_stride=self._POINT.itemsize, fields=self._point_fields, data=pts.tobytes())
+        msg.pose.orientation.w = 1.0
+        msg.timestamp.FromNanoseconds(_ns(f.t))
+        return msg.SerializeToString()
+
+    def log_plan(self, frame: PlanFrame) -> None:
+        """Links (coloured by rate) and targets, the plottable metrics, team state, images, events."""
+        self._check_open()
+        t = float(frame.t)
+        self._tick = int(frame.tick)
+        self._write(T_LINKS, t, self._links_msg(frame))
+        metrics = TeamMetrics(
+            t=t,
+            tick=self._tick,
+            lambda2=float(frame.lambda2),
+            lambda2_threshold=pal.LAMBDA2_THRESHOLD,
+            connected=bool(frame.connected),
+            relays_in_use=int(frame.relays_in_use),
+            relays_needed=int(frame.relays_needed),
+            planner_ms=float(frame.planner_ms),
+            power_dbm=float(frame.power_dbm),
+        )
+        metrics.timestamp.FromNanoseconds(_ns(t))
+        self._write(T_METRICS, t, metrics.SerializeToString())
+        self._write(T_STATE, t, json.dumps(team_state(frame), separators=(",", ":")).encode())
+        for topic, img in ((T_IMG_IN, frame.input_image), (T_IMG_OUT, frame.output_image)):
+            if img is not None:
+                self._write(topic, t, _raw_image(t, img))
+        for text in frame.events:
+            if str(text) not in self._logged_events:  # already sent through log_event: once is enough
+                self._log(t, str(text), Log.WARNING)
+        self._logged_events.clear()
+        self._maybe_flush(t)
+
+    def log_event(self, t: float, text: str, level: str = "INFO") -> None:
+        """An event as foxglove.Log (shown in Foxglove's Log panel and rerun's text log)."""
+        self._check_open()
+        lv = {"DEBUG": Log.DEBUG, "INFO": Log.INFO, "WARN": Log.WARNING, "WARNING": Log.WARNING,
+              "ERROR": Log.ERROR}.get(level.upper(), Log.INFO)  # fmt: skip
+        self._log(float(t), text, lv)
+        self._logged_events.add(text)
+        self._maybe_flush(float(t))
+
+    def _log(self, t: float, text: str, level: int) -> None:
+        msg = Log(level=level, message=text, name="relaynet")
+        msg.timestamp.FromNanoseconds(_ns(t))
+        self._write(T_EVENTS, t, msg.SerializeToString())
+
+    def _links_msg(self, f: PlanFrame) -> bytes:
+        """One LINE_LIST with two vertices per link (Foxglove colours per vertex), plus targets."""
+        msg = SceneUpdate()
+        ns = _ns(f.t)
+        e = msg.entities.add(id="links", frame_id=FRAME)
+        e.timestamp.FromNanoseconds(ns)
+        links = np.asarray(f.links, dtype=np.int64).reshape(-1, 2)  # (E, 2)
+        if len(links):
+            line = e.lines.add(type=2, thickness=3.0, scale_invariant=True)  # 2 = LINE_LIST
+            line.pose.orientation.w = 1.0
+            nodes = pal.with_z(np.concatenate([f.task_xy, f.relay_xy]), pal.Z_LINK)  # (N+M, 3)
+            for x, y, z in nodes[links.reshape(-1)].tolist():  # (2E, 3)
+                line.points.add(x=x, y=y, z=z)
+            rgba = np.repeat(pal.rate_rgba(np.asarray(f.link_rate).reshape(-1)), 2, axis=0) / 255.0  # (2E, 4)
+            for r, g, b, a in rgba.tolist():
+                line.colors.add(r=r, g=g, b=b, a=a)
+        tg = msg.entities.add(id="targets", frame_id=FRAME)
+        tg.timestamp.FromNanoseconds(ns)
+        d = 0.8 * self._marker
+        for x, y in np.asarray(f.target_xy, dtype=float).reshape(-1, 2).tolist():
+            s = tg.spheres.add()
+            s.pose.position.x, s.pose.position.y, s.pose.position.z = x, y, pal.Z_TARGET
+            s.pose.orientation.w = 1.0
+            s.size.x = s.size.y = s.size.z = d
+            _set_color(s.color, pal.TARGET_RGBA)
+        return msg.SerializeToString()
+
+    # ---- flushing and lifetime ------------------------------------------------------
+
+    def _maybe_flush(self, t: float) -> None:
+        if self._chunk_t0 is None:
+            self._chunk_t0 = t
+        if t - self._chunk_t0 >= self._flush_sim_s or time.monotonic() - self._last_flush_wall >= self._flush_wall_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to the OS: it now survives a SIGKILL."""
+        self._check_open()
+        self._writer.flush()
+        self._chunk_t0 = None
+        self._last_flush_wall = time.monotonic()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError(f"MCAP recorder for {self.path} is closed")
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Write the summary and footer and close the file. Idempotent; also runs at exit."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+            lifecycle.unregister(self.close)
+
+    def __enter__(self) -> McapRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def team_state(f: PlanFrame) -> dict[str, Any]:
+    """The /team/state record for one planning tick (plain JSON types)."""
+    return {
+        "t": float(f.t),
+        "tick": int(f.tick),
+        "task_xy": np.asarray(f.task_xy, dtype=float).tolist(),
+        "relay_xy": np.asarray(f.relay_xy, dtype=float).tolist(),
+        "relay_active": np.asarray(f.relay_active, dtype=bool).tolist(),
+        "lambda2": float(f.lambda2),
+        "connected": bool(f.connected),
+        "power_dbm": float(f.power_dbm),
+        "relays_in_use": int(f.relays_in_use),
+    }
+
+
+def _raw_image(t: float, img: np.ndarray) -> bytes:
+    """(H, W) floats in [0, 1] as a mono8 foxglove.RawImage."""
+    u8 = pal.image_u8(img)  # (H, W)
+    msg = RawImage(frame_id="planner", width=u8.shape[1], height=u8.shape[0], encoding="mono8", step=u8.shape[1])
+    msg.data = u8.tobytes()
+    msg.timestamp.FromNanoseconds(_ns(t))
+    return msg.SerializeToString()
