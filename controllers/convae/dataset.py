@@ -125,17 +125,22 @@ def write_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def _check_manifest(out: Path, cfg: GenerateConfig) -> None:
-    """Create the manifest, or refuse to mix shards made with other arguments."""
+    """Create or update the manifest; refuse to mix shards made with other arguments.
+
+    `samples` alone may change: sample i depends only on (seed, i), so a data set can be
+    extended, or a shorter prefix of it declared complete, without touching finished shards.
+    """
     manifest = out / "manifest.json"
     want = asdict(cfg)
     want["task_agents"] = list(cfg.task_agents)
     if manifest.exists():
         have = json.loads(manifest.read_text())
-        if have != want:
-            diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
+        diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v and k != "samples"}
+        if diff:
             raise ValueError(f"{out} holds a data set made with other arguments {diff}; "
                              "use the same arguments to resume or a new --out")
-        return
+        if have == want:
+            return
     tmp = manifest.with_suffix(".tmp")
     tmp.write_text(json.dumps(want, indent=2))
     os.replace(tmp, manifest)
@@ -237,6 +242,10 @@ def load(path: Path) -> TeamDataset:
     if not files:
         raise ValueError(f"no data set shards in {path}; generate one with "
                          "`python -m controllers.convae.dataset generate --out {path}`")
+    manifest = path / "manifest.json"
+    if manifest.exists():  # a data set may have been declared shorter than what lies on disk
+        cfg = json.loads(manifest.read_text())
+        files = [f for f in files if int(f.stem.split("_")[1]) * cfg["shard_size"] < cfg["samples"]]
     parts = [dict(np.load(f)) for f in files]
     kt = max(p["task_xy"].shape[1] for p in parts)
     kr = max(p["relay_xy"].shape[1] for p in parts)
@@ -248,7 +257,8 @@ def load(path: Path) -> TeamDataset:
     ds = TeamDataset(cat("task_xy", kt), cat("relay_xy", kr), np.concatenate([p["n_task"] for p in parts]),
                      np.concatenate([p["n_relay"] for p in parts]), np.concatenate([p["lambda2"] for p in parts]),
                      np.concatenate([p["index"] for p in parts]))
-    return ds.subset(np.argsort(ds.index, kind="stable"))
+    ds = ds.subset(np.argsort(ds.index, kind="stable"))
+    return ds.subset(np.flatnonzero(ds.index < cfg["samples"])) if manifest.exists() else ds
 
 
 def _parse_range(text: str) -> tuple[int, int]:

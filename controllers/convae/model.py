@@ -1,0 +1,95 @@
+"""ConvAE: the fully convolutional encoder-decoder of the paper's Table I, and its file format.
+
+Paper topology (width 128): encoder 2 Conv2d 8×8 + 4 Conv2d 4×4, stride 2, padded,
+LeakyReLU(0.2); decoder 4 ConvTranspose2d 4×4 + 2 ConvTranspose2d 8×8, stride 2, ReLU
+between. Every layer halves or doubles the resolution, so any image whose side is a
+multiple of 64 runs through the same weights.
+
+`skip=True` adds U-Net style skip connections (encoder features *added* to the decoder
+features of the same resolution). They cost nothing in speed and let the decoder place
+blobs with sub-pixel accuracy from the early, high-resolution features (MEASURED.md:
++33 points of "connected at 0 dBm" at equal training time).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+FILE_FORMAT = "relaynet-convae"
+FILE_VERSION = 1
+RETRAIN_HINT = "retrain with `python -m controllers.convae.train` (see assets/models/README.md)"
+
+
+@dataclass(frozen=True)
+class ConvAEConfig:
+    """Architecture of a ConvAE (stored with its weights)."""
+
+    width: int = 64  # channels of every hidden layer (the paper: 128)
+    skip: bool = True  # U-Net style additive skips (the paper: False)
+
+
+class ConvAE(nn.Module):
+    """Task-team image `(B, 1, H, W)` -> relay-team image `(B, 1, H, W)`, H and W multiples of 64."""
+
+    def __init__(self, cfg: ConvAEConfig = ConvAEConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.width
+        enc = [nn.Conv2d(1, w, 8, 2, 3), nn.Conv2d(w, w, 8, 2, 3)] + [nn.Conv2d(w, w, 4, 2, 1) for _ in range(4)]
+        dec = [nn.ConvTranspose2d(w, w, 4, 2, 1) for _ in range(4)] + [
+            nn.ConvTranspose2d(w, w, 8, 2, 3), nn.ConvTranspose2d(w, 1, 8, 2, 3)]
+        self.encoder = nn.ModuleList(enc)
+        self.decoder = nn.ModuleList(dec)
+        self.enc_act = nn.LeakyReLU(0.2)
+        self.dec_act = nn.ReLU()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        feats = []
+        for layer in self.encoder:
+            x = self.enc_act(layer(x))
+            feats.append(x)
+        for k, layer in enumerate(self.decoder):
+            x = layer(x)
+            if k == len(self.decoder) - 1:
+                break
+            x = self.dec_act(x)
+            if self.cfg.skip:
+                x = x + feats[-2 - k]  # the encoder output at this resolution
+        return x
+
+
+def save_model(path: Path, model: ConvAE, meta: dict | None = None) -> None:
+    """Write weights, architecture and metadata atomically (tmp file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to(torch.float32).cpu() for k, v in model.state_dict().items()}
+    # plain JSON types only, so that the file loads with torch.load(weights_only=True)
+    plain_meta = json.loads(json.dumps(meta or {}, default=str))
+    payload = {"format": FILE_FORMAT, "version": FILE_VERSION, "config": asdict(model.cfg),
+               "state_dict": state, "meta": plain_meta}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+
+
+def load_model(path: Path) -> tuple[ConvAE, dict]:
+    """Read a model file written by `save_model`; one-line errors for missing or corrupt files."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"ConvAE weights not found: {path}; {RETRAIN_HINT}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
+            raise ValueError("not a relaynet ConvAE file")
+        model = ConvAE(ConvAEConfig(**payload["config"]))
+        model.load_state_dict(payload["state_dict"])
+    except Exception as exc:  # any unpickling/shape error means the file is unusable
+        raise ValueError(f"ConvAE weights in {path} are corrupt or incompatible ({type(exc).__name__}); "
+                         f"{RETRAIN_HINT}") from None
+    model.eval()
+    return model, dict(payload.get("meta", {}))

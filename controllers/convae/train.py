@@ -1,0 +1,272 @@
+"""Train the ConvAE on the expert's data set (paper §II-C), on CPUs, resumably.
+
+Images are rendered on the fly from stored configurations, each sample under a random
+one of the 8 symmetries of the square (the expert is equivariant to them, so this is
+free data). Adam, MSE, a cosine learning-rate schedule over the planned steps, bf16
+autocast where the CPU runs it faster, a validation split, a checkpoint every few
+minutes (atomic) and `--resume`. Runs under `torchrun --nproc_per_node K` as DDP on gloo.
+
+    python -m controllers.convae.train --data data/train128 --run runs/convae --epochs 4
+    python -m controllers.convae.train --data data/train128 --run runs/convae --epochs 4 --resume
+    torchrun --nproc_per_node 2 -m controllers.convae.train --data ... --run ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from controllers.convae.dataset import TeamDataset, load
+from controllers.convae.images import render, usable_half_extent
+from controllers.convae.model import ConvAE, ConvAEConfig, save_model
+
+# the 8 symmetries of the square as 2x2 matrices acting on row vectors (x, y)
+DIHEDRAL = np.array([[[c * a, -s * b], [s * a, c * b]] for a, b in ((1, 1), (1, -1))
+                     for c, s in ((1, 0), (0, 1), (-1, 0), (0, -1))], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyperparameters (stored in checkpoints; a resumed run keeps its own)."""
+
+    image_size: int = 128
+    width: int = 64
+    skip: bool = True
+    batch: int = 16
+    lr: float = 5e-4
+    warmup_steps: int = 200
+    epochs: float = 4.0
+    val_fraction: float = 0.03
+    augment: bool = True
+    seed: int = 0
+    bf16: str = "auto"  # "on" | "off" | "auto": measured at start-up
+    budget_minutes: float | None = None  # if set, the schedule runs on wall time: stop at the budget
+    checkpoint_minutes: float = 3.0
+    eval_every: int = 500  # steps between validation passes
+
+
+def batch_images(ds: TeamDataset, rows: np.ndarray, size: int, rng: np.random.Generator | None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Render task and relay images `(B, 1, S, S)` for `rows`, optionally under random symmetries."""
+    task, relay = ds.task_xy[rows], ds.relay_xy[rows]
+    if rng is not None:
+        g = DIHEDRAL[rng.integers(0, 8, len(rows))]  # (B, 2, 2)
+        task = np.einsum("bkj,bij->bki", task, g)
+        relay = np.einsum("bkj,bij->bki", relay, g)
+    x = torch.from_numpy(render(task, size))[:, None]
+    y = torch.from_numpy(render(relay, size))[:, None]
+    return x, y
+
+
+def lr_at(step: int, progress: float, cfg: TrainConfig) -> float:
+    """Linear warm-up over `warmup_steps`, then cosine decay to 2% of the peak at progress 1."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+def _bf16_faster(model: nn.Module, size: int, batch: int) -> bool:
+    """Time a few training steps with and without bf16 autocast; keep the faster."""
+    x = torch.rand(batch, 1, size, size).contiguous(memory_format=torch.channels_last)
+    opt = torch.optim.SGD(model.parameters(), lr=0.0)
+    times = {}
+    for use in (False, True):
+        for k in range(4):
+            if k == 1:
+                t0 = time.perf_counter()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use):
+                loss = model(x).float().square().mean()
+            opt.zero_grad()
+            loss.backward()
+        times[use] = time.perf_counter() - t0
+    return times[True] < 0.9 * times[False]
+
+
+def _split(n: int, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic train/validation split of sample rows."""
+    perm = np.random.default_rng(cfg.seed).permutation(n)
+    n_val = max(1, int(round(cfg.val_fraction * n)))
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+@torch.no_grad()
+def validate(model: nn.Module, ds: TeamDataset, rows: np.ndarray, cfg: TrainConfig, bf16: bool) -> float:
+    model.eval()
+    total, count = 0.0, 0
+    for lo in range(0, len(rows), 64):
+        x, y = batch_images(ds, rows[lo:lo + 64], cfg.image_size, None)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            pred = model(x.contiguous(memory_format=torch.channels_last)).float()
+        total += float(((pred - y) ** 2).mean()) * len(x)
+        count += len(x)
+    model.train()
+    return total / count
+
+
+def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: TrainConfig,
+                     history: list[dict], rng: np.random.Generator, elapsed: float) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "cfg": asdict(cfg),
+                "history": history, "rng": rng.bit_generator.state, "elapsed": elapsed}, tmp)
+    tmp.replace(path)
+
+
+def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export: Path | None = None,
+          max_minutes: float | None = None, progress: bool = True) -> Path:
+    """Train (or continue) a run; returns the path of the final model file."""
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    rank = 0
+    if distributed:
+        dist.init_process_group("gloo")
+        rank = dist.get_rank()
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // dist.get_world_size()))
+    is_main = rank == 0
+    try:
+        run.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot write to run folder {run}: {exc.strerror}") from None
+    ckpt_path = run / "last.pt"
+    torch.manual_seed(cfg.seed)
+    ds = load(data)
+    reach = float(np.nanmax(np.abs(np.concatenate([ds.task_xy, ds.relay_xy], axis=1))))
+    if reach > usable_half_extent(cfg.image_size) + 1e-6:
+        raise ValueError(f"{data} has agents up to {reach:.0f} m from the centre; --image-size {cfg.image_size} "
+                         f"covers {usable_half_extent(cfg.image_size):.0f} m: use a larger image or other data")
+    train_rows, val_rows = _split(len(ds), cfg)
+    val_rows = val_rows[:1000]
+    model = ConvAE(ConvAEConfig(cfg.width, cfg.skip)).to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    step, history, elapsed = 0, [], 0.0
+    rng = np.random.default_rng([cfg.seed, rank])
+    if resume and ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        cfg = TrainConfig(**ck["cfg"])
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        step, history, elapsed = ck["step"], ck["history"], ck["elapsed"]
+        rng.bit_generator.state = ck["rng"]
+        if is_main:
+            print(f"resumed {run} at step {step} ({elapsed / 60:.1f} min trained so far)")
+    elif ckpt_path.exists() and not resume:
+        raise ValueError(f"{run} already holds a run; pass --resume to continue it or choose another --run")
+    world = dist.get_world_size() if distributed else 1
+    total_steps = int(math.ceil(cfg.epochs * len(train_rows) / (cfg.batch * world)))
+    use_bf16 = {"on": True, "off": False}.get(cfg.bf16)
+    if use_bf16 is None:
+        use_bf16 = _bf16_faster(model, cfg.image_size, cfg.batch)
+    net: nn.Module = nn.parallel.DistributedDataParallel(model) if distributed else model
+    from tqdm import tqdm
+
+    bar = tqdm(total=total_steps, initial=step, unit="step", disable=not (progress and is_main),
+               desc=f"train {run.name} ({'bf16' if use_bf16 else 'fp32'})")
+    t_start, t_ckpt = time.perf_counter(), time.perf_counter()
+    loss_ema = None
+    net.train()
+    def done_fraction() -> float:
+        """Fraction of the run done: by steps, or by wall time when a budget is set (rank 0's clock)."""
+        frac = step / total_steps
+        if cfg.budget_minutes is not None:
+            frac = max(frac, (elapsed + time.perf_counter() - t_start) / (60 * cfg.budget_minutes))
+            if distributed:  # every rank must stop at the same step
+                t = torch.tensor([frac])
+                dist.broadcast(t, 0)
+                frac = float(t)
+        return frac
+
+    while done_fraction() < 1.0:
+        rows = train_rows[rng.integers(0, len(train_rows), cfg.batch)]
+        x, y = batch_images(ds, rows, cfg.image_size, rng if cfg.augment else None)
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step, done_fraction(), cfg)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
+            pred = net(x.contiguous(memory_format=torch.channels_last))
+        loss = ((pred.float() - y) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        loss_ema = float(loss) if loss_ema is None else 0.98 * loss_ema + 0.02 * float(loss)
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss_ema:.2e}", lr=f"{group['lr']:.1e}", refresh=False)
+        now = time.perf_counter()
+        finishing = done_fraction() >= 1.0
+        if is_main and (step % cfg.eval_every == 0 or finishing):
+            history.append({"step": step, "samples": step * cfg.batch * world, "train_mse": loss_ema,
+                            "val_mse": validate(model, ds, val_rows, cfg, use_bf16),
+                            "minutes": (elapsed + now - t_start) / 60})
+            bar.write(f"step {step}: train {loss_ema:.3e} val {history[-1]['val_mse']:.3e}")
+        if is_main and (now - t_ckpt > cfg.checkpoint_minutes * 60 or finishing):
+            _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + now - t_start)
+            t_ckpt = now
+        if max_minutes is not None and now - t_start > max_minutes * 60:
+            break
+    bar.close()
+    final = run / "model.pt"
+    if is_main:
+        _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + time.perf_counter() - t_start)
+        meta = {"train_config": asdict(cfg), "data": str(data), "samples_in_data": len(ds), "steps": step,
+                "total_steps": total_steps, "samples_seen": step * cfg.batch * world,
+                "minutes": (elapsed + time.perf_counter() - t_start) / 60, "bf16": use_bf16,
+                "history": history, "torch": torch.__version__, "world_size": world}
+        save_model(final, model, meta)
+        if export is not None:
+            save_model(export, model, meta)
+        print(f"{'finished' if done_fraction() >= 1.0 else 'paused'} at step {step} ({100 * done_fraction():.0f}% of the run); "
+              f"model written to {final}" + (f" and {export}" if export else ""))
+    if distributed:
+        dist.barrier()
+        dist.destroy_process_group()
+    return final
+
+
+def main(argv: list[str] | None = None) -> int:
+    d = TrainConfig()
+    ap = argparse.ArgumentParser(prog="python -m controllers.convae.train", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, required=True, help="data set folder (controllers.convae.dataset)")
+    ap.add_argument("--run", type=Path, required=True, help="run folder: checkpoints and the final model.pt")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --run from its checkpoint")
+    ap.add_argument("--export", type=Path, default=None, help="also write the final model here")
+    ap.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this wall time")
+    ap.add_argument("--image-size", type=int, default=d.image_size)
+    ap.add_argument("--width", type=int, default=d.width)
+    ap.add_argument("--topology", choices=["skip", "paper"], default="skip")
+    ap.add_argument("--batch", type=int, default=d.batch)
+    ap.add_argument("--lr", type=float, default=d.lr)
+    ap.add_argument("--epochs", type=float, default=d.epochs)
+    ap.add_argument("--budget-minutes", type=float, default=None,
+                    help="train for this wall time, the LR schedule following the clock (equal-budget runs)")
+    ap.add_argument("--no-augment", action="store_true")
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--bf16", choices=["auto", "on", "off"], default=d.bf16)
+    ap.add_argument("--checkpoint-minutes", type=float, default=d.checkpoint_minutes)
+    ap.add_argument("--eval-every", type=int, default=d.eval_every)
+    args = ap.parse_args(argv)
+    cfg = TrainConfig(image_size=args.image_size, width=args.width, skip=args.topology == "skip", batch=args.batch,
+                      lr=args.lr, epochs=args.epochs, budget_minutes=args.budget_minutes, augment=not args.no_augment, seed=args.seed, bf16=args.bf16,
+                      checkpoint_minutes=args.checkpoint_minutes, eval_every=args.eval_every)
+    try:
+        if cfg.image_size % 64 or cfg.image_size < 64:
+            raise ValueError("--image-size must be a multiple of 64")
+        train(args.data, args.run, cfg, resume=args.resume, export=args.export, max_minutes=args.max_minutes)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the last checkpoint in {args.run} is kept; rerun with --resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

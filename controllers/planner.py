@@ -1,0 +1,172 @@
+"""Relay planners behind one interface: the trained ConvAE (fast) and the expert (exact).
+
+    from controllers.planner import ConvAEPlanner
+    planner = ConvAEPlanner.load()                    # shipped weights; load(path) for others
+    relay_xy = planner.plan(task_xy, power_dbm=0.0)   # (N, 2) -> (M, 2) metres
+    planner = ConvAEPlanner.load(refine=True)         # connected at the requested power
+
+Transmit power only rescales distance (d_c ∝ 10^(P / 10n)), so the model trained at
+0 dBm serves any power: positions are scaled by d_c(0)/d_c(P) on the way in and back on
+the way out. Teams wider than the training image get a larger image (the net is fully
+convolutional) instead of failing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from controllers.convae.extract import ExtractConfig, extract_relays
+from controllers.convae.images import render, size_for_extent
+from controllers.convae.model import ConvAE, load_model
+from controllers.expert import ExpertConfig, mst_seed, optimize
+from sim.radio import ChannelModel, algebraic_connectivity, check_positions, check_power, connected, pairwise_distances
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "models" / "convae.pt"
+REFERENCE = ChannelModel(0.0)  # the power the ConvAE was trained at
+
+
+@dataclass
+class Plan:
+    """A planner's answer, with what a recorder may want to show."""
+
+    relay_xy: np.ndarray  # (K, 2) metres, world frame
+    relays_needed: int  # what the planner wanted before capping at max_relays
+    input_image: np.ndarray | None = None  # (S, S) ConvAE input
+    output_image: np.ndarray | None = None  # (S, S) ConvAE output
+    lambda2: float = 0.0  # of [task; relay] at the requested power
+    connected: bool = False
+
+
+def _team_frame(task_xy: np.ndarray, power_dbm: float) -> tuple[np.ndarray, float]:
+    """(centre (2,), scale s): model-space positions are (x - centre) * s at 0 dBm."""
+    centre = 0.5 * (task_xy.min(axis=0) + task_xy.max(axis=0))
+    return centre, ChannelModel(power_dbm).distance_scale(REFERENCE)
+
+
+def _check_team(task_xy: np.ndarray) -> np.ndarray:
+    task_xy = check_positions(task_xy, "task_xy")
+    if len(task_xy) == 0:
+        raise ValueError("task_xy is empty: a plan needs at least one task agent")
+    return task_xy
+
+
+def allocate_relays(task_xy: np.ndarray, channel: ChannelModel, budget: int) -> np.ndarray:
+    """At most `budget` relays on the task team's MST edges, `(K, 2)`.
+
+    Each relay goes to the edge whose hops are currently longest (so a short budget still
+    shortens the worst gaps first); an edge with k relays has k + 1 equal hops.
+    """
+    full = mst_seed(task_xy, channel)
+    if len(full) <= budget or len(task_xy) < 2:
+        return full
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    tree = minimum_spanning_tree(pairwise_distances(task_xy)[1]).tocoo()
+    count = np.zeros(len(tree.data), int)
+    for _ in range(budget):
+        count[np.argmax(tree.data / (count + 1))] += 1
+    edge = np.repeat(np.arange(len(count)), count)
+    rank = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    frac = (rank + 1) / (count[edge] + 1)
+    a, b = task_xy[tree.row[edge]], task_xy[tree.col[edge]]
+    return a + frac[:, None] * (b - a)
+
+
+def fill_gaps(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel) -> np.ndarray:
+    """Add relays on every remaining MST gap of the whole team longer than the comm range."""
+    extra = mst_seed(np.vstack([task_xy, relay_xy]), channel)
+    return np.vstack([relay_xy, extra])
+
+
+class ExpertPlanner:
+    """The optimization expert as a planner (MST seed, then Eq. 4 iterated)."""
+
+    def __init__(self, method: str = "hybrid", config: ExpertConfig | None = None) -> None:
+        self.method, self.config = method, config or ExpertConfig()
+
+    def plan(self, task_xy: np.ndarray, power_dbm: float = 0.0) -> np.ndarray:
+        return self.plan_detailed(task_xy, power_dbm).relay_xy
+
+    def plan_detailed(self, task_xy: np.ndarray, power_dbm: float = 0.0, max_relays: int | None = None) -> Plan:
+        task_xy = _check_team(task_xy)
+        channel = ChannelModel(check_power(power_dbm))
+        needed = len(mst_seed(task_xy, channel))
+        seed = allocate_relays(task_xy, channel, needed if max_relays is None else max_relays)
+        team = np.vstack([task_xy, seed])
+        if len(team) >= 2 and algebraic_connectivity(team, channel) > 1e-9:
+            relays = optimize(task_xy, seed, channel, self.config, self.method).relay_xy
+        else:  # too few relays to connect: the even split is the best a local method can do
+            relays = seed
+        return _finish(task_xy, relays, needed, channel)
+
+
+def _finish(task_xy: np.ndarray, relay_xy: np.ndarray, needed: int, channel: ChannelModel,
+            images: tuple[np.ndarray, np.ndarray] | None = None) -> Plan:
+    team = np.vstack([task_xy, relay_xy])
+    lam = algebraic_connectivity(team, channel) if len(team) >= 2 else 0.0
+    inp, out = images if images is not None else (None, None)
+    return Plan(relay_xy, needed, inp, out, lam, len(team) >= 2 and connected(team, channel))
+
+
+class ConvAEPlanner:
+    """The ConvAE pipeline: render, infer, extract (paper §III), optionally refine."""
+
+    def __init__(self, model: ConvAE, meta: dict | None = None, refine: bool = False,
+                 extract: ExtractConfig = ExtractConfig(), refine_iters: int = 30) -> None:
+        self.model = model.eval()
+        self.meta = meta or {}
+        self.refine = refine
+        self.extract = extract
+        self.refine_config = ExpertConfig(max_iters=refine_iters, polish_iters=refine_iters // 2)
+        self.min_size = int(self.meta.get("train_config", {}).get("image_size", 128))
+
+    @classmethod
+    def load(cls, path: Path | str | None = None, refine: bool = False, **kwargs) -> "ConvAEPlanner":
+        """Load weights (default: the shipped `assets/models/convae.pt`)."""
+        model, meta = load_model(Path(path) if path is not None else DEFAULT_WEIGHTS)
+        return cls(model, meta, refine=refine, **kwargs)
+
+    @torch.inference_mode()
+    def infer(self, images: np.ndarray) -> np.ndarray:
+        """Batch of task images `(B, S, S)` -> relay images `(B, S, S)`."""
+        x = torch.from_numpy(np.ascontiguousarray(images, np.float32))[:, None]
+        return self.model(x)[:, 0].clamp_(0.0, 1.0).numpy()
+
+    def plan(self, task_xy: np.ndarray, power_dbm: float = 0.0) -> np.ndarray:
+        return self.plan_detailed(task_xy, power_dbm).relay_xy
+
+    def plan_detailed(self, task_xy: np.ndarray, power_dbm: float = 0.0, max_relays: int | None = None) -> Plan:
+        task_xy = _check_team(task_xy)
+        channel = ChannelModel(check_power(power_dbm))
+        centre, s = _team_frame(task_xy, power_dbm)
+        q = (task_xy - centre) * s  # model space: 0 dBm, centred
+        size = size_for_extent(float(np.abs(q).max()), minimum=self.min_size)
+        inp = render(q, size)
+        out = self.infer(inp[None])[0]
+        relays = extract_relays(out, q, REFERENCE, self.extract)
+        needed = len(relays)
+        if self.refine:
+            relays = self._refine(q, relays, max_relays)
+            needed = max(needed, len(relays))
+        if max_relays is not None and len(relays) > max_relays:
+            relays = relays[:max_relays]  # brightest peaks first
+        return _finish(task_xy, relays / s + centre, needed, channel, (inp, out))
+
+    def _refine(self, q: np.ndarray, relays: np.ndarray, max_relays: int | None) -> np.ndarray:
+        """A few expert steps from the CNN's proposal; relays on the long gaps if it is disconnected."""
+        if len(q) + len(relays) < 2:
+            return relays
+        if not connected(np.vstack([q, relays]), REFERENCE):
+            relays = fill_gaps(q, relays, REFERENCE)
+        if max_relays is not None and len(relays) > max_relays:
+            return relays
+        if len(relays) == 0 or algebraic_connectivity(np.vstack([q, relays]), REFERENCE) < 1e-9:
+            return relays
+        return optimize(q, relays, REFERENCE, self.refine_config, "hybrid").relay_xy
+
+
+__all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]
