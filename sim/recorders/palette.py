@@ -14,7 +14,7 @@ from sim.frames import Buildings
 # RGBA, 0-255.
 TASK_RGBA = (235, 40, 235, 255)  # magenta spheres
 RELAY_RGBA = (0, 150, 255, 255)  # blue boxes
-RELAY_OFF_RGBA = (110, 110, 110, 255)  # failed or parked relay: grey
+RELAY_OFF_RGBA = (185, 185, 185, 255)  # failed or parked relay: light grey
 TARGET_RGBA = (255, 255, 255, 255)  # planner targets: small white dots
 HEADING_RGBA = (250, 250, 250, 255)
 BUILDING_RGBA = (168, 160, 148, 150)  # translucent: robots behind buildings stay visible

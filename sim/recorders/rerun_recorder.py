@@ -37,6 +37,7 @@ E_TASK_HEADING = "world/robots/task_heading"
 E_RELAY = "world/robots/relay"
 E_LINKS = "world/links"
 E_TARGETS = "world/targets"
+E_ASSIGN = "world/assignments"
 E_LAMBDA2 = "metrics/lambda2"
 E_THRESHOLD = "metrics/lambda2_threshold"
 E_CONNECTED = "metrics/connected"
@@ -48,7 +49,7 @@ E_IMG_OUT = "planner/output_image"
 E_EVENTS = "events"
 
 ENTITY_PATHS: tuple[str, ...] = (
-    E_GROUND, E_BUILDINGS, E_TASK, E_TASK_HEADING, E_RELAY, E_LINKS, E_TARGETS,
+    E_GROUND, E_BUILDINGS, E_TASK, E_TASK_HEADING, E_RELAY, E_LINKS, E_TARGETS, E_ASSIGN,
     E_LAMBDA2, E_THRESHOLD, E_CONNECTED, E_IN_USE, E_NEEDED, E_PLANNER_MS,
     E_IMG_IN, E_IMG_OUT, E_EVENTS,
 )  # fmt: skip
@@ -79,6 +80,7 @@ class _PlanBuffer:
     strips: list[np.ndarray] = field(default_factory=list)  # each (E, 2, 3)
     link_rgba: list[np.ndarray] = field(default_factory=list)  # each (E, 4)
     targets: list[np.ndarray] = field(default_factory=list)  # each (K, 3)
+    assign: list[np.ndarray] = field(default_factory=list)  # each (K', 2, 3): relay -> its target
     metrics: list[tuple[float, float, int, int, float]] = field(default_factory=list)
     img_t: dict[str, list[float]] = field(default_factory=lambda: {E_IMG_IN: [], E_IMG_OUT: []})
     img_tick: dict[str, list[int]] = field(default_factory=lambda: {E_IMG_IN: [], E_IMG_OUT: []})
@@ -195,6 +197,7 @@ class RerunRecorder:
         self._log_static_styles()
         self._rec.log(E_LINKS, rr.LineStrips3D.from_fields(radii=pal.UI_LINK_RADIUS), static=True)
         self._rec.log(E_TARGETS, rr.Points3D.from_fields(colors=pal.TARGET_RGBA, radii=pal.UI_TARGET_RADIUS), static=True)
+        self._rec.log(E_ASSIGN, rr.LineStrips3D.from_fields(colors=pal.TARGET_RGBA, radii=-0.8), static=True)
         lifecycle.register(self.close)
         if buildings is not None:
             self.log_buildings(buildings)
@@ -302,7 +305,14 @@ class RerunRecorder:
         links = np.asarray(frame.links, dtype=np.int64).reshape(-1, 2)  # (E, 2)
         b.strips.append(nodes[links])  # (E, 2, 3)
         b.link_rgba.append(pal.rate_rgba(np.asarray(frame.link_rate).reshape(-1)))
-        b.targets.append(pal.with_z(np.asarray(frame.target_xy).reshape(-1, 2), pal.Z_TARGET))
+        targets = pal.with_z(np.asarray(frame.target_xy).reshape(-1, 2), pal.Z_TARGET)  # (K, 3)
+        b.targets.append(targets)
+        if frame.target_relay is not None and len(targets):
+            relay = pal.with_z(np.asarray(frame.relay_xy).reshape(-1, 2), pal.Z_TARGET)  # (M, 3)
+            idx = np.asarray(frame.target_relay, dtype=np.int64).reshape(-1)  # (K,)
+            b.assign.append(np.stack([relay[idx], targets], axis=1))  # (K, 2, 3)
+        else:
+            b.assign.append(np.zeros((0, 2, 3), dtype=np.float32))
         b.metrics.append(
             (
                 float(frame.lambda2),
@@ -406,6 +416,8 @@ class RerunRecorder:
                 indexes=idx,
                 columns=rr.Points3D.columns(positions=targets).partition(k_len),
             )
+            assign, a_len = _stack(b.assign, (2, 3))  # (sum K, 2, 3)
+            send(E_ASSIGN, indexes=idx, columns=rr.LineStrips3D.columns(strips=assign).partition(a_len))
             metrics = np.asarray(b.metrics, dtype=np.float64)  # (F, 5)
             for ent, col in ((E_LAMBDA2, 0), (E_CONNECTED, 1), (E_IN_USE, 2), (E_NEEDED, 3), (E_PLANNER_MS, 4)):
                 send(ent, indexes=idx, columns=rr.Scalars.columns(scalars=metrics[:, col]))

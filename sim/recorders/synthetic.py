@@ -113,7 +113,8 @@ class SyntheticPatrol:
         lap = np.diag(rate.sum(axis=1)) - rate  # weighted Laplacian, (N+M, N+M)
         sub = lap[np.ix_(alive, alive)]
         lambda2 = float(np.linalg.eigvalsh(sub)[1]) if sub.shape[0] > 1 else 0.0
-        targets = p.relay_xy[p.relay_active] + 2.0  # (K, 2) where the planner wants them
+        target_relay = np.flatnonzero(p.relay_active)  # (K,) each active relay gets a target
+        targets = _snap_to_street(p.relay_xy[target_relay] + 6.0)  # (K, 2) a little ahead of it
         events = [f"relay {self.fail_relay} failed"] if self.fail_relay is not None and tick == int(
             round(self.fail_at_s * self.plan_hz)
         ) else []
@@ -139,6 +140,7 @@ class SyntheticPatrol:
             input_image=img_in,
             output_image=img_out,
             events=events,
+            target_relay=target_relay,
         )
 
     def _blob_image(self, xy: np.ndarray) -> np.ndarray:
