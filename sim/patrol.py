@@ -17,19 +17,19 @@ Exit status: 0 success; 1 `--assert-connected` saw λ2 <= 5e-4 at a planning tic
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from controllers.drive import DriveConfig, brake, track
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
 from sim.frames import PlanFrame, PoseFrame
+from sim.recorders import open_recorders
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power
 from sim.world.routes import PATROL_SPEED, RouteSet, carrots, due_positions, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, PARK_XY, ROBOT_XML, SceneConfig, World, build_world
@@ -129,10 +129,7 @@ class PatrolResult:
 
 def make_planner(cfg: PatrolConfig) -> Planner:
     """The planner the config names; missing or corrupt ConvAE weights are InputError."""
-    try:
-        from controllers.planner import ConvAEPlanner, ExpertPlanner
-    except ImportError:
-        return _stand_in_planner()
+    from controllers.planner import ConvAEPlanner, ExpertPlanner  # torch: import only when needed
 
     if cfg.planner == "expert":
         return ExpertPlanner()
@@ -144,50 +141,6 @@ def make_planner(cfg: PatrolConfig) -> Planner:
         except (FileNotFoundError, ValueError) as exc:
             raise InputError(str(exc).strip().splitlines()[0] if str(exc).strip() else "cannot load ConvAE weights") from None
     raise InputError(f"unknown planner {cfg.planner!r}; use convae or expert")
-
-
-def _stand_in_planner() -> Planner:
-    """TEMPORARY: MST seed + λ2 gradient ascent until controllers/planner.py lands."""
-    from types import SimpleNamespace
-
-    from controllers.expert import optimize
-
-    class _StandIn:
-        def plan_detailed(self, task_xy: np.ndarray, power_dbm: float = 21.0, max_relays: int | None = None) -> Any:
-            res = optimize(task_xy, channel=ChannelModel(power_dbm), method="gradient")
-            k = len(res.relay_xy) if max_relays is None else min(max_relays, len(res.relay_xy))
-            return SimpleNamespace(relay_xy=res.relay_xy[:k], relays_needed=len(res.relay_xy),
-                                   input_image=None, output_image=None)
-
-    return _StandIn()
-
-
-class _NoRecorders:
-    """Stand-in while sim/recorders has no `open_recorders` (records nothing)."""
-
-    paths: dict[str, Path] = {}
-
-    def log_poses(self, frame: PoseFrame) -> None:
-        """Drop the frame."""
-
-    def log_plan(self, frame: PlanFrame) -> None:
-        """Drop the frame."""
-
-    def log_event(self, t: float, text: str) -> None:
-        """Drop the event."""
-
-
-@contextlib.contextmanager
-def _open_recorders(out_dir: Path, name: str, world: World) -> Iterator[Any]:
-    """`sim.recorders.open_recorders` when it exists, else the no-op stand-in."""
-    try:
-        from sim.recorders import open_recorders
-    except ImportError:
-        yield _NoRecorders()
-        return
-    with open_recorders(out_dir, name, buildings=world.buildings(), n_task=world.n_task,
-                        n_relay=world.n_relay) as rec:
-        yield rec
 
 
 # ---- one patrol -----------------------------------------------------------------------------
@@ -215,9 +168,9 @@ def measured_lambda2(task_xy: np.ndarray, relay_xy: np.ndarray, active: np.ndarr
 
 
 def park_positions(n_relay: int) -> np.ndarray:
-    """Waiting spots `(M, 2)` for relays the first plan does not use: a row in the district's SW lawn."""
+    """Waiting spots `(M, 2)` for relays the first plan does not use: a row 4 m apart at the district's centre."""
     x0, y0 = PARK_XY
-    return np.stack([x0 + 4.0 * np.arange(n_relay), np.full(n_relay, y0)], axis=1)
+    return np.stack([x0 + 4.0 * (np.arange(n_relay) - (n_relay - 1) / 2), np.full(n_relay, y0)], axis=1)
 
 
 def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResult:
@@ -265,7 +218,7 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     standoff = np.concatenate([np.full(n, cfg.lookahead), np.zeros(m)])
 
     progress = _progress(cfg)
-    with _open_recorders(cfg.out_dir, cfg.run_name(), world) as rec:
+    with open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=n, n_relay=m) as rec:
         timing.setup = time.perf_counter() - t_setup
         wall0 = time.perf_counter()
         for k in range(n_ctrl + 1):
@@ -464,8 +417,6 @@ def summary(res: PatrolResult) -> str:
     lines = []
     for kind, path in res.paths.items():
         lines.append(f"recording ({kind}): {path}")
-    if not res.paths:
-        lines.append("recording: none (sim.recorders.open_recorders not available)")
     i = int(np.argmin(res.lambda2)) if len(res.lambda2) else 0
     lines += [
         f"planner {cfg.planner}{' raw' if cfg.raw else ''}, {cfg.n_task} task + {cfg.n_relay} relay robots, "

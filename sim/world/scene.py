@@ -36,8 +36,10 @@ DRIVABLE_BOX = (-205.0, 205.0, -205.0, 205.0)
 """(xmin, xmax, ymin, ymax) m: lawns, avenues and ring road, free of buildings (city.xml
 puts facades at |x| or |y| >= 209). A convex box, so straight drives inside it are clear."""
 
-PARK_XY = (-175.0, -175.0)
-"""m: south-west lawn of the district, where robots wait before they are placed."""
+PARK_XY = (0.0, 0.0)
+"""m: the district's centre, where spare relays wait (closest on the whole to any post a plan
+can ask for, so a spare replaces a failed relay soonest) and robots are attached before
+they are placed."""
 
 
 @dataclass(frozen=True)

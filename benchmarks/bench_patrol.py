@@ -1,0 +1,69 @@
+"""Benchmark the patrol: 5 task + 5 relay robots, 600 s simulated, 2 Hz planning, both recorders.
+
+The issue's target is >= 20x real time. Prints wall seconds per stage (physics = mj_step,
+control = routes + drive law + state reads, planning = planner + assignment + λ2/links,
+recording = rerun + MCAP calls) and the real-time factor of the loop (setup excluded:
+building the world, loading the planner, opening the recorders).
+
+    .venv/bin/python benchmarks/bench_patrol.py                 # ConvAE (refined), 600 s
+    .venv/bin/python benchmarks/bench_patrol.py --planner expert --duration 120
+
+Not a test: timings depend on the machine and on whatever else runs on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sim.patrol import InputError, PatrolConfig, run_patrol  # noqa: E402
+
+
+def main() -> int:
+    """Run one benchmark patrol and print the breakdown."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--planner", choices=("convae", "expert"), default="convae")
+    p.add_argument("--raw", action="store_true")
+    p.add_argument("--duration", type=float, default=600.0)
+    p.add_argument("--sim-dt", type=float, default=PatrolConfig.sim_dt)
+    p.add_argument("--ctrl-dt", type=float, default=PatrolConfig.ctrl_dt)
+    p.add_argument("--out", type=Path, default=None, help="keep the recordings here (default: a temp dir)")
+    a = p.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = a.out or Path(tmp)
+        cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, sim_dt=a.sim_dt,
+                      ctrl_dt=a.ctrl_dt, out_dir=out, name="bench", progress=False)
+        t0 = time.perf_counter()
+        try:
+            res = run_patrol(cfg)
+        except InputError as exc:
+            print(f"bench_patrol: {exc}", file=sys.stderr)
+            return 2
+        total = time.perf_counter() - t0
+        sizes = {k: os.path.getsize(v) for k, v in res.paths.items() if Path(v).exists()}
+    tm = res.timing
+    n_plan = len(res.lambda2)
+    print(f"patrol benchmark: {cfg.n_task} task + {cfg.n_relay} relay, {cfg.duration:g} s simulated, "
+          f"planner {cfg.planner}{' raw' if cfg.raw else ''}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
+          f"plan_dt {cfg.plan_dt:g} s, record_dt {cfg.record_dt:g} s; cpus {os.cpu_count()}, "
+          f"load {os.getloadavg()[0]:.1f}")
+    print(f"  physics   {tm.physics:7.2f} s  ({cfg.duration / cfg.sim_dt / max(tm.physics, 1e-9):,.0f} mj_step/s)")
+    print(f"  control   {tm.control:7.2f} s  ({1e6 * tm.control / (cfg.duration / cfg.ctrl_dt):.0f} µs per tick)")
+    print(f"  planning  {tm.planning:7.2f} s  ({1e3 * tm.planning / max(n_plan, 1):.1f} ms per tick, {n_plan} ticks)")
+    print(f"  recording {tm.recording:7.2f} s  ({', '.join(f'{k} {v / 1e6:.1f} MB' for k, v in sizes.items())})")
+    print(f"  loop      {res.wall:7.2f} s  -> real-time factor {res.real_time_factor:.1f}x "
+          f"(target >= 20x: {'met' if res.real_time_factor >= 20 else 'NOT met'})")
+    print(f"  setup     {tm.setup:7.2f} s, end to end {total:.1f} s")
+    print(f"  min λ2 {res.lambda2.min():.4g}, connected at {100 * res.connected_share:.1f}% of ticks")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
