@@ -112,7 +112,7 @@ def city_xml() -> str:
         "  <visual>",
         '    <headlight diffuse="0.5 0.5 0.5" ambient="0.35 0.35 0.35" specular="0 0 0"/>',
         '    <global azimuth="45" elevation="-35" offwidth="1280" offheight="960"/>',
-        '    <map znear="0.01" zfar="5000"/>',
+        '    <map znear="0.0005" zfar="6"/>',
         "  </visual>",
         "",
         "  <default>",
