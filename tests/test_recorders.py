@@ -152,12 +152,21 @@ def test_mcap_robot_poses_and_failed_relay_colour(recorded: dict) -> None:
 
 
 def test_links_and_targets(recorded: dict) -> None:
+    """Link vertices are packed with numpy into protobuf wire bytes: decode and compare."""
     msgs = _decoded(recorded["paths"]["mcap"], "/scene/links")
+    assert len(msgs) == len(recorded["plans"])
     for m, p in zip(msgs, recorded["plans"]):
         links, targets = m.entities
-        n_points = len(links.lines[0].points) if links.lines else 0
-        assert n_points == 2 * len(p.links)
         assert len(targets.spheres) == len(p.target_xy)
+        if not len(p.links):
+            assert not links.lines
+            continue
+        (line,) = links.lines
+        nodes = np.concatenate([p.task_xy, p.relay_xy])  # (N+M, 2)
+        xy = np.array([[q.x, q.y] for q in line.points])  # (2E, 2)
+        np.testing.assert_array_equal(xy, nodes[p.links.reshape(-1)])
+        rgb = np.array([[c.r, c.g, c.b] for c in line.colors])[::2] * 255  # (E, 3)
+        np.testing.assert_allclose(rgb, pal.rate_rgba(p.link_rate)[:, :3], atol=1e-9)
 
 
 def test_events_recorded_once(recorded: dict) -> None:

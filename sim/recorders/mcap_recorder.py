@@ -35,8 +35,10 @@ from typing import Any, BinaryIO
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
@@ -125,6 +127,32 @@ def _ns(t: float) -> int:
 
 def _set_color(c: Color, rgba: tuple[int, ...] | np.ndarray) -> None:
     c.r, c.g, c.b, c.a = (float(v) / 255.0 for v in rgba)
+
+
+_LINE_POINTS = LinePrimitive.DESCRIPTOR.fields_by_name["points"].number
+_LINE_COLORS = LinePrimitive.DESCRIPTOR.fields_by_name["colors"].number
+assert [f.number for f in Point3.DESCRIPTOR.fields] == [1, 2, 3]  # x, y, z: what the packing assumes
+assert [f.number for f in Color.DESCRIPTOR.fields] == [1, 2, 3, 4]  # r, g, b, a
+
+
+def _repeated_doubles(field_number: int, values: np.ndarray) -> bytes:
+    """Wire bytes of a repeated sub-message field whose message is K doubles numbered 1..K.
+
+    Why: adding Point3/Color elements one by one costs ~1.5 µs each; this packs all of
+    them with numpy (every double written explicitly, which protobuf accepts) and the caller
+    merges them with one C-level `MergeFromString`. values: (P, K) float64, K <= 14.
+    """
+    p, k = values.shape
+    fields = [("key", "u1"), ("len", "u1")]
+    for i in range(k):
+        fields += [(f"k{i}", "u1"), (f"v{i}", "<f8")]
+    rec = np.empty(p, dtype=np.dtype(fields))  # packed: 2 + 9K bytes per element
+    rec["key"] = (field_number << 3) | 2  # length-delimited
+    rec["len"] = 9 * k
+    for i in range(k):
+        rec[f"k{i}"] = ((i + 1) << 3) | 1  # 64-bit
+        rec[f"v{i}"] = values[:, i]
+    return rec.tobytes()
 
 
 class _RobotsTemplate:
@@ -226,11 +254,13 @@ class McapRecorder:
         self._robots: _RobotsTemplate | None = None
         self._marker = pal.marker_size(pal.scene_extent(buildings)[1])
         f32, u8 = PackedElementField.FLOAT32, PackedElementField.UINT8
-        self._point_fields = [
-            PackedElementField(name=name, offset=off, type=typ)
-            for name, off, typ in [("x", 0, f32), ("y", 4, f32), ("z", 8, f32),
-                                   ("red", 12, u8), ("green", 13, u8), ("blue", 14, u8), ("alpha", 15, u8)]
-        ]  # fmt: skip
+        self._points_msg = PointCloud(frame_id=FRAME, point_stride=16)  # reused: only data and stamp change
+        self._points_msg.pose.orientation.w = 1.0
+        for name, off, typ in [("x", 0, f32), ("y", 4, f32), ("z", 8, f32),
+                               ("red", 12, u8), ("green", 13, u8), ("blue", 14, u8), ("alpha", 15, u8)]:  # fmt: skip
+            self._points_msg.fields.add(name=name, offset=off, type=typ)
+        self._points_key: tuple[int, bytes] | None = None
+        self._points_rgba = np.zeros(0, dtype="<f4")
         lifecycle.register(self.close)
         if buildings is not None:
             self.log_buildings(buildings)
@@ -289,18 +319,22 @@ class McapRecorder:
         self._write(T_ROBOT_POINTS, frame.t, self._robot_points(frame))
         self._maybe_flush(frame.t)
 
-    _POINT = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgba", "u1", (4,))])  # 16 bytes
-
     def _robot_points(self, f: PoseFrame) -> bytes:
-        """All robots as one packed foxglove.PointCloud (x, y, z float32; red..alpha uint8), vectorized."""
+        """All robots as one packed foxglove.PointCloud: x, y, z float32 and r, g, b, a uint8 (16 B)."""
         n, m = len(f.task_xy), len(f.relay_xy)
-        pts = np.zeros(n + m, dtype=self._POINT)  # (R,)
-        xy = np.concatenate([f.task_xy, f.relay_xy])  # (R, 2)
-        pts["x"], pts["y"], pts["z"] = xy[:, 0], xy[:, 1], pal.Z_ROBOT
-        pts["rgba"][:n] = pal.TASK_RGBA
-        pts["rgba"][n:] = pal.relay_rgba(f.relay_active)
-        msg = PointCloud(frame_id=FRAME, point_stride=self._POINT.itemsize, fields=self._point_fields, data=pts.tobytes())
-        msg.pose.orientation.w = 1.0
+        active = np.asarray(f.relay_active, dtype=bool)
+        key = (n, active.tobytes())
+        if key != self._points_key:  # colours as one uint32 per robot, viewed as float32
+            rgba = np.vstack([np.tile(np.array(pal.TASK_RGBA, np.uint8), (n, 1)), pal.relay_rgba(active)])  # (R, 4)
+            self._points_rgba = rgba.view("<f4").reshape(-1)  # (R,)
+            self._points_key = key
+        pts = np.empty((n + m, 4), dtype="<f4")  # (R, 4)
+        pts[:n, :2] = f.task_xy
+        pts[n:, :2] = f.relay_xy
+        pts[:, 2] = pal.Z_ROBOT
+        pts[:, 3] = self._points_rgba
+        msg = self._points_msg
+        msg.data = pts.tobytes()
         msg.timestamp.FromNanoseconds(_ns(f.t))
         return msg.SerializeToString()
 
@@ -355,23 +389,21 @@ class McapRecorder:
         e.timestamp.FromNanoseconds(ns)
         links = np.asarray(f.links, dtype=np.int64).reshape(-1, 2)  # (E, 2)
         if len(links):
-            line = e.lines.add(type=2, thickness=3.0, scale_invariant=True)  # 2 = LINE_LIST
+            line = e.lines.add(type=LinePrimitive.LINE_LIST, thickness=3.0, scale_invariant=True)
             line.pose.orientation.w = 1.0
-            nodes = pal.with_z(np.concatenate([f.task_xy, f.relay_xy]), pal.Z_LINK)  # (N+M, 3)
-            for x, y, z in nodes[links.reshape(-1)].tolist():  # (2E, 3)
-                line.points.add(x=x, y=y, z=z)
+            nodes = np.concatenate([f.task_xy, f.relay_xy]).astype(np.float64)  # (N+M, 2)
+            ends = np.column_stack([nodes[links.reshape(-1)], np.full(2 * len(links), pal.Z_LINK)])  # (2E, 3)
             rgba = np.repeat(pal.rate_rgba(np.asarray(f.link_rate).reshape(-1)), 2, axis=0) / 255.0  # (2E, 4)
-            for r, g, b, a in rgba.tolist():
-                line.colors.add(r=r, g=g, b=b, a=a)
+            line.MergeFromString(_repeated_doubles(_LINE_POINTS, ends) + _repeated_doubles(_LINE_COLORS, rgba))
         tg = msg.entities.add(id="targets", frame_id=FRAME)
         tg.timestamp.FromNanoseconds(ns)
         d = 0.8 * self._marker
         for x, y in np.asarray(f.target_xy, dtype=float).reshape(-1, 2).tolist():
-            s = tg.spheres.add()
-            s.pose.position.x, s.pose.position.y, s.pose.position.z = x, y, pal.Z_TARGET
-            s.pose.orientation.w = 1.0
-            s.size.x = s.size.y = s.size.z = d
-            _set_color(s.color, pal.TARGET_RGBA)
+            sp = tg.spheres.add()
+            sp.pose.position.x, sp.pose.position.y, sp.pose.position.z = x, y, pal.Z_TARGET
+            sp.pose.orientation.w = 1.0
+            sp.size.x = sp.size.y = sp.size.z = d
+            _set_color(sp.color, pal.TARGET_RGBA)
         return msg.SerializeToString()
 
     # ---- flushing and lifetime ------------------------------------------------------
