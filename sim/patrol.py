@@ -108,6 +108,8 @@ class PatrolResult:
     events: list[tuple[float, str]] = field(default_factory=list)
     warnings: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     min_upright: float = 1.0
+    robot_contacts: int = 0  # record ticks with a robot-robot contact
+    building_contacts: int = 0  # record ticks with a robot-building contact
 
     @property
     def connected_share(self) -> float:
@@ -213,6 +215,7 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     events: list[tuple[float, str]] = []
     pending: list[str] = []
     min_up = 1.0
+    hits = [0, 0]  # record ticks with robot-robot / robot-building contact
     tick_result: TickResult | None = first
     speed_ref = np.concatenate([np.full(n, cfg.task_speed), np.zeros(m)])  # (N + M,) relays: fixed goals
     standoff = np.concatenate([np.full(n, cfg.lookahead), np.zeros(m)])
@@ -269,6 +272,9 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
                 tc = time.perf_counter()
                 xy, yaw = world.xy(), world.yaw()
                 min_up = min(min_up, float(world.uprightness().min()) if world.n_robots else 1.0)
+                rr, rb = world.collisions()
+                hits[0] += rr > 0
+                hits[1] += rb > 0
                 task_rec.append(xy[:n])
                 relay_rec.append(xy[n:])
                 timing.control += time.perf_counter() - tc
@@ -293,7 +299,7 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
                         relays_in_use=np.array(k_hist), relays_needed=np.array(need_hist),
                         task_xy=np.array(task_rec).reshape(-1, n, 2), relay_xy=np.array(relay_rec).reshape(-1, m, 2),
                         timing=timing, wall=wall, paths=paths, events=events, warnings=world.warnings(),
-                        min_upright=min_up)
+                        min_upright=min_up, robot_contacts=hits[0], building_contacts=hits[1])
 
 
 def _drive(world: World, hl: HighLevelController, routes: RouteSet, t: float, cfg: PatrolConfig,
@@ -432,6 +438,9 @@ def summary(res: PatrolResult) -> str:
     ]
     if np.any(res.warnings):
         lines.append(f"MuJoCo warnings: {res.warnings.tolist()}")
+    if res.robot_contacts or res.building_contacts:
+        lines.append(f"collisions: robot-robot at {res.robot_contacts}, robot-building at {res.building_contacts} "
+                     f"of {len(res.task_xy)} pose samples")
     if res.min_upright < 0.5:
         lines.append(f"a robot tipped over (min uprightness {res.min_upright:.2f})")
     for t, e in res.events:

@@ -111,3 +111,14 @@ def test_buildings_are_outside_the_district() -> None:
     overlap = (lo[:, 0] < x1) & (hi[:, 0] > x0) & (lo[:, 1] < y1) & (hi[:, 1] > y0)
     assert not overlap.any()
     assert np.all(b.height >= 10.0)
+
+
+def test_collisions_are_detected() -> None:
+    """World.collisions() sees robot-robot and robot-building contacts (the patrol reports them)."""
+    world = build_world(0, 2)
+    world.set_poses(np.array([[0.0, 0.0], [0.7, 0.0]]), np.zeros(2))  # chassis 0.8 m long
+    world.step(1)
+    assert world.collisions()[0] > 0
+    world.set_poses(np.array([[0.0, 0.0], [50.0, 209.2]]), np.zeros(2))  # facade at y = 209
+    world.step(1)
+    assert world.collisions() == (0, world.collisions()[1]) and world.collisions()[1] > 0

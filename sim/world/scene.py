@@ -119,6 +119,8 @@ class World:
                               for n in names], dtype=int).reshape(-1, 2)  # (R, 2)
         self._base = np.array([model.body(n + "base").id for n in names], dtype=int)  # (R,)
         self._z0 = float(model.body(names[0] + "base").pos[2]) if names else 0.15
+        self._building_mask = np.array([model.geom(g).name.startswith(BUILDING_PREFIX)
+                                        for g in range(model.ngeom)], dtype=bool)  # (G,)
         wheel = model.geom(names[0] + "left_wheel") if names else None
         self.wheel_radius = float(wheel.size[0]) if wheel is not None else 0.15
         self.track_width = (2.0 * abs(float(model.body(names[0] + "left_wheel").pos[1]))
@@ -182,6 +184,22 @@ class World:
     def uprightness(self) -> np.ndarray:
         """z component of each robot's body z axis `(N + M,)`: 1 upright, < 0 flipped."""
         return self.data.xmat[self._base, 8].copy()
+
+    def collisions(self) -> tuple[int, int]:
+        """Contacts now between two robots, and between a robot and a building (vectorized over contacts).
+
+        Neither should happen in a patrol (no collision avoidance is modelled; routes and
+        straight relay paths are meant to keep robots apart): the patrol counts them.
+        """
+        if self.data.ncon == 0:
+            return 0, 0
+        root = self.model.body_rootid[self.model.geom_bodyid[self.data.contact.geom]]  # (C, 2)
+        is_robot = np.isin(root, self._base)
+        robot_robot = int(np.sum(is_robot.all(axis=1) & (root[:, 0] != root[:, 1])))
+        geom = self.data.contact.geom
+        building = self._building_mask[geom]
+        robot_building = int(np.sum(is_robot.any(axis=1) & building.any(axis=1)))
+        return robot_robot, robot_building
 
     def warnings(self) -> np.ndarray:
         """MuJoCo warning counters `(mjNWARNING,)`; all zero on a healthy run."""
