@@ -175,15 +175,128 @@ def park_positions(n_relay: int) -> np.ndarray:
     return np.stack([x0 + 4.0 * (np.arange(n_relay) - (n_relay - 1) / 2), np.full(n_relay, y0)], axis=1)
 
 
+class _PatrolLoop:
+    """State of one run between ticks: world, controllers, logs, timers.
+
+    One method per rate: `plan_tick` (plan_dt), `record_tick` (record_dt), `control_step`
+    (ctrl_dt, then ctrl_dt / sim_dt physics steps).
+    """
+
+    def __init__(self, cfg: PatrolConfig, world: World, hl: HighLevelController, routes: RouteSet) -> None:
+        self.cfg, self.world, self.hl, self.routes = cfg, world, hl, routes
+        self.channel = ChannelModel(cfg.power_dbm)
+        n, m = cfg.n_task, cfg.n_relay
+        self.per_ctrl = _ratio(cfg.ctrl_dt, cfg.sim_dt, "ctrl_dt")
+        self.speed_ref = np.concatenate([np.full(n, cfg.task_speed), np.zeros(m)])  # (N + M,) relays: fixed goals
+        self.standoff = np.concatenate([np.full(n, cfg.lookahead), np.zeros(m)])  # (N + M,)
+        self.timing = Timing()
+        self.ticks: list[float] = []
+        self.lam: list[float] = []
+        self.in_use: list[int] = []
+        self.needed: list[int] = []
+        self.task_rec: list[np.ndarray] = []  # (N, 2) per record tick
+        self.relay_rec: list[np.ndarray] = []  # (M, 2) per record tick
+        self.events: list[tuple[float, str]] = []
+        self.pending: list[str] = []  # events to attach to the next PlanFrame
+        self.min_up = 1.0
+        self.hits = [0, 0]  # record ticks with robot-robot / robot-building contact
+        self.first: TickResult | None = None
+
+    def start(self) -> None:
+        """t = 0: task robots on their routes, first plan, relays teleported onto it."""
+        n, m = self.cfg.n_task, self.cfg.n_relay
+        xy0, yaw0 = due_positions(self.routes, 0.0)
+        self.world.set_poses(xy0, yaw0, robots=np.arange(n))
+        t0 = time.perf_counter()
+        self.first, relay_start = self.hl.start(self.world.task_xy(), park_positions(m))
+        self.timing.planning += time.perf_counter() - t0
+        self.world.set_poses(relay_start, np.zeros(m), robots=n + np.arange(m))
+
+    def fail(self, t: float, relay: int, rec: Any) -> None:
+        """A relay stops working now."""
+        text = self.hl.fail(relay)
+        self.events.append((t, text))
+        self.pending.append(text)
+        tr = time.perf_counter()
+        rec.log_event(t, text)
+        self.timing.recording += time.perf_counter() - tr
+
+    def plan_tick(self, t: float, rec: Any) -> None:
+        """Measure the team (λ2 and links over task + active relays), replan, log a PlanFrame."""
+        n = self.cfg.n_task
+        tp = time.perf_counter()
+        task_xy, relay_xy = self.world.task_xy(), self.world.relay_xy()
+        active = self.hl.active.copy()  # relays serving the network now (before replanning)
+        lam = measured_lambda2(task_xy, relay_xy, active, self.channel)
+        mask = np.concatenate([np.ones(n, bool), active])  # (N + M,)
+        links, rates = links_of(np.vstack([task_xy, relay_xy])[mask], self.channel)
+        links = np.flatnonzero(mask)[links] if len(links) else links.reshape(0, 2)  # into [task; all relays]
+        result = self.first if self.first is not None else self.hl.tick(t, task_xy, relay_xy)
+        self.first = None
+        self.timing.planning += time.perf_counter() - tp
+        self.events += [(t, e) for e in result.events]
+        self.ticks.append(t)
+        self.lam.append(lam)
+        self.in_use.append(len(result.target_xy))
+        self.needed.append(result.relays_needed)
+        frame = PlanFrame(
+            t=t, tick=len(self.ticks) - 1, power_dbm=self.cfg.power_dbm, task_xy=task_xy, relay_xy=relay_xy,
+            relay_active=active, target_xy=result.target_xy, links=links, link_rate=rates, lambda2=lam,
+            connected=bool(lam > CONNECTED_TOL), relays_in_use=len(result.target_xy),
+            relays_needed=result.relays_needed, planner_ms=result.planner_ms, input_image=result.input_image,
+            output_image=result.output_image, events=self.pending + result.events, target_relay=result.target_relay)
+        self.pending = []
+        tr = time.perf_counter()
+        for e in result.events:
+            rec.log_event(t, e)
+        rec.log_plan(frame)
+        self.timing.recording += time.perf_counter() - tr
+
+    def record_tick(self, t: float, rec: Any) -> None:
+        """Log every robot's pose; keep trajectories and safety counters for the summary."""
+        n, w = self.cfg.n_task, self.world
+        tc = time.perf_counter()
+        xy, yaw = w.xy(), w.yaw()
+        self.min_up = min(self.min_up, float(w.uprightness().min()) if w.n_robots else 1.0)
+        rr, rb = w.collisions()
+        self.hits[0] += rr > 0
+        self.hits[1] += rb > 0
+        self.task_rec.append(xy[:n])
+        self.relay_rec.append(xy[n:])
+        self.timing.control += time.perf_counter() - tc
+        tr = time.perf_counter()
+        rec.log_poses(PoseFrame(t=t, task_xy=xy[:n], task_yaw=yaw[:n], relay_xy=xy[n:], relay_yaw=yaw[n:],
+                                relay_active=self.hl.active.copy()))
+        self.timing.recording += time.perf_counter() - tr
+
+    def control_step(self, t: float) -> None:
+        """Drive commands for every robot, then physics until the next control tick."""
+        tc = time.perf_counter()
+        self.world.set_wheel_speeds(_drive(self.world, self.hl, self.routes, t, self.cfg, self.speed_ref,
+                                           self.standoff))
+        tp = time.perf_counter()
+        self.timing.control += tp - tc
+        self.world.step(self.per_ctrl)
+        self.timing.physics += time.perf_counter() - tp
+
+    def result(self, wall: float, paths: dict[str, Path]) -> PatrolResult:
+        """The run's summary record."""
+        n, m = self.cfg.n_task, self.cfg.n_relay
+        return PatrolResult(
+            config=self.cfg, times=np.array(self.ticks), lambda2=np.array(self.lam),
+            relays_in_use=np.array(self.in_use), relays_needed=np.array(self.needed),
+            task_xy=np.array(self.task_rec).reshape(-1, n, 2), relay_xy=np.array(self.relay_rec).reshape(-1, m, 2),
+            timing=self.timing, wall=wall, paths=paths, events=self.events, warnings=self.world.warnings(),
+            min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1])
+
+
 def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResult:
     """Simulate one patrol and record it; raises InputError on bad settings."""
     t_setup = time.perf_counter()
-    per_ctrl = _ratio(cfg.ctrl_dt, cfg.sim_dt, "ctrl_dt")
+    _ratio(cfg.ctrl_dt, cfg.sim_dt, "ctrl_dt")
     per_plan = _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
     per_record = _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
     n_ctrl = int(math.ceil(cfg.duration / cfg.ctrl_dt - 1e-9))
-    channel = ChannelModel(cfg.power_dbm)
-
     try:
         world = build_world(cfg.n_task, cfg.n_relay,
                             SceneConfig(city_xml=cfg.city_xml, robot_xml=cfg.robot_xml, sim_dt=cfg.sim_dt))
@@ -192,114 +305,29 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     planner = planner if planner is not None else make_planner(cfg)
     hl = HighLevelController(planner, cfg.n_relay,
                              HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX))
-    routes: RouteSet = routes_for(cfg.n_task, cfg.seed, cfg.task_speed)
-    n, m = cfg.n_task, cfg.n_relay
-    task_idx, relay_idx = np.arange(n), n + np.arange(m)
-
-    xy0, yaw0 = due_positions(routes, 0.0)
-    world.set_poses(xy0, yaw0, robots=task_idx)
-    timing = Timing()
-    t0 = time.perf_counter()
-    first, relay_start = hl.start(world.task_xy(), park_positions(m))
-    timing.planning += time.perf_counter() - t0
-    world.set_poses(relay_start, np.zeros(m), robots=relay_idx)
-
-    failures = sorted(((round(t / cfg.ctrl_dt), r) for r, t in cfg.failures))
-    fail_ptr = 0
-    ticks: list[float] = []
-    lam_hist: list[float] = []
-    k_hist: list[int] = []
-    need_hist: list[int] = []
-    task_rec: list[np.ndarray] = []
-    relay_rec: list[np.ndarray] = []
-    events: list[tuple[float, str]] = []
-    pending: list[str] = []
-    min_up = 1.0
-    hits = [0, 0]  # record ticks with robot-robot / robot-building contact
-    tick_result: TickResult | None = first
-    speed_ref = np.concatenate([np.full(n, cfg.task_speed), np.zeros(m)])  # (N + M,) relays: fixed goals
-    standoff = np.concatenate([np.full(n, cfg.lookahead), np.zeros(m)])
-
+    loop = _PatrolLoop(cfg, world, hl, routes_for(cfg.n_task, cfg.seed, cfg.task_speed))
+    loop.start()
+    failures = sorted((round(t / cfg.ctrl_dt), r) for r, t in cfg.failures)  # (control tick, relay)
     progress = _progress(cfg)
-    with open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=n, n_relay=m) as rec:
-        timing.setup = time.perf_counter() - t_setup
+    with open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=cfg.n_task,
+                        n_relay=cfg.n_relay) as rec:
+        loop.timing.setup = time.perf_counter() - t_setup
         wall0 = time.perf_counter()
         for k in range(n_ctrl + 1):
             t = k * cfg.ctrl_dt
-            while fail_ptr < len(failures) and failures[fail_ptr][0] <= k:
-                text = hl.fail(failures[fail_ptr][1])
-                fail_ptr += 1
-                events.append((t, text))
-                pending.append(text)
-                tr = time.perf_counter()
-                rec.log_event(t, text)
-                timing.recording += time.perf_counter() - tr
-
+            while failures and failures[0][0] <= k:
+                loop.fail(t, failures.pop(0)[1], rec)
             if k % per_plan == 0:
-                tp = time.perf_counter()
-                task_xy, relay_xy = world.task_xy(), world.relay_xy()
-                active = hl.active.copy()  # relays serving the network now (before replanning)
-                lam = measured_lambda2(task_xy, relay_xy, active, channel)
-                team_xy = np.vstack([task_xy, relay_xy])
-                mask = np.concatenate([np.ones(n, bool), active])
-                links, rates = links_of(team_xy[mask], channel)
-                links = np.flatnonzero(mask)[links] if len(links) else links.reshape(0, 2)
-                result = tick_result if tick_result is not None else hl.tick(t, task_xy, relay_xy)
-                tick_result = None
-                timing.planning += time.perf_counter() - tp
-                evs = pending + result.events
-                pending = []
-                events += [(t, e) for e in result.events]
-                ticks.append(t)
-                lam_hist.append(lam)
-                k_hist.append(len(result.target_xy))
-                need_hist.append(result.relays_needed)
-                frame = PlanFrame(
-                    t=t, tick=len(ticks) - 1, power_dbm=cfg.power_dbm, task_xy=task_xy, relay_xy=relay_xy,
-                    relay_active=active, target_xy=result.target_xy, links=links, link_rate=rates,
-                    lambda2=lam, connected=bool(lam > CONNECTED_TOL), relays_in_use=len(result.target_xy),
-                    relays_needed=result.relays_needed, planner_ms=result.planner_ms,
-                    input_image=result.input_image, output_image=result.output_image, events=evs,
-                    target_relay=result.target_relay)
-                tr = time.perf_counter()
-                for e in result.events:
-                    rec.log_event(t, e)
-                rec.log_plan(frame)
-                timing.recording += time.perf_counter() - tr
+                loop.plan_tick(t, rec)
                 progress.update(cfg.plan_dt if k > 0 else 0.0)
-
             if k % per_record == 0:
-                tc = time.perf_counter()
-                xy, yaw = world.xy(), world.yaw()
-                min_up = min(min_up, float(world.uprightness().min()) if world.n_robots else 1.0)
-                rr, rb = world.collisions()
-                hits[0] += rr > 0
-                hits[1] += rb > 0
-                task_rec.append(xy[:n])
-                relay_rec.append(xy[n:])
-                timing.control += time.perf_counter() - tc
-                tr = time.perf_counter()
-                rec.log_poses(PoseFrame(t=t, task_xy=xy[:n], task_yaw=yaw[:n], relay_xy=xy[n:],
-                                        relay_yaw=yaw[n:], relay_active=hl.active.copy()))
-                timing.recording += time.perf_counter() - tr
-
-            if k == n_ctrl:
-                break
-            tc = time.perf_counter()
-            wheel = _drive(world, hl, routes, t, cfg, speed_ref, standoff)
-            world.set_wheel_speeds(wheel)
-            tpz = time.perf_counter()
-            timing.control += tpz - tc
-            world.step(per_ctrl)
-            timing.physics += time.perf_counter() - tpz
+                loop.record_tick(t, rec)
+            if k < n_ctrl:
+                loop.control_step(t)
         wall = time.perf_counter() - wall0
         paths = dict(getattr(rec, "paths", {}) or {})
     progress.close()
-    return PatrolResult(config=cfg, times=np.array(ticks), lambda2=np.array(lam_hist),
-                        relays_in_use=np.array(k_hist), relays_needed=np.array(need_hist),
-                        task_xy=np.array(task_rec).reshape(-1, n, 2), relay_xy=np.array(relay_rec).reshape(-1, m, 2),
-                        timing=timing, wall=wall, paths=paths, events=events, warnings=world.warnings(),
-                        min_upright=min_up, robot_contacts=hits[0], building_contacts=hits[1])
+    return loop.result(wall, paths)
 
 
 def _drive(world: World, hl: HighLevelController, routes: RouteSet, t: float, cfg: PatrolConfig,
