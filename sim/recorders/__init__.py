@@ -84,7 +84,7 @@ def open_recorders(
     mcap: bool = True,
     *,
     flush_sim_s: float = 5.0,
-    flush_wall_s: float = 0.25,
+    flush_wall_s: float = 1.0,
 ) -> Recorders:
     """Open `<out_dir>/<name>.rrd` and/or `<out_dir>/<name>.mcap`; use as a context manager.
 

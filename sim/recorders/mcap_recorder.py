@@ -236,7 +236,7 @@ class McapRecorder:
         buildings: Buildings | None = None,
         chunk_bytes: int = 256 * 1024,
         flush_sim_s: float = 5.0,
-        flush_wall_s: float = 0.25,
+        flush_wall_s: float = 1.0,
     ) -> None:
         self.path = Path(path)
         self._flush_sim_s = float(flush_sim_s)

@@ -7,11 +7,18 @@ Why it is shaped this way:
   frames, so per-frame logging of ~15 entities would take seconds. Frames are buffered
   and sent with `send_columns` once per `flush_sim_s` of simulated time (or `flush_wall_s`
   of wall time, whichever comes first): one call per entity per flush, all robots of a
-  kind in one batch. A hard kill loses at most that buffer plus rerun's 200 ms batcher tick.
+  kind in one batch. Defaults (5 s, 1 s) cost ~1 s per 600 s simulated at >= 20x real time
+  and under ~1% of wall time at any speed.
+- Exit paths: `close()`, `with`, atexit and SIGTERM/Ctrl-C (sim.recorders.lifecycle) send
+  the buffer and write the footer. A SIGKILL loses the unsent buffer (at most one flush
+  interval) plus rerun's 200 ms batcher tick, and leaves no footer: `rerun rrd verify` then
+  rejects the file, the viewer and `readback` still read it, `readback.repair_rrd` fixes it.
 - Things that never change (buildings, labels, marker sizes, series styles) are logged
   once as static; only positions, colours that change, links and metrics are temporal.
 - Timelines: `sim_time` (duration, s of simulated time) and `tick` (planning tick; pose
   frames carry the tick of the latest plan logged before them).
+- The blueprint assumes planner images; if none came by `close()`, a second blueprint
+  without the image panes replaces it.
 """
 
 from __future__ import annotations
@@ -107,8 +114,10 @@ def _stack(rows: list[np.ndarray], width: tuple[int, ...]) -> tuple[np.ndarray, 
     return np.concatenate(rows, axis=0), lengths
 
 
-def make_blueprint(buildings: Buildings | None) -> rrb.Blueprint:
+def make_blueprint(buildings: Buildings | None, images: bool = True) -> rrb.Blueprint:
     """Map on the left (oblique top-down 3D view of the city), plots, planner images and log right.
+
+    images=False (a planner without images, e.g. the expert) gives their space to the plots.
 
     The eye sits south of and above the city centre looking at it, so buildings show their
     height but streets stay readable; the λ2 plot carries the 5e-4 connectivity threshold.
@@ -142,17 +151,15 @@ def make_blueprint(buildings: Buildings | None) -> rrb.Blueprint:
     )
     connected = rrb.TimeSeriesView(name="connected", origin="/metrics", contents=[f"/{E_CONNECTED}"])
     planner_ms = rrb.TimeSeriesView(name="planner ms", origin="/metrics", contents=[f"/{E_PLANNER_MS}"])
-    images = rrb.Horizontal(
-        rrb.Spatial2DView(name="planner input", origin=f"/{E_IMG_IN}"),
-        rrb.Spatial2DView(name="planner output", origin=f"/{E_IMG_OUT}"),
-    )
-    side = rrb.Vertical(
-        lambda2,
-        relays,
-        images,
-        rrb.Tabs(rrb.TextLogView(name="events", origin=f"/{E_EVENTS}"), connected, planner_ms),
-        row_shares=[3, 2, 3, 2],
-    )
+    events = rrb.TextLogView(name="events", origin=f"/{E_EVENTS}")
+    if images:
+        image_row = rrb.Horizontal(
+            rrb.Spatial2DView(name="planner input", origin=f"/{E_IMG_IN}"),
+            rrb.Spatial2DView(name="planner output", origin=f"/{E_IMG_OUT}"),
+        )
+        side = rrb.Vertical(lambda2, relays, image_row, rrb.Tabs(events, connected, planner_ms), row_shares=[3, 2, 3, 2])
+    else:
+        side = rrb.Vertical(lambda2, relays, planner_ms, rrb.Tabs(events, connected), row_shares=[3, 2, 2, 2])
     return rrb.Blueprint(
         rrb.Horizontal(city, side, column_shares=[3, 2]),
         rrb.BlueprintPanel(state="collapsed"),
@@ -172,7 +179,7 @@ class RerunRecorder:
         *,
         buildings: Buildings | None = None,
         flush_sim_s: float = 5.0,
-        flush_wall_s: float = 0.25,
+        flush_wall_s: float = 1.0,
         recording_id: str | None = None,
     ) -> None:
         self.path = Path(path)
@@ -181,6 +188,8 @@ class RerunRecorder:
         self._rec = rr.RecordingStream(app_id, recording_id=recording_id)
         self._rec.set_log_time_enabled(False)  # only our two timelines
         self._rec.set_log_tick_enabled(False)
+        self._buildings = buildings
+        self._n_images = 0
         self._rec.save(self.path, default_blueprint=make_blueprint(buildings))
         self._poses = _PoseBuffer()
         self._plans = _PlanBuffer()
@@ -324,6 +333,7 @@ class RerunRecorder:
         )
         for ent, img in ((E_IMG_IN, frame.input_image), (E_IMG_OUT, frame.output_image)):
             if img is not None:
+                self._n_images += 1
                 b.img_t[ent].append(t)
                 b.img_tick[ent].append(self._tick)
                 b.img[ent].append(pal.image_u8(img))
@@ -464,6 +474,8 @@ class RerunRecorder:
         self._closed = True
         try:
             self._flush()
+            if self._n_images == 0:  # no planner images came: give their panes to the plots
+                self._rec.send_blueprint(make_blueprint(self._buildings, images=False))
             self._rec.flush(timeout_sec=30.0)
         finally:
             self._rec.disconnect()
