@@ -313,3 +313,27 @@ def test_killed_patrol_keeps_all_but_the_last_second(tmp_path: Path) -> None:
     expect = [PATROL.plan(s["t"], s["tick"]) for s in states[-3:]]
     for s, p in zip(states[-3:], expect):
         np.testing.assert_array_equal(np.array(s["task_xy"]), p.task_xy)
+
+
+def test_truncated_mcap_recovers_every_completed_chunk(recorded: dict, tmp_path: Path) -> None:
+    """Cut the finished MCAP mid-file: the reader returns exactly the messages of the chunks
+    that end before the cut (what survives a SIGKILL), none of the torn one."""
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    data = recorded["paths"]["mcap"].read_bytes()
+    with open(recorded["paths"]["mcap"], "rb") as f:
+        index = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    per_chunk = []  # messages in each chunk, in file order
+    for rec in StreamReader(recorded["paths"]["mcap"].open("rb"), emit_chunks=True).records:
+        if isinstance(rec, Chunk):
+            per_chunk.append(sum(isinstance(r, Message) for r in breakup_chunk(rec)))
+    assert len(per_chunk) == len(index) > 3
+    for k in (1, len(index) // 2, len(index) - 1):
+        c = index[k]
+        cut = c.chunk_start_offset + c.chunk_length // 2  # inside chunk k
+        torn = tmp_path / f"torn_{k}.mcap"
+        torn.write_bytes(data[:cut])
+        s = readback.mcap_summary(torn)
+        assert not s["complete"]
+        assert s["messages"] == sum(per_chunk[:k])
