@@ -14,9 +14,9 @@ Channels (log_time = simulated time in ns from the patrol's start):
 
 Why: Foxglove protobuf schemas because both Foxglove and the rerun viewer understand them
 (rerun ignores JSON channels). rerun 0.41 turns PointCloud, RawImage and Log into its own
-archetypes but shows SceneUpdate only as decoded fields, hence the robots' point cloud; `/team/state` stays JSON so a script can read the team's
-state with nothing but `mcap` and `json`. One low-level `mcap.writer.Writer` carries both
-encodings; protobuf schemas are registered from each message's FileDescriptorSet
+archetypes but shows SceneUpdate only as decoded fields, hence the robots' point cloud.
+`/team/state` stays JSON so a script can read the team's state with nothing but `mcap`
+and `json`. One low-level `mcap.writer.Writer` carries both encodings; protobuf schemas are registered from each message's FileDescriptorSet
 (`mcap_protobuf.schema.register_schema`).
 
 Crash bound: chunks are at most `chunk_bytes` (256 KiB) and the writer closes its chunk and
@@ -268,8 +268,8 @@ class McapRecorder:
     def _register_channels(self) -> None:
         w = self._writer
         proto = {
-            T_BUILDINGS: SceneUpdate, T_ROBOTS: SceneUpdate, T_ROBOT_POINTS: PointCloud, T_LINKS: SceneUpdate, T_METRICS: TeamMetrics,
-            T_IMG_IN: RawImage, T_IMG_OUT: RawImage, T_EVENTS: Log,
+            T_BUILDINGS: SceneUpdate, T_ROBOTS: SceneUpdate, T_ROBOT_POINTS: PointCloud, T_LINKS: SceneUpdate,
+            T_METRICS: TeamMetrics, T_IMG_IN: RawImage, T_IMG_OUT: RawImage, T_EVENTS: Log,
         }  # fmt: skip
         schema_ids: dict[str, int] = {}
         for topic, cls in proto.items():

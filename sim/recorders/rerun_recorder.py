@@ -157,7 +157,8 @@ def make_blueprint(buildings: Buildings | None, images: bool = True) -> rrb.Blue
             rrb.Spatial2DView(name="planner input", origin=f"/{E_IMG_IN}"),
             rrb.Spatial2DView(name="planner output", origin=f"/{E_IMG_OUT}"),
         )
-        side = rrb.Vertical(lambda2, relays, image_row, rrb.Tabs(events, connected, planner_ms), row_shares=[3, 2, 3, 2])
+        tabs = rrb.Tabs(events, connected, planner_ms)
+        side = rrb.Vertical(lambda2, relays, image_row, tabs, row_shares=[3, 2, 3, 2])
     else:
         side = rrb.Vertical(lambda2, relays, planner_ms, rrb.Tabs(events, connected), row_shares=[3, 2, 2, 2])
     return rrb.Blueprint(
@@ -205,7 +206,8 @@ class RerunRecorder:
         self._marker = pal.marker_size(half)
         self._log_static_styles()
         self._rec.log(E_LINKS, rr.LineStrips3D.from_fields(radii=pal.UI_LINK_RADIUS), static=True)
-        self._rec.log(E_TARGETS, rr.Points3D.from_fields(colors=pal.TARGET_RGBA, radii=pal.UI_TARGET_RADIUS), static=True)
+        targets = rr.Points3D.from_fields(colors=pal.TARGET_RGBA, radii=pal.UI_TARGET_RADIUS)
+        self._rec.log(E_TARGETS, targets, static=True)
         self._rec.log(E_ASSIGN, rr.LineStrips3D.from_fields(colors=pal.TARGET_RGBA, radii=-0.8), static=True)
         lifecycle.register(self.close)
         if buildings is not None:
@@ -261,7 +263,8 @@ class RerunRecorder:
                 ),
                 static=True,
             )
-            self._rec.log(E_TASK_HEADING, rr.Arrows3D.from_fields(colors=pal.HEADING_RGBA, radii=pal.UI_HEADING_RADIUS), static=True)
+            heading = rr.Arrows3D.from_fields(colors=pal.HEADING_RGBA, radii=pal.UI_HEADING_RADIUS)
+            self._rec.log(E_TASK_HEADING, heading, static=True)
             self._n_task = n_task
         if n_relay != self._n_relay:
             self._rec.log(
