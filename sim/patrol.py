@@ -389,17 +389,22 @@ def _failure(text: str) -> tuple[int, float]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
-    p = _Parser(prog="python -m sim.patrol", description=__doc__.splitlines()[0])
+    p = _Parser(prog="python -m sim.patrol",
+                description="Dynamic patrol (Mox et al. 2022, §V-D, Fig. 8): task robots patrol a MuJoCo city, a "
+                            "planner places relays every 0.5 s, drive controllers steer; recorded to .rrd and .mcap.",
+                epilog="exit status: 0 ok, 1 --assert-connected saw λ2 <= 5e-4 at a planning tick, 2 bad input. "
+                       "example: python -m sim.patrol --agents 5 --power 21 --planner expert --assert-connected")
     p.add_argument("--agents", type=int, default=5, help="task robots (default 5)")
     p.add_argument("--power", type=float, default=21.0, help="transmit power in dBm (default 21)")
     p.add_argument("--relays", type=int, default=5, help="relay robots available (default 5)")
     p.add_argument("--duration", type=float, default=180.0, help="simulated seconds (default 180)")
     p.add_argument("--seed", type=int, default=None, help="seeded street routes instead of the Fig. 8 ring patrol")
-    p.add_argument("--planner", choices=("convae", "expert"), default="convae")
+    p.add_argument("--planner", choices=("convae", "expert"), default="convae",
+                   help="convae: shipped CNN with refinement (paper's online planner, default); expert: the optimization")
     p.add_argument("--raw", action="store_true", help="ConvAE without refinement")
-    p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: the shipped model)")
+    p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: assets/models/convae.pt)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
-    p.add_argument("--name", default=None, help="recording base name")
+    p.add_argument("--name", default=None, help="recording base name (default from the settings)")
     p.add_argument("--assert-connected", action="store_true", help="exit 1 if λ2 <= 5e-4 at any planning tick")
     p.add_argument("--fail-relay", type=_failure, action="append", default=[], metavar="ID@T",
                    help="relay ID stops working at T seconds (repeatable)")
@@ -427,6 +432,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--weights {a.weights}: model file not found")
     if a.weights is not None and a.planner != "convae":
         raise InputError("--weights only applies to --planner convae")
+    if a.name is not None and (not a.name.strip() or Path(a.name).name != a.name or a.name in (".", "..")):
+        raise InputError(f"--name must be a plain file name without folders, got {a.name!r}")
     _check_writable(a.out)
     return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
                         planner=a.planner, raw=a.raw, weights=a.weights, out_dir=a.out, name=a.name,
