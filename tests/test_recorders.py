@@ -220,6 +220,13 @@ def test_read_only_folder_is_one_line_error(tmp_path: Path) -> None:
         ro.chmod(0o700)
 
 
+def test_recorder_on_missing_folder_is_one_line_oserror(tmp_path: Path) -> None:
+    for cls, name in ((RerunRecorder, "x.rrd"), (McapRecorder, "x.mcap")):
+        with pytest.raises(OSError) as err:
+            cls(tmp_path / "missing" / name)
+        assert "\n" not in str(err.value) and str(tmp_path / "missing" / name) in str(err.value)
+
+
 def test_bad_name_and_closed_recorder(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="plain file name"):
         open_recorders(tmp_path, "sub/dir", PATROL.buildings, 5, 5)

@@ -241,7 +241,10 @@ class McapRecorder:
         self.path = Path(path)
         self._flush_sim_s = float(flush_sim_s)
         self._flush_wall_s = float(flush_wall_s)
-        self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        try:
+            self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        except OSError as exc:
+            raise OSError(f"cannot write MCAP recording {self.path}: {exc.strerror or exc}") from None
         self._writer = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="relaynet")
         self._channels: dict[str, int] = {}

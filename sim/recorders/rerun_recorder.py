@@ -191,7 +191,10 @@ class RerunRecorder:
         self._rec.set_log_tick_enabled(False)
         self._buildings = buildings
         self._n_images = 0
-        self._rec.save(self.path, default_blueprint=make_blueprint(buildings))
+        try:
+            self._rec.save(self.path, default_blueprint=make_blueprint(buildings))
+        except RuntimeError as exc:  # rerun reports an unwritable path as RuntimeError
+            raise OSError(f"cannot write rerun recording {self.path}: {str(exc).split(',')[0]}") from None
         self._poses = _PoseBuffer()
         self._plans = _PlanBuffer()
         self._buffer_t0: float | None = None  # sim time of the oldest buffered row
@@ -227,6 +230,7 @@ class RerunRecorder:
 
     def log_buildings(self, buildings: Buildings) -> None:
         """Buildings as solid boxes on an asphalt ground plate (everything not built is street)."""
+        self._check_open()
         c = np.asarray(buildings.center_xy, dtype=np.float32)  # (B, 2)
         hs = np.asarray(buildings.half_size_xy, dtype=np.float32)  # (B, 2)
         h = np.asarray(buildings.height, dtype=np.float32)  # (B,)
