@@ -141,6 +141,15 @@ def test_released_relay_holds_until_the_new_plan_is_in_place() -> None:
     assert not res.relay_holding.any() and res.relay_active.tolist() == [True, False, True]
 
 
+def test_targets_are_clipped_into_the_drivable_box() -> None:
+    """A planned post inside a building block is moved to the nearest point of the free district."""
+    plan = np.array([[0.0, 0.0], [260.0, -300.0]])
+    hl = HighLevelController(_Scripted([plan]), 2, HighLevelConfig(target_box=DRIVABLE_BOX))
+    res, start = hl.start(np.zeros((2, 2)), np.zeros((2, 2)))
+    np.testing.assert_allclose(res.target_xy, [[0.0, 0.0], [DRIVABLE_BOX[1], DRIVABLE_BOX[2]]])
+    np.testing.assert_allclose(start, res.target_xy)
+
+
 # ---- the command --------------------------------------------------------------------------
 
 def test_expert_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
