@@ -2,7 +2,9 @@
 
 The patrol must run >= 20x real time, so its recorders get a budget of < 3 s per 600 s
 simulated. Frames come from the synthetic patrol and are built before the clock starts:
-only the recorders' own work (including close) is timed, as wall and process CPU time.
+only the recorders' own work (including close) is timed, as wall and process CPU time:
+each recorder alone, then both behind `open_recorders` as the patrol uses them (the
+budgeted number; it shares the planner-image conversion between the two).
 
     .venv/bin/python benchmarks/bench_recorders.py [--sim-s 600] [--image-px 64] [--repeats 3]
 """
@@ -17,6 +19,7 @@ import time
 from pathlib import Path
 
 from sim.frames import PlanFrame
+from sim.recorders import open_recorders
 from sim.recorders.mcap_recorder import McapRecorder
 from sim.recorders.rerun_recorder import RerunRecorder
 from sim.recorders.synthetic import SyntheticPatrol
@@ -53,12 +56,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(frames) - n_plan} pose frames, {n_plan} plan frames, {args.agents}+{args.relays} robots, "
           f"images {args.image_px or 'none'}")  # fmt: skip
     scale = 600.0 / args.sim_s
-    totals: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         makers = {
             "rrd": lambda: RerunRecorder(out / "bench.rrd", buildings=sp.buildings),
             "mcap": lambda: McapRecorder(out / "bench.mcap", buildings=sp.buildings),
+            "both": lambda: open_recorders(out / "both", "bench", sp.buildings, args.agents, args.relays),
         }
         walls: dict[str, list[float]] = {k: [] for k in makers}
         cpus: dict[str, list[float]] = {k: [] for k in makers}
@@ -67,15 +70,15 @@ def main(argv: list[str] | None = None) -> int:
                 w, c = _time_one(make, frames)
                 walls[kind].append(w * scale)
                 cpus[kind].append(c * scale)
-            totals.append(sum(walls[k][-1] for k in makers))
-        sizes = {k: (out / f"bench.{k}").stat().st_size / 2**20 for k in makers}
+        sizes = {k: (out / f"bench.{k}").stat().st_size / 2**20 for k in ("rrd", "mcap")}
     for kind in makers:
+        size = f"; file {sizes[kind]:.1f} MiB" if kind in sizes else " (open_recorders: what the patrol pays)"
         print(f"{kind:>5}: {statistics.median(walls[kind]):.2f} s wall, {statistics.median(cpus[kind]):.2f} s CPU "
-              f"per 600 s simulated (median of {args.repeats}); file {sizes[kind]:.1f} MiB")  # fmt: skip
-    best = min(totals)
-    print(f"total: {statistics.median(totals):.2f} s median, {best:.2f} s best per 600 s simulated "
-          f"(budget {BUDGET_S:.0f} s; {600.0 / statistics.median(totals):.0f}x real time for the recorders alone)")
-    return 0
+              f"per 600 s simulated (median of {args.repeats}){size}")  # fmt: skip
+    total = statistics.median(walls["both"])
+    print(f"total: {total:.2f} s wall per 600 s simulated, best {min(walls['both']):.2f} s "
+          f"(budget {BUDGET_S:.0f} s; the recorders alone run {600.0 / total:.0f}x real time)")
+    return 0 if total < BUDGET_S else 1
 
 
 if __name__ == "__main__":

@@ -195,6 +195,16 @@ def test_rerun_reads_the_mcap(recorded: dict, tmp_path: Path) -> None:
     assert {"Points3D:positions", "Points3D:colors", "Image:buffer", "TextLog:text"} <= columns
 
 
+def test_planner_images_are_block_averaged_to_128_px() -> None:
+    img = np.zeros((256, 256))
+    img[100:104, 40:44] = 1.0  # a 4x4 spot -> a 2x2 spot
+    small = pal.image_u8(img)
+    assert small.shape == (128, 128) and small.dtype == np.uint8
+    assert small[50:52, 20:22].min() == 255 and small.sum() == 4 * 255
+    assert pal.image_u8(img, None).shape == (256, 256)
+    assert pal.image_u8(np.full((64, 64), 2.0)).max() == 255  # clipped to [0, 1]
+
+
 # ---- errors a user can cause --------------------------------------------------------------
 
 

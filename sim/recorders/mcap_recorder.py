@@ -237,8 +237,10 @@ class McapRecorder:
         chunk_bytes: int = 256 * 1024,
         flush_sim_s: float = 5.0,
         flush_wall_s: float = 1.0,
+        image_max_px: int | None = pal.IMAGE_MAX_PX,
     ) -> None:
         self.path = Path(path)
+        self._image_max_px = image_max_px
         self._flush_sim_s = float(flush_sim_s)
         self._flush_wall_s = float(flush_wall_s)
         try:
@@ -363,7 +365,7 @@ class McapRecorder:
         self._write(T_STATE, t, json.dumps(team_state(frame), separators=(",", ":")).encode())
         for topic, img in ((T_IMG_IN, frame.input_image), (T_IMG_OUT, frame.output_image)):
             if img is not None:
-                self._write(topic, t, _raw_image(t, img))
+                self._write(topic, t, _raw_image(t, img, self._image_max_px))
         for text in frame.events:
             if str(text) not in self._logged_events:  # already sent through log_event: once is enough
                 self._log(t, str(text), Log.WARNING)
@@ -465,9 +467,9 @@ def team_state(f: PlanFrame) -> dict[str, Any]:
     }
 
 
-def _raw_image(t: float, img: np.ndarray) -> bytes:
-    """(H, W) floats in [0, 1] as a mono8 foxglove.RawImage."""
-    u8 = pal.image_u8(img)  # (H, W)
+def _raw_image(t: float, img: np.ndarray, max_px: int | None) -> bytes:
+    """(H, W) floats in [0, 1] as a mono8 foxglove.RawImage (block-averaged to <= max_px)."""
+    u8 = pal.image_u8(img, max_px)  # (H', W')
     msg = RawImage(frame_id="planner", width=u8.shape[1], height=u8.shape[0], encoding="mono8", step=u8.shape[1])
     msg.data = u8.tobytes()
     msg.timestamp.FromNanoseconds(_ns(t))

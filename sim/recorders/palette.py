@@ -85,6 +85,39 @@ def marker_size(half_extent: np.ndarray) -> float:
     return float(np.clip(np.max(half_extent) / 30.0, 1.5, 12.0))
 
 
-def image_u8(img: np.ndarray) -> np.ndarray:
-    """(H, W) floats in [0, 1] -> (H, W) uint8: 4x smaller than float32 and what viewers expect."""
-    return np.rint(np.clip(np.asarray(img, dtype=np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
+IMAGE_MAX_PX = 128  # planner images are recorded at most this many pixels per side
+
+
+_recent_images: list[tuple[object, int | None, np.ndarray]] = []  # (input, max_px, output), newest last
+
+
+def image_u8(img: np.ndarray, max_px: int | None = IMAGE_MAX_PX) -> np.ndarray:
+    """(H, W) floats in [0, 1] -> (H', W') uint8, block-averaged down to <= max_px per side.
+
+    Why: 4x smaller than float32 and what viewers expect; and two 256 px images per
+    planning tick would be 150 MB and ~3 s of recorder time per 600 s patrol, while 128 px
+    shows the same blobs. max_px=None keeps the full resolution. Both recorders convert
+    the same two images of a tick, so the last few results are reused (the cache holds the
+    input arrays themselves, so an identity match cannot be a recycled id).
+    """
+    for src, px, out in _recent_images:
+        if src is img and px == max_px:
+            return out
+    a = np.asarray(img)  # (H, W), any float dtype
+    if max_px is not None and max(a.shape) > max_px:
+        f = -(-max(a.shape) // max_px)  # ceil: integer block size
+        h, w = (a.shape[0] // f) * f, (a.shape[1] // f) * f
+        # Rows first (contiguous f-row groups), then columns: ~20x faster than .mean(axis=(1, 3)).
+        blocks = a[:h, :w].reshape(h // f, f, w)  # (H/f, f, W)
+        rows = blocks[:, 0, :].astype(np.float32)  # (H/f, W)
+        for i in range(1, f):
+            rows += blocks[:, i, :]
+        cols = rows.reshape(h // f, w // f, f)  # (H/f, W/f, f)
+        acc = cols[:, :, 0].copy()  # (H/f, W/f)
+        for j in range(1, f):
+            acc += cols[:, :, j]
+        a = acc * np.float32(1.0 / (f * f))
+    out = (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    _recent_images.append((img, max_px, out))
+    del _recent_images[:-4]
+    return out

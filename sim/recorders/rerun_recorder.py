@@ -182,8 +182,10 @@ class RerunRecorder:
         flush_sim_s: float = 5.0,
         flush_wall_s: float = 1.0,
         recording_id: str | None = None,
+        image_max_px: int | None = pal.IMAGE_MAX_PX,
     ) -> None:
         self.path = Path(path)
+        self._image_max_px = image_max_px
         self._flush_sim_s = float(flush_sim_s)
         self._flush_wall_s = float(flush_wall_s)
         self._rec = rr.RecordingStream(app_id, recording_id=recording_id)
@@ -343,7 +345,7 @@ class RerunRecorder:
                 self._n_images += 1
                 b.img_t[ent].append(t)
                 b.img_tick[ent].append(self._tick)
-                b.img[ent].append(pal.image_u8(img))
+                b.img[ent].append(pal.image_u8(img, self._image_max_px))
         for text in frame.events:
             if str(text) not in self._logged_events:  # already sent through log_event: once is enough
                 self._buffer_event(t, str(text), "WARN")
