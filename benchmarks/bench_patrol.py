@@ -7,6 +7,7 @@ building the world, loading the planner, opening the recorders).
 
     .venv/bin/python benchmarks/bench_patrol.py                 # ConvAE (refined), 600 s
     .venv/bin/python benchmarks/bench_patrol.py --planner expert --duration 120
+    .venv/bin/python benchmarks/bench_patrol.py --planner seed  # MST seed only: the loop without planner cost
 
 Not a test: timings depend on the machine and on whatever else runs on it.
 """
@@ -26,10 +27,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sim.patrol import InputError, PatrolConfig, run_patrol  # noqa: E402
 
 
+class _SeedPlanner:
+    """MST-seed relays only (no optimization, no CNN): isolates the cost of everything but planning."""
+
+    def plan_detailed(self, task_xy, power_dbm: float = 21.0, max_relays: int | None = None):  # noqa: ANN001
+        from controllers.planner import Plan, allocate_relays
+        from controllers.expert import mst_seed
+        from sim.radio import ChannelModel
+
+        ch = ChannelModel(power_dbm)
+        need = len(mst_seed(task_xy, ch))
+        relays = allocate_relays(task_xy, ch, need if max_relays is None else min(need, max_relays))
+        return Plan(relays, need)
+
+
 def main() -> int:
     """Run one benchmark patrol and print the breakdown."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--planner", choices=("convae", "expert"), default="convae")
+    p.add_argument("--planner", choices=("convae", "expert", "seed"), default="convae")
     p.add_argument("--raw", action="store_true")
     p.add_argument("--duration", type=float, default=600.0)
     p.add_argument("--sim-dt", type=float, default=PatrolConfig.sim_dt)
@@ -38,11 +53,12 @@ def main() -> int:
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         out = a.out or Path(tmp)
+        planner = _SeedPlanner() if a.planner == "seed" else None
         cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, sim_dt=a.sim_dt,
                       ctrl_dt=a.ctrl_dt, out_dir=out, name="bench", progress=False)
         t0 = time.perf_counter()
         try:
-            res = run_patrol(cfg)
+            res = run_patrol(cfg, planner=planner)
         except InputError as exc:
             print(f"bench_patrol: {exc}", file=sys.stderr)
             return 2

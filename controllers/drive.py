@@ -73,9 +73,9 @@ def limit_lateral(v: np.ndarray, omega: np.ndarray, v_meas: np.ndarray, cfg: Dri
     """
     a = cfg.max_lat_accel
     w_cap = a / np.maximum(np.abs(v_meas), 1e-6)
-    omega = np.clip(omega, -w_cap, w_cap)
+    omega = np.minimum(np.maximum(omega, -w_cap), w_cap)
     v_cap = a / np.maximum(np.abs(omega), 1e-6)
-    return np.clip(v, -v_cap, v_cap), omega
+    return np.minimum(np.maximum(v, -v_cap), v_cap), omega
 
 
 def track(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal_xy: np.ndarray,
@@ -90,29 +90,29 @@ def track(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal_xy: np.ndarr
     - a moving carrot (task robots on a route): the goal runs `standoff` metres ahead of the
       robot's timed reference point at `speed_ref`; speed = speed_ref + k_along · (distance -
       standoff), so the robot settles on its reference point.
+    Written with few, whole-array NumPy calls: it runs for every robot 20 times per simulated second.
     """
-    xy = np.asarray(xy, dtype=float)
-    r = xy.shape[0]
-    speed_ref = np.zeros(r) if speed_ref is None else np.broadcast_to(np.asarray(speed_ref, float), (r,))
-    standoff = np.zeros(r) if standoff is None else np.broadcast_to(np.asarray(standoff, float), (r,))
-    delta = np.asarray(goal_xy, dtype=float) - xy  # (R, 2)
-    dist = np.hypot(delta[:, 0], delta[:, 1])  # (R,)
-    heading_err = wrap_angle(np.arctan2(delta[:, 1], delta[:, 0]) - yaw)  # (R,)
+    delta = goal_xy - xy  # (R, 2)
+    dist = np.sqrt(np.einsum("rd,rd->r", delta, delta))  # (R,)
+    heading_err = np.arctan2(delta[:, 1], delta[:, 0]) - yaw
+    heading_err = (heading_err + np.pi) % (2.0 * np.pi) - np.pi  # (R,) wrapped
 
-    moving = speed_ref > 0
-    v_des = np.where(moving, speed_ref + cfg.k_along * (dist - standoff), cfg.k_dist * dist)
-    v_des = np.clip(v_des, 0.0, cfg.max_speed)
+    if speed_ref is None:
+        v_des = cfg.k_dist * dist
+        arrived = dist < cfg.arrive_tol
+    else:
+        moving = speed_ref > 0
+        v_des = np.where(moving, speed_ref + cfg.k_along * (dist - standoff), cfg.k_dist * dist)
+        arrived = ~moving & (dist < cfg.arrive_tol)
     # slow down for heading error: full speed straight ahead, zero beyond turn_in_place
-    align = np.clip(np.cos(heading_err * (np.pi / 2) / cfg.turn_in_place), 0.0, 1.0)
-    v_des = np.where(np.abs(heading_err) < cfg.turn_in_place, v_des * align, 0.0)
-    omega = np.clip(cfg.k_heading * heading_err, -cfg.max_yaw_rate, cfg.max_yaw_rate)
-
-    arrived = (~moving) & (dist < cfg.arrive_tol)
-    v_des = np.where(arrived, 0.0, v_des)
-    omega = np.where(arrived, 0.0, omega)
+    align = np.cos(np.minimum(np.abs(heading_err) * (0.5 * np.pi / cfg.turn_in_place), 0.5 * np.pi))
+    v_des = np.minimum(np.maximum(v_des, 0.0), cfg.max_speed) * align
+    v_des[arrived] = 0.0
+    omega = np.minimum(np.maximum(cfg.k_heading * heading_err, -cfg.max_yaw_rate), cfg.max_yaw_rate)
+    omega[arrived] = 0.0
 
     step = cfg.max_accel * dt  # speed change allowed this tick, relative to what was measured
-    v_cmd = np.clip(v_des, v_meas - step, v_meas + step)
+    v_cmd = np.minimum(np.maximum(v_des, v_meas - step), v_meas + step)
     v_cmd, omega = limit_lateral(v_cmd, omega, v_meas, cfg)
     return DriveCommand(v=v_cmd, omega=omega, wheel=unicycle_to_wheels(v_cmd, omega, cfg))
 

@@ -30,7 +30,7 @@ from controllers.drive import DriveConfig, brake, track
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import open_recorders
-from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power
+from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, laplacian
 from sim.world.routes import PATROL_SPEED, RouteSet, carrots, due_positions, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, PARK_XY, ROBOT_XML, SceneConfig, World, build_world
 
@@ -56,7 +56,7 @@ class PatrolConfig:
     assert_connected: bool = False
     failures: tuple[tuple[int, float], ...] = ()  # (relay id, time s)
     sim_dt: float = 0.01  # s, physics timestep
-    ctrl_dt: float = 0.05  # s, drive control period (20 Hz)
+    ctrl_dt: float = 0.1  # s, drive control period (10 Hz; tests/test_drive.py checks the law at this rate)
     plan_dt: float = 0.5  # s, planning period (2 Hz, paper §V-D)
     record_dt: float = 0.1  # s, pose recording period
     task_speed: float = PATROL_SPEED  # m/s along the route
@@ -155,18 +155,18 @@ def _ratio(a: float, b: float, what: str) -> int:
     return int(k)
 
 
-def links_of(xy: np.ndarray, channel: ChannelModel) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs `(E, 2)` with rate > 0 and their rates `(E,)` (upper triangle of A)."""
+def team_links(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.ndarray, np.ndarray]:
+    """λ2 of the team `(T, 2)`, its links `(E, 2)` (index pairs with rate > 0) and their rates `(E,)`.
+
+    One adjacency A (Eq. 3) serves both: λ2 is the second smallest eigenvalue of
+    L = diag(A 1) - A, the links are the nonzero upper triangle of A.
+    """
+    if len(xy) < 2:
+        return 1.0, np.zeros((0, 2), dtype=int), np.zeros(0)
     a = adjacency(xy, channel)
+    lam = float(np.linalg.eigvalsh(laplacian(a))[1])
     i, j = np.nonzero(np.triu(a, k=1) > 0.0)
-    return np.stack([i, j], axis=1).astype(int), a[i, j]
-
-
-def measured_lambda2(task_xy: np.ndarray, relay_xy: np.ndarray, active: np.ndarray,
-                     channel: ChannelModel) -> float:
-    """λ2 of the measured team: task robots `(N, 2)` plus active relays."""
-    team = np.vstack([task_xy, relay_xy[active]])
-    return algebraic_connectivity(team, channel) if len(team) >= 2 else 1.0
+    return lam, np.stack([i, j], axis=1).astype(int), a[i, j]
 
 
 def park_positions(n_relay: int) -> np.ndarray:
@@ -227,10 +227,9 @@ class _PatrolLoop:
         tp = time.perf_counter()
         task_xy, relay_xy = self.world.task_xy(), self.world.relay_xy()
         active = self.hl.active.copy()  # relays serving the network now (before replanning)
-        lam = measured_lambda2(task_xy, relay_xy, active, self.channel)
-        mask = np.concatenate([np.ones(n, bool), active])  # (N + M,)
-        links, rates = links_of(np.vstack([task_xy, relay_xy])[mask], self.channel)
-        links = np.flatnonzero(mask)[links] if len(links) else links.reshape(0, 2)  # into [task; all relays]
+        mask = np.concatenate([np.ones(n, bool), active])  # (N + M,) task + active relays
+        lam, links, rates = team_links(np.vstack([task_xy, relay_xy])[mask], self.channel)
+        links = np.flatnonzero(mask)[links]  # (E, 2) indices into [task; all relays]
         result = self.first if self.first is not None else self.hl.tick(t, task_xy, relay_xy)
         self.first = None
         self.timing.planning += time.perf_counter() - tp

@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 
 from controllers.drive import DriveConfig, brake, track, unicycle_to_wheels, wrap_angle
+from sim.patrol import PatrolConfig
 from sim.world.routes import carrots, default_routes, due_positions
 from sim.world.scene import build_world
 
 CFG = DriveConfig()
-CTRL_DT = 0.05
+CTRL_DT = PatrolConfig().ctrl_dt  # the rate the patrol runs the law at
 
 
 def _random_state(rng: np.random.Generator, r: int) -> tuple[np.ndarray, ...]:

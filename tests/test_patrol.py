@@ -150,6 +150,25 @@ def test_targets_are_clipped_into_the_drivable_box() -> None:
     np.testing.assert_allclose(start, res.target_xy)
 
 
+def test_team_links_match_the_radio_model() -> None:
+    """λ2 and links from one adjacency agree with sim.radio; indices survive masking out relays."""
+    from sim.radio import adjacency, algebraic_connectivity
+
+    rng = np.random.default_rng(4)
+    task, relay = rng.uniform(-150, 150, (4, 2)), rng.uniform(-150, 150, (3, 2))
+    active = np.array([True, False, True])
+    mask = np.concatenate([np.ones(4, bool), active])
+    team = np.vstack([task, relay])[mask]
+    ch = ChannelModel(21.0)
+    lam, links, rates = patrol.team_links(team, ch)
+    assert lam == pytest.approx(algebraic_connectivity(team, ch), abs=1e-12)
+    a = adjacency(team, ch)
+    assert len(links) == int(np.sum(np.triu(a, 1) > 0))
+    np.testing.assert_allclose(rates, a[links[:, 0], links[:, 1]])
+    full = np.flatnonzero(mask)[links]
+    assert 5 not in full  # relay 1 (index 4 + 1) is inactive
+
+
 # ---- the command --------------------------------------------------------------------------
 
 def test_expert_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
