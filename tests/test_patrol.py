@@ -236,3 +236,14 @@ def test_missing_weights_exit_2_from_the_shell(tmp_path: Path) -> None:
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr
+
+
+def test_world_imports_nothing_from_controllers() -> None:
+    """Data flows one way: sim/world/* is the ground the controllers stand on, never the reverse."""
+    import ast
+
+    for path in (REPO / "sim" / "world").glob("*.py"):
+        tree = ast.parse(path.read_text())
+        names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+        names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+        assert not [m for m in names if m.split(".")[0] == "controllers"], path.name
