@@ -131,7 +131,8 @@ class HighLevelController:
             events.append(f"relays {np.flatnonzero(fresh & hold).tolist()} hold their posts until the new plan is in place")
         done = released & ~hold
         if done.any() and self.holding[done].any():
-            events.append(f"relays {np.flatnonzero(done & self.holding).tolist()} released (new plan in place)")
+            why = "new plan in place" if settled else f"held {self.cfg.hold_timeout:g} s"
+            events.append(f"relays {np.flatnonzero(done & self.holding).tolist()} released ({why})")
         return hold
 
     def _finish(self, plan: PlanLike, targets: np.ndarray, target_relay: np.ndarray, ms: float,
