@@ -31,6 +31,7 @@ class ExtractConfig:
     abs_threshold: float = 0.05  # ... and this absolute value (an all-dark image has no relays)
     lloyd_iters: int = 8
     support: float = 0.1  # pixels dimmer than this fraction of the peak do not pull relays
+    max_peaks: int = 64  # a noisy image (an untrained net) must not turn into hundreds of relays
     prune: bool = True
 
 
@@ -44,7 +45,7 @@ def find_peaks(img: np.ndarray, cfg: ExtractConfig = ExtractConfig()) -> tuple[n
         smooth >= max(cfg.rel_threshold * top, cfg.abs_threshold))
     rc = np.argwhere(is_peak)
     vals = smooth[is_peak]
-    order = np.argsort(-vals, kind="stable")
+    order = np.argsort(-vals, kind="stable")[: cfg.max_peaks]
     return rc[order], vals[order]
 
 

@@ -12,6 +12,7 @@ import numpy as np
 METERS_PER_PX = 1.25
 SIGMA_M = 6.4
 SIZE_MULTIPLE = 64  # the ConvAE halves the image 6 times
+TAIL_CUTOFF = 1e-3  # blob values below this (beyond ~3.7 σ) are exactly 0
 
 
 def usable_half_extent(size_px: int) -> float:
@@ -53,8 +54,10 @@ def render(xy: np.ndarray, size_px: int) -> np.ndarray:
     inv = np.float32(-0.5 / SIGMA_M**2)
     gx = np.exp(inv * (c[None, None, :] - xy[..., 0:1]) ** 2)  # (B, K, W)
     gy = np.exp(inv * (c[::-1][None, None, :] - xy[..., 1:2]) ** 2)  # (B, K, H), row 0 is +y
-    gx = np.nan_to_num(gx, nan=0.0)
-    gy = np.nan_to_num(gy, nan=0.0)
+    # Far tails underflow to subnormal floats, which slow every later multiply (the net's
+    # backward pass ran ~6x slower on them); the paper's 8-bit images hold 0 there anyway.
+    gx = np.where(gx > TAIL_CUTOFF, gx, 0.0).astype(np.float32)  # also maps NaN padding to 0
+    gy = np.where(gy > TAIL_CUTOFF, gy, 0.0).astype(np.float32)
     img = np.einsum("bkh,bkw->bkhw", gy, gx).max(axis=1) if xy.shape[1] else np.zeros(
         (len(xy), size_px, size_px), np.float32)
     return img[0] if single else img

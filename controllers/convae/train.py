@@ -13,9 +13,15 @@ minutes (atomic) and `--resume`. Runs under `torchrun --nproc_per_node K` as DDP
 
 from __future__ import annotations
 
+import os
+
+# OpenMP threads that spin at barriers collapse when another process takes a core: on
+# 2 shared cores a step went from 0.25 s to 2.7 s. Sleeping waits keep the 0.25 s.
+# (Must be set before torch loads its OpenMP runtime.)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import argparse
 import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -137,6 +143,7 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
         raise ValueError(f"cannot write to run folder {run}: {exc.strerror}") from None
     ckpt_path = run / "last.pt"
     torch.manual_seed(cfg.seed)
+    torch.set_flush_denormal(True)  # subnormal activations would slow the CPU kernels
     ds = load(data)
     reach = float(np.nanmax(np.abs(np.concatenate([ds.task_xy, ds.relay_xy], axis=1))))
     if reach > usable_half_extent(cfg.image_size) + 1e-6:
@@ -195,7 +202,8 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
         loss.backward()
         opt.step()
         step += 1
-        loss_ema = float(loss) if loss_ema is None else 0.98 * loss_ema + 0.02 * float(loss)
+        loss_now = float(loss.detach())
+        loss_ema = loss_now if loss_ema is None else 0.98 * loss_ema + 0.02 * loss_now
         bar.update(1)
         bar.set_postfix(loss=f"{loss_ema:.2e}", lr=f"{group['lr']:.1e}", refresh=False)
         now = time.perf_counter()

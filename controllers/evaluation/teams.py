@@ -1,0 +1,231 @@
+"""Held-out team sets: the 2-6 test set (paper Fig. 6) and 8/12-agent generalization (Fig. 8).
+
+Each case is one task team with the expert's relays from the data set (hybrid expert,
+MST seed); the CNN is run raw and with `refine=True`, and all three are scored at 0 dBm.
+Per-case results are cached in chunks (`<cache>/<set>/<model sha>-<code sha>/chunk_*.npz`,
+written atomically), so an interrupted run continues where it stopped and a changed
+model or pipeline never reuses stale numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from controllers.convae.dataset import TeamDataset, generate, load, write_atomic
+from controllers.evaluation import paper
+from controllers.evaluation.common import (LoadedModel, ensure_dir, figure_path, score, source_fingerprint)
+from controllers.evaluation.config import DatasetSpec, EvalConfig, TeamSetConfig
+from controllers.evaluation.plots import (SnapshotPanel, diff_hist_counts, histograms, image_extent,
+                                          power_hist_counts, snapshot_grid, snapshot_title)
+from controllers.evaluation.snapshots import plan_background
+from controllers.expert import optimize
+from sim.radio import CONNECTED_TOL
+
+VARIANTS = ("cnn", "refine")  # raw ConvAE pipeline, and with the planner's expert refinement
+VARIANT_LABEL = {"cnn": "CNN", "refine": "CNN + refine"}
+
+
+def ensure_dataset(spec: DatasetSpec, cfg: EvalConfig) -> tuple[Path, TeamDataset]:
+    """Generate (or finish) the data set of `spec` under the data root, then load it."""
+    path = cfg.data_root / spec.name
+    try:
+        generate(path, spec.generate_config(), workers=cfg.workers, progress=cfg.progress)
+    except ValueError as exc:  # a folder made with other arguments, or an unwritable one
+        from controllers.evaluation.common import EvalError
+
+        raise EvalError(str(exc)) from None
+    return path, load(path)
+
+
+def team(ds: TeamDataset, row: int) -> tuple[np.ndarray, np.ndarray]:
+    """(task_xy (N, 2), expert relay_xy (M, 2)) of one data set row, padding removed."""
+    return ds.task_xy[row, : ds.n_task[row]], ds.relay_xy[row, : ds.n_relay[row]]
+
+
+def evaluate_chunk(model: LoadedModel, ds: TeamDataset, rows: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-case arrays `(C,)` for data set rows `rows`: expert, CNN and CNN + refine scores."""
+    out: dict[str, list] = {k: [] for k in ("expert_relays", "expert_lambda2", "expert_power")}
+    for v in VARIANTS:
+        out.update({f"{v}_relays": [], f"{v}_lambda2": [], f"{v}_power": []})
+    out["cnn_seconds"] = []
+    for r in rows:
+        task_xy, expert_xy = team(ds, int(r))
+        raw, refined, seconds = model.planner.plan_both(task_xy)
+        for key, relays in (("expert", expert_xy), ("cnn", raw.relay_xy), ("refine", refined.relay_xy)):
+            s = score(task_xy, relays)
+            out[f"{key}_relays"].append(s.n_relay)
+            out[f"{key}_lambda2"].append(s.lambda2)
+            out[f"{key}_power"].append(s.power_dbm)
+        out["cnn_seconds"].append(seconds)
+    arrays = {k: np.asarray(v, np.int64 if k.endswith("_relays") else np.float64) for k, v in out.items()}
+    arrays["index"] = ds.index[rows]
+    arrays["n_task"] = ds.n_task[rows]
+    return arrays
+
+
+def cache_dir(cfg: EvalConfig, spec: DatasetSpec, model: LoadedModel) -> Path:
+    """Where per-case results of this data set, model and pipeline code live."""
+    return cfg.cache_root / spec.name / f"{model.info['sha256'][:12]}-{source_fingerprint()}"
+
+
+def evaluate_set(cfg: EvalConfig, spec: DatasetSpec, ts: TeamSetConfig, model: LoadedModel
+                 ) -> tuple[dict[str, np.ndarray], dict]:
+    """All per-case arrays `(S,)` of one data set (cached chunks reused), and where they came from."""
+    path, ds = ensure_dataset(spec, cfg)
+    cache = ensure_dir(cache_dir(cfg, spec, model))
+    meta = {"data": str(path), "model": model.info, "code": source_fingerprint(), "chunk": ts.chunk}
+    (cache / "meta.json").write_text(json.dumps(meta, indent=1))
+    chunks = [np.arange(lo, min(lo + ts.chunk, len(ds))) for lo in range(0, len(ds), ts.chunk)]
+    parts: list[dict | None] = []
+    for k, rows in enumerate(chunks):
+        f = cache / f"chunk_{k:05d}.npz"
+        part = dict(np.load(f)) if f.exists() else None
+        parts.append(part if part is not None and np.array_equal(part["index"], ds.index[rows]) else None)
+    done = sum(len(rows) for rows, p in zip(chunks, parts) if p is not None)
+    bar = tqdm(total=len(ds), initial=done, unit="team", disable=not cfg.progress, smoothing=0.05,
+               desc=f"{spec.name}: expert vs CNN")
+    t0 = time.perf_counter()
+    for k, rows in enumerate(chunks):
+        if parts[k] is None:
+            parts[k] = evaluate_chunk(model, ds, rows)
+            write_atomic(cache / f"chunk_{k:05d}.npz", parts[k])
+            bar.update(len(rows))
+    bar.close()
+    arrays = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]} if parts else {}
+    source = {"name": spec.name, "path": str(path), "cases": len(ds), "seed": spec.seed,
+              "task_agents": list(spec.task_agents), "image_size": spec.image_size,
+              "cache": str(cache), "cached_cases": done, "seconds_this_run": time.perf_counter() - t0}
+    return arrays, source
+
+
+def variant_stats(a: dict[str, np.ndarray], v: str, diff_range: tuple[int, int]) -> dict:
+    """The paper's numbers for one variant over cases `a` (arrays `(S,)`), with histograms.
+
+    Connected = power to connect is 0 dBm (λ2 > 5e-4 at 0 dBm). The relay difference and
+    λ2 ratio are taken, like the paper's Fig. 6b, over the cases connected at 0 dBm.
+    """
+    power, n = a[f"{v}_power"], len(a[f"{v}_power"])
+    conn = power == 0.0
+    finite = np.isfinite(power)
+    diff = a[f"{v}_relays"][conn] - a["expert_relays"][conn]
+    ratio = a[f"{v}_lambda2"][conn] / np.maximum(a["expert_lambda2"][conn], CONNECTED_TOL)
+    counts, over = power_hist_counts(power, paper.POWER_BINS_DBM)
+    values, dcounts = diff_hist_counts(diff, *diff_range)
+    nan = float("nan")
+    return {
+        "cases": n, "connected_at_0dBm": int(conn.sum()), "fraction_connected": float(conn.mean()) if n else nan,
+        "never_connected": int((~finite).sum()),
+        "power_mean_dbm": float(power[finite].mean()) if finite.any() else nan,
+        "power_std_dbm": float(power[finite].std()) if finite.any() else nan,
+        "power_max_dbm": float(power[finite].max()) if finite.any() else nan,
+        "relay_diff_mean": float(diff.mean()) if len(diff) else nan,
+        "relay_diff_std": float(diff.std()) if len(diff) else nan,
+        "relays_mean": float(a[f"{v}_relays"].mean()) if n else nan,
+        "lambda2_ratio_median": float(np.median(ratio)) if len(ratio) else nan,
+        "lambda2_ratio_mean": float(ratio.mean()) if len(ratio) else nan,
+        "lambda2_ratio_p10": float(np.percentile(ratio, 10)) if len(ratio) else nan,
+        "fraction_lambda2_at_least_expert": float((ratio >= 1.0).mean()) if len(ratio) else nan,
+        "power_hist": {"edges": paper.POWER_BINS_DBM, "counts": counts, "above_or_never": over},
+        "relay_diff_hist": {"values": values, "counts": dcounts},
+    }
+
+
+def expert_stats(a: dict[str, np.ndarray]) -> dict:
+    """Sanity of the reference: the expert must be connected at 0 dBm in every case."""
+    return {"cases": len(a["expert_power"]), "connected_at_0dBm": int((a["expert_power"] == 0.0).sum()),
+            "power_max_dbm": float(a["expert_power"].max()) if len(a["expert_power"]) else float("nan"),
+            "relays_mean": float(a["expert_relays"].mean()) if len(a["expert_relays"]) else float("nan"),
+            "lambda2_median": float(np.median(a["expert_lambda2"])) if len(a["expert_lambda2"]) else float("nan")}
+
+
+def summarize(a: dict[str, np.ndarray], diff_range: tuple[int, int]) -> dict:
+    """Whole-set and per-team-size statistics of expert and both CNN variants."""
+    by_size = {}
+    for n in np.unique(a["n_task"]):
+        sel = {k: v[a["n_task"] == n] for k, v in a.items()}
+        by_size[int(n)] = {"expert": expert_stats(sel), **{v: variant_stats(sel, v, diff_range) for v in VARIANTS}}
+    return {"expert": expert_stats(a), **{v: variant_stats(a, v, diff_range) for v in VARIANTS},
+            "by_size": by_size, "cnn_seconds_median": float(np.median(a["cnn_seconds"])) if len(a["cnn_seconds"]) else None}
+
+
+def draw_histograms(cfg: EvalConfig, suite: str, a: dict[str, np.ndarray], diff_range: tuple[int, int],
+                    title: str) -> str:
+    """The Fig. 6/8 histograms of both variants; returns the figure's path relative to the output folder."""
+    conn = {v: a[f"{v}_power"] == 0.0 for v in VARIANTS}
+    path, rel = figure_path(cfg.out, suite, cfg.mode, "histograms")
+    histograms({VARIANT_LABEL[v]: a[f"{v}_power"] for v in VARIANTS},
+               {VARIANT_LABEL[v]: (a[f"{v}_relays"] - a["expert_relays"])[conn[v]] for v in VARIANTS},
+               paper.POWER_BINS_DBM, diff_range, path, title)
+    return rel
+
+
+def run_testset(cfg: EvalConfig, model: LoadedModel) -> dict:
+    """The 2-6 test set suite (paper Fig. 6); returns its record."""
+    spec = cfg.testset.sets[0]
+    a, source = evaluate_set(cfg, spec, cfg.testset, model)
+    rng = paper.RELAY_DIFF_RANGE["testset"]
+    rel = draw_histograms(cfg, "testset", a, rng, f"{source['cases']} test teams of "
+                          f"{spec.task_agents[0]}-{spec.task_agents[1]} task agents ({spec.name})")
+    return {"data": [source], "stats": summarize(a, rng), "figures": [rel]}
+
+
+def example_panels(cfg: EvalConfig, model: LoadedModel, examples: list[tuple[str, np.ndarray, np.ndarray, dict | None]]
+                   ) -> list[tuple[SnapshotPanel, dict]]:
+    """Panels (and their numbers) for example teams: (label, task (N, 2), expert relays or None, paper values)."""
+    out = []
+    for label, task_xy, expert_xy, printed in examples:
+        seconds = 0.0
+        if expert_xy is None:  # the paper's teams: solve them with the generalization expert (hybrid, MST seed)
+            t0 = time.perf_counter()
+            expert_xy = optimize(task_xy, None, method="hybrid").relay_xy
+            seconds = time.perf_counter() - t0
+        raw = model.planner.plan_detailed(task_xy, 0.0)  # refine is off by default
+        e, c = score(task_xy, expert_xy), score(task_xy, raw.relay_xy)
+        bg, extent = plan_background(raw, task_xy)
+        note = ""
+        if printed:
+            note = (f"paper: {snapshot_title((printed['opt_lambda2'], 0.0), (printed['cnn_lambda2'], 0.0))}, "
+                    f"relays {printed['opt_relays']} | {printed['cnn_relays']}")
+        panel = SnapshotPanel(f"{label} ({len(task_xy)} task agents)", task_xy, expert_xy, raw.relay_xy, bg, extent,
+                              snapshot_title((e.lambda2, e.power_dbm), (c.lambda2, c.power_dbm)), note)
+        out.append((panel, {"label": label, "task_agents": len(task_xy), "expert": e.as_dict(), "cnn": c.as_dict(),
+                            "expert_seconds": seconds, "paper": printed}))
+    return out
+
+
+def run_generalization(cfg: EvalConfig, model: LoadedModel) -> dict:
+    """8- and 12-agent teams with the model trained on 2-6 (paper Figs. 8, 9); returns its record."""
+    ts = cfg.generalization
+    rng = paper.RELAY_DIFF_RANGE["generalization"]
+    per_set, sources, arrays = {}, [], []
+    examples = []
+    for spec in ts.sets:
+        a, source = evaluate_set(cfg, spec, ts, model)
+        sources.append(source)
+        arrays.append(a)
+        per_set[spec.name] = summarize(a, rng)
+        per_set[spec.name]["paper_cases"] = paper.GENERALIZATION_CASES.get(spec.task_agents[0])
+        if ts.examples and source["cases"]:
+            path, ds = cfg.data_root / spec.name, load(cfg.data_root / spec.name)
+            task_xy, expert_xy = team(ds, 0)
+            examples.append((f"{spec.name} case 0", task_xy, expert_xy, None))
+    both = {k: np.concatenate([a[k] for a in arrays]) for k in arrays[0]}
+    names = " + ".join(f"{s['cases']} × {s['task_agents'][0]}" for s in sources)
+    figures = [draw_histograms(cfg, "generalization", both, rng, f"generalization: {names} task agents")]
+    example_rows = []
+    if ts.examples:
+        paper_ex = [(name, np.asarray(ex["task_xy"], float), None,
+                     {k: v for k, v in ex.items() if k != "task_xy"}) for name, ex in paper.GENERALIZATION_EXAMPLES.items()]
+        drawn = example_panels(cfg, model, paper_ex + examples)
+        path, rel = figure_path(cfg.out, "generalization", cfg.mode, "examples")
+        snapshot_grid([p for p, _ in drawn], path, 160.0, ncols=2,
+                      suptitle="generalization examples (320 m windows); title: method (λ2, power to connect in dBm)")
+        figures.append(rel)
+        example_rows = [r for _, r in drawn]
+    return {"data": sources, "stats": {"all": summarize(both, rng), **per_set}, "examples": example_rows,
+            "figures": figures}

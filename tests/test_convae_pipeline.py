@@ -1,0 +1,232 @@
+"""Images, data set generation, extraction, training and the planner API."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from controllers.convae import dataset as dsmod
+from controllers.convae.extract import extract_relays, find_peaks
+from controllers.convae.images import METERS_PER_PX, SIGMA_M, pixel_to_world, render, size_for_extent, usable_half_extent
+from controllers.convae.model import ConvAE, ConvAEConfig, load_model, save_model
+from controllers.convae.train import DIHEDRAL, TrainConfig, batch_images, train
+from controllers.planner import ConvAEPlanner, ExpertPlanner, allocate_relays
+from sim.radio import ChannelModel, connected
+
+CH = ChannelModel()
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+def test_render_blob_matches_closed_form():
+    img = render(np.array([[0.0, 0.0]]), 128)
+    assert img.shape == (128, 128) and img.max() <= 1.0
+    # pixel centres next to the origin are ±0.625 m away in x and y
+    assert img[63, 63] == pytest.approx(np.exp(-(2 * 0.625**2) / (2 * SIGMA_M**2)), rel=1e-5)
+    # a blob at (+10 m, +20 m) peaks right of centre and above it (row index decreases with y)
+    r, c = np.unravel_index(render(np.array([[10.0, 20.0]]), 128).argmax(), (128, 128))
+    np.testing.assert_allclose(pixel_to_world(r, c, 128), [10.0, 20.0], atol=METERS_PER_PX)
+
+
+def test_render_batch_with_padding_equals_single():
+    a, b = np.array([[0.0, 0.0], [30.0, -5.0]]), np.array([[-12.0, 40.0]])
+    batch = np.full((2, 2, 2), np.nan)
+    batch[0], batch[1, :1] = a, b
+    imgs = render(batch, 128)
+    np.testing.assert_allclose(imgs[0], render(a, 128), atol=1e-6)
+    np.testing.assert_allclose(imgs[1], render(b, 128), atol=1e-6)
+    assert render(np.full((1, 3, 2), np.nan), 128).max() == 0.0
+
+
+def test_sizes():
+    assert usable_half_extent(256) == pytest.approx(153.6)
+    assert size_for_extent(50.0) == 128 and size_for_extent(100.0) == 192 and size_for_extent(153.6) == 256
+
+
+def test_dihedral_group():
+    assert len({tuple(np.round(g, 6).ravel()) for g in DIHEDRAL}) == 8
+    for g in DIHEDRAL:
+        np.testing.assert_allclose(g @ g.T, np.eye(2), atol=1e-12)
+
+
+def test_extraction_recovers_expert_relays():
+    rng = np.random.default_rng(0)
+    cfg = dsmod.GenerateConfig(samples=12, image_size=128)
+    ok = 0
+    for i in range(12):
+        s = dsmod.make_sample(0, i, cfg)
+        rel = extract_relays(render(s["relay"], 128), s["task"], CH)
+        ok += connected(np.vstack([s["task"], rel]), CH)
+    assert ok >= 11
+    assert len(find_peaks(np.zeros((128, 128)))[0]) == 0
+
+
+def test_dataset_resume_equals_uninterrupted(tmp_path):
+    """A generation killed mid-run and restarted gives the same shards as one run."""
+    args = ["-m", "controllers.convae.dataset", "generate", "--samples", "60", "--shard-size", "10",
+            "--image-size", "128", "--workers", "1", "--seed", "7"]
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    subprocess.run([PY, *args, "--out", str(full)], check=True, cwd=ROOT, capture_output=True)
+    proc = subprocess.Popen([PY, *args, "--out", str(killed)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list(killed.glob("shard_*.npz"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    n_before = len(list(killed.glob("shard_*.npz")))
+    assert 0 < n_before
+    subprocess.run([PY, *args, "--out", str(killed)], check=True, cwd=ROOT, capture_output=True)
+    a, b = dsmod.load(full), dsmod.load(killed)
+    assert len(a) == len(b) == 60
+    np.testing.assert_array_equal(a.task_xy, b.task_xy)
+    np.testing.assert_array_equal(a.relay_xy, b.relay_xy)
+    assert not list(killed.glob("*.tmp*"))
+    # every stored team needs a relay, fits the image, and its expert relays connect it
+    assert (a.n_relay > 0).all() and np.nanmax(np.abs(a.task_xy)) <= usable_half_extent(128)
+    for i in range(0, 60, 7):
+        team = np.vstack([a.task_xy[i, : a.n_task[i]], a.relay_xy[i, : a.n_relay[i]]])
+        assert connected(team, CH)
+
+
+def test_dataset_refuses_other_arguments(tmp_path):
+    cfg = dsmod.GenerateConfig(samples=4, shard_size=2, image_size=128)
+    dsmod.generate(tmp_path, cfg, workers=1, progress=False)
+    with pytest.raises(ValueError, match="other arguments"):
+        dsmod.generate(tmp_path, dsmod.GenerateConfig(samples=4, shard_size=2, image_size=128, seed=3), workers=1,
+                       progress=False)
+    # extending the same data set is allowed and keeps finished shards
+    dsmod.generate(tmp_path, dsmod.GenerateConfig(samples=6, shard_size=2, image_size=128), workers=1, progress=False)
+    assert len(dsmod.load(tmp_path)) == 6
+    assert json.loads((tmp_path / "manifest.json").read_text())["samples"] == 6
+
+
+def test_dataset_cli_errors(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    r = subprocess.run([PY, "-m", "controllers.convae.dataset", "generate", "--samples", "2", "--out", str(ro / "x")],
+                       cwd=ROOT, capture_output=True, text=True)
+    if os.geteuid() != 0:  # root can write anywhere
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and "cannot write" in r.stderr
+    r = subprocess.run([PY, "-m", "controllers.convae.dataset", "generate", "--samples", "2", "--image-size", "100",
+                        "--out", str(tmp_path / "y")], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().startswith("error:") and "Traceback" not in r.stderr
+
+
+def test_dataset_on_local_ray(tmp_path):
+    pytest.importorskip("ray")
+    cfg = dsmod.GenerateConfig(samples=6, shard_size=3, image_size=128, seed=5)
+    dsmod.generate(tmp_path / "ray", cfg, use_ray=True, progress=False)
+    dsmod.generate(tmp_path / "local", cfg, workers=1, progress=False)
+    np.testing.assert_array_equal(dsmod.load(tmp_path / "ray").relay_xy, dsmod.load(tmp_path / "local").relay_xy)
+
+
+def test_model_is_fully_convolutional_and_paper_sized():
+    paper = ConvAE(ConvAEConfig(width=128, skip=False))
+    assert sum(p.numel() for p in paper.parameters()) == 4_212_097
+    net = ConvAE(ConvAEConfig(width=8))
+    for s in (64, 128, 192):
+        assert net(torch.zeros(1, 1, s, s)).shape == (1, 1, s, s)
+
+
+def test_model_file_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="retrain"):
+        load_model(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="corrupt"):
+        ConvAEPlanner.load(bad)
+    save_model(tmp_path / "ok.pt", ConvAE(ConvAEConfig(width=8)), {"note": "x"})
+    model, meta = load_model(tmp_path / "ok.pt")
+    assert meta == {"note": "x"} and model.cfg.width == 8
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    dsmod.generate(out, dsmod.GenerateConfig(samples=40, shard_size=20, image_size=128, seed=11), workers=1,
+                   progress=False)
+    return out
+
+
+def test_training_runs_resumes_and_exports(tiny_data, tmp_path):
+    cfg = TrainConfig(width=8, batch=4, epochs=0.5, eval_every=2, bf16="off", warmup_steps=2)
+    run = tmp_path / "run"
+    train(tiny_data, run, cfg, progress=False, max_minutes=0.0)  # stops after one step: a pause
+    first = torch.load(run / "last.pt", weights_only=False)["step"]
+    assert first == 1
+    with pytest.raises(ValueError, match="--resume"):
+        train(tiny_data, run, cfg, progress=False)
+    final = train(tiny_data, run, cfg, resume=True, export=tmp_path / "export.pt", progress=False)
+    ck = torch.load(run / "last.pt", weights_only=False)
+    assert ck["step"] == 5  # ceil(0.5 * 39 / 4): the resumed run finished the planned steps
+    model, meta = load_model(tmp_path / "export.pt")
+    assert meta["steps"] == 5 and meta["history"][-1]["val_mse"] > 0
+    assert final.exists()
+
+
+def test_batch_images_augmentation_preserves_pairs(tiny_data):
+    ds = dsmod.load(tiny_data)
+    rng = np.random.default_rng(0)
+    x, y = batch_images(ds, np.arange(4), 128, rng)
+    assert x.shape == y.shape == (4, 1, 128, 128)
+    # the augmented relay image is still the expert's answer for the augmented task image: λ2 is unchanged
+    x0, y0 = batch_images(ds, np.arange(4), 128, None)
+    np.testing.assert_allclose(x.sum((1, 2, 3)), x0.sum((1, 2, 3)), rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_torchrun_ddp_tiny(tiny_data, tmp_path):
+    r = subprocess.run(["torchrun", "--nproc_per_node", "2", "-m", "controllers.convae.train", "--data",
+                        str(tiny_data), "--run", str(tmp_path / "ddp"), "--width", "8", "--batch", "2",
+                        "--epochs", "0.2", "--bf16", "off"], cwd=ROOT, capture_output=True, text=True,
+                       env={**os.environ, "PATH": str(Path(PY).parent) + os.pathsep + os.environ["PATH"]})
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "ddp" / "model.pt").exists()
+
+
+def _tiny_planner(tmp_path, refine):
+    save_model(tmp_path / "m.pt", ConvAE(ConvAEConfig(width=8)), {"train_config": {"image_size": 128}})
+    return ConvAEPlanner.load(tmp_path / "m.pt", refine=refine)
+
+
+def test_refine_connects_at_any_power(tmp_path):
+    """Even an untrained net is connected with refine=True, at the requested power."""
+    planner = _tiny_planner(tmp_path, refine=True)
+    rng = np.random.default_rng(1)
+    for power in (0.0, 21.0):
+        ch = ChannelModel(power)
+        for _ in range(3):
+            task = rng.uniform(-2, 2, (4, 2)) * ch.cutoff_distance
+            relay = planner.plan(task, power_dbm=power)
+            assert connected(np.vstack([task, relay]), ch)
+
+
+def test_planner_handles_wide_teams_and_bad_input(tmp_path):
+    planner = _tiny_planner(tmp_path, refine=False)
+    wide = np.array([[-150.0, 0.0], [150.0, 0.0]])  # wider than a 128-px (160 m) image
+    plan = planner.plan_detailed(wide, 0.0)
+    assert plan.input_image.shape == (256, 256)
+    assert planner.plan(np.array([[5.0, 5.0]])).shape[1] == 2
+    for bad in (np.zeros((0, 2)), np.array([[np.nan, 0.0]])):
+        with pytest.raises(ValueError):
+            planner.plan(bad)
+    with pytest.raises(ValueError, match="range"):
+        planner.plan(wide, power_dbm=99.0)
+
+
+def test_expert_planner_caps_relays():
+    task = np.array([[0.0, 0.0], [120.0, 0.0]])
+    full = ExpertPlanner().plan_detailed(task, 0.0)
+    capped = ExpertPlanner().plan_detailed(task, 0.0, max_relays=2)
+    assert full.connected and len(full.relay_xy) == full.relays_needed == 4
+    assert len(capped.relay_xy) == 2 and capped.relays_needed == 4 and not capped.connected
+    assert len(allocate_relays(task, CH, 1)) == 1
