@@ -137,7 +137,7 @@ def load_planner(path: Path | None) -> LoadedModel:
 
 
 def machine_info() -> dict:
-    """CPU, cores and library versions: timings mean nothing without them."""
+    """CPU, cores, library versions and the load when the run ended: timings mean nothing without them."""
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -153,7 +153,7 @@ def machine_info() -> dict:
         commit = ""
     return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
             "numpy": np.__version__, "python": platform.python_version(), "platform": platform.platform(),
-            "git_commit": commit}
+            "git_commit": commit, "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
 
 def source_fingerprint() -> str:

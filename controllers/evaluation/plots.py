@@ -98,7 +98,7 @@ def sweep_plot(x_label: str, series: dict[str, dict[str, np.ndarray]], paper: di
     `paper[method]` holds (x, λ2) points printed in the paper.
     """
     colours = {"opt.": GREEN, "CNN": BLUE, "CNN + refine": PURPLE}
-    fig, axes = plt.subplots(3, 1, figsize=(6.0, 7.0), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=(8.0, 7.0), sharex=True, layout="constrained")
     for name, s in series.items():
         order = np.argsort(s["x"])
         c = colours.get(name)
@@ -118,11 +118,11 @@ def sweep_plot(x_label: str, series: dict[str, dict[str, np.ndarray]], paper: di
     axes[1].yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     axes[2].set_ylabel("power to connect (dBm)")
     axes[2].set_xlabel(x_label)
-    axes[0].legend(fontsize=7, ncol=2)
+    axes[0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     for ax in axes:
         ax.grid(alpha=0.3)
     axes[0].set_title(title, fontsize=10)
-    fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -163,7 +163,8 @@ def histograms(power: dict[str, np.ndarray], diff: dict[str, np.ndarray], edges:
     a.set_yscale("log")
     a.axvline(0.0, color="k", lw=0.6, ls=":")
     a.text(0.05, 0.97, "default power (0 dBm)", transform=a.get_xaxis_transform(), fontsize=7, va="top")
-    a.set_xticks(np.arange(0, edges[-1] + 0.01, 2.0))
+    ticks = list(np.arange(0, edges[-1] + 0.01, 2.0))
+    a.set_xticks(ticks + [edges[-1] + 0.5], [f"{t:g}" for t in ticks] + [f">{edges[-1]:g}"])
     a.set_xlabel("transmit power to connect, $P_T$ (dBm)")
     a.set_ylabel("fraction of test cases")
     a.legend(fontsize=7)
@@ -193,7 +194,7 @@ def timing_plot(ours: dict[str, dict[str, np.ndarray]], paper: dict[str, dict[in
     `ours[name]` holds arrays "x", "median", "p25", "p75"; `paper[name]` maps total -> (mean, error).
     """
     colours = {"CNN": RED, "CNN + refine": PURPLE, "opt. (SDP, 20 it.)": BLUE, "opt. (hybrid, full)": GREEN}
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, ax = plt.subplots(figsize=(9.0, 4.4), layout="constrained")
     for name, s in ours.items():
         c = colours.get(name)
         ax.errorbar(s["x"], s["median"], yerr=[s["median"] - s["p25"], s["p75"] - s["median"]], color=c, lw=1.8,
@@ -208,9 +209,8 @@ def timing_plot(ours: dict[str, dict[str, np.ndarray]], paper: dict[str, dict[in
     ax.set_xlabel("total agents (task + relay)")
     ax.set_ylabel("computation time (s)")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -56,7 +56,8 @@ def run_block(rec: dict) -> list[str]:
     lines = [f"- **Command:** `{rec['command']}` (mode `{rec['mode']}`; started {rec['started']}, "
              f"{_num(rec['seconds'], '.0f')} s wall)",
              f"- **Machine:** {m['cpu']}, {m['cores']} cores; torch {m['torch']} ({m['torch_threads']} threads), "
-             f"numpy {m['numpy']}, Python {m['python']}; git {m.get('git_commit') or DASH}"]
+             f"numpy {m['numpy']}, Python {m['python']}; git {m.get('git_commit') or DASH}; load average "
+             f"{'/'.join(f'{x:.1f}' for x in m['load_average']) if m.get('load_average') else DASH} (1/5/15 min, at the end)"]
     train = (f"trained {_num(mod.get('training_minutes'), '.0f')} min, {mod.get('steps') or DASH} steps, "
              f"{mod.get('samples_seen') or DASH} samples seen on `{mod.get('train_data') or DASH}` "
              f"({mod.get('samples_in_data') or DASH} teams); {mod.get('image_size')} px, width {mod.get('width')}, "
@@ -188,8 +189,9 @@ def section_timing(rec: dict) -> list[str]:
                      "/".join(map(str, r["sdp_iterations"])) or DASH, _t(r.get("opt. (hybrid, full)")), speed])
     out = [f"Seconds per team: ours median [25th–75th percentile] over {rec['repeats']} teams per size, the paper "
            f"mean ± error bar. opt. (SDP) = Eq. 4 from the MST seed, at most {rec['sdp_iters']} iterations, as the "
-           "paper timed it; hybrid = our quasi-Newton + SDP expert run to convergence. cvxpy builds each SDP "
-           f"shape once (median {_num(rec.get('sdp_build_seconds_median'), '.2f')} s, excluded: warmed up before timing).",
+           "paper timed it; hybrid = our quasi-Newton + SDP expert run to convergence. Before each team a warm-up "
+           "call (one SDP step, which includes cvxpy's problem build when the team shape is new; median "
+           f"{_num(rec.get('warmup_seconds_median'), '.2f')} s) and one CNN plan are run and not counted.",
            ""]
     out += _table(["total agents", "teams (task agents)", "paper CNN", "ours CNN", "ours CNN + refine",
                    "paper opt. (20 it.)", "ours opt. SDP (20 it.)", "SDP steps", "ours opt. hybrid", "SDP / CNN"],

@@ -57,9 +57,10 @@ def evaluate_snapshot(model: LoadedModel, task_xy: np.ndarray) -> tuple[dict, np
     expert_xy, expert_s, iters = expert_sdp(task_xy)
     raw, refined, cnn_s = model.planner.plan_both(task_xy)
     row = {
-        "expert": {**score(task_xy, expert_xy).as_dict(), "seconds": expert_s, "iterations": iters},
-        "cnn": {**score(task_xy, raw.relay_xy).as_dict(), "seconds": cnn_s},
-        "refine": score(task_xy, refined.relay_xy).as_dict(),
+        "expert": {**score(task_xy, expert_xy).as_dict(), "seconds": expert_s, "iterations": iters,
+                   "relay_xy": expert_xy},
+        "cnn": {**score(task_xy, raw.relay_xy).as_dict(), "seconds": cnn_s, "relay_xy": raw.relay_xy},
+        "refine": {**score(task_xy, refined.relay_xy).as_dict(), "relay_xy": refined.relay_xy},
     }
     return row, expert_xy, raw, refined
 

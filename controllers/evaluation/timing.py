@@ -5,8 +5,8 @@ agents + MST relays equal the wanted total. On each team, in turn and in one pro
 the CNN pipeline (`plan`: render, infer, extract), the CNN with `refine=True`, the
 expert as the paper timed it (SDP of Eq. 4 from the MST seed, at most 20 iterations) and
 our hybrid expert run to convergence. Before timing, every SDP problem shape and image
-size is warmed up once (cvxpy builds a problem per team shape; that build is reported
-separately, not in the per-call times).
+size is warmed up just before (cvxpy builds a problem per team shape; that build is
+reported separately, not in the per-call times).
 """
 
 from __future__ import annotations
@@ -62,13 +62,13 @@ def run_timing(cfg: EvalConfig, model: LoadedModel) -> dict:
     }
     flat = [(total, x) for total, v in teams.items() for x in v]
     build: list[float] = []
-    for _, x in tqdm(flat, desc="timing: warm-up", unit="team", disable=not cfg.progress):
-        build.append(_timed(lambda: optimize(x, None, REFERENCE, ExpertConfig(max_iters=1), "sdp"))[0])
-        planner.forget()
-        planner.plan(x, 0.0)
     times: dict[str, dict[int, list[float]]] = {m: {t: [] for t in tc.totals} for m in METHODS}
     iters: dict[int, list[int]] = {t: [] for t in tc.totals}
     for total, x in tqdm(flat, desc="timing: CNN vs expert", unit="team", disable=not cfg.progress):
+        # warm-up right before timing (cvxpy's per-shape problem cache is bounded): SDP shape, image size
+        build.append(_timed(lambda: optimize(x, None, REFERENCE, ExpertConfig(max_iters=1), "sdp"))[0])
+        planner.forget()
+        planner.plan(x, 0.0)
         for m in METHODS:
             planner.forget()  # no inference reused between methods: each times its whole pipeline
             seconds, res = _timed(lambda: calls[m](x))
@@ -93,7 +93,7 @@ def run_timing(cfg: EvalConfig, model: LoadedModel) -> dict:
     path, rel = figure_path(cfg.out, "timing", cfg.mode, "computation_time")
     timing_plot(ours, {"CNN": paper.TIMING_CNN, "opt.": paper.TIMING_OPT}, path,
                 f"computation time, {tc.repeats} teams per size (error bars: 25th-75th percentile)")
-    return {"rows": rows, "missing_totals": missing, "sdp_build_seconds_median": float(np.median(build)) if build else None,
+    return {"rows": rows, "missing_totals": missing, "warmup_seconds_median": float(np.median(build)) if build else None,
             "repeats": tc.repeats, "sdp_iters": tc.sdp_iters, "figures": [rel]}
 
 
