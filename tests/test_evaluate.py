@@ -136,7 +136,8 @@ def test_timing_teams_have_the_wanted_total(tiny_run):
 
 def test_rerun_continues_from_cache_and_keeps_other_sections(tiny_run):
     cfg = tiny_run
-    cache = next((cfg.cache_root / "t").iterdir())
+    (made,) = (cfg.cache_root / "t").iterdir()
+    (cache,) = made.iterdir()
     chunks = sorted(cache.glob("chunk_*.npz"))
     assert len(chunks) == 2  # 6 cases in chunks of 4
     before = record(cfg, "testset")["stats"]
@@ -195,3 +196,19 @@ def test_timing_teams_draw_exact_totals():
     ch = ChannelModel(0.0)
     for total, ts in teams.items():
         assert len(ts) == 2 and all(len(t) + len(mst_seed(t, ch)) == total for t in ts)
+
+
+@pytest.mark.slow  # spawns two processes that each import torch (~25 s on the shared 2-core box)
+def test_worker_processes_give_the_same_numbers(tiny_run):
+    serial = record(tiny_run, "testset")["stats"]
+    cfg = replace(tiny_run, workers=2, cache_root=tiny_run.cache_root.parent / "cache_workers")
+    threads = torch.get_num_threads()
+    try:
+        run(["testset"], cfg)
+    finally:
+        torch.set_num_threads(threads)
+    rec = record(cfg, "testset")
+    assert rec["data"][0]["cached_cases"] == 0
+    for v in ("cnn", "refine"):
+        for key in ("power_hist", "relay_diff_hist", "connected_at_0dBm", "relays_mean"):
+            assert rec["stats"][v][key] == serial[v][key]

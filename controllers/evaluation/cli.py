@@ -65,7 +65,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--out", type=Path, default=Path("docs"), help="output folder (default docs)")
     ap.add_argument("--data-root", type=Path, default=Path("data"), help="where test sets live (default data)")
     ap.add_argument("--cache", type=Path, default=Path("data/eval"), help="per-case result cache (default data/eval)")
-    ap.add_argument("--workers", type=int, default=1, help="processes for generating missing data sets (default 1)")
+    ap.add_argument("--workers", type=int, default=1, help="processes for generating data sets and evaluating cases (default 1)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: a shared 2-core machine runs one thread several times faster)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -57,6 +57,7 @@ class LoadedModel:
     """A ConvAE planner plus what the report says about the weights it runs."""
 
     planner: "EvalPlanner"
+    path: Path  # the weights file
     info: dict  # path, sha256, training summary
 
 
@@ -133,7 +134,7 @@ def load_planner(path: Path | None) -> LoadedModel:
         planner = EvalPlanner.load(path)
     except (FileNotFoundError, ValueError) as exc:
         raise EvalError(str(exc)) from None
-    return LoadedModel(planner, model_summary(path, planner.meta, asdict(planner.model.cfg)))
+    return LoadedModel(planner, path, model_summary(path, planner.meta, asdict(planner.model.cfg)))
 
 
 def machine_info() -> dict:

@@ -80,7 +80,7 @@ class EvalConfig:
     model: Path | None = None  # None: the shipped weights (controllers.planner.DEFAULT_WEIGHTS)
     data_root: Path = Path("data")
     cache_root: Path = Path("data/eval")  # per-case results, resumable
-    workers: int = 1  # data set generation processes
+    workers: int = 1  # processes for data set generation and per-case evaluation
     threads: int = 1  # torch threads: on 2 shared cores one thread is several times faster than two
     progress: bool = True
     command: str = ""  # what produced the run, recorded in the report

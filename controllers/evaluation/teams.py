@@ -2,7 +2,7 @@
 
 Each case is one task team with the expert's relays from the data set (hybrid expert,
 MST seed); the CNN is run raw and with `refine=True`, and all three are scored at 0 dBm.
-Per-case results are cached in chunks (`<cache>/<set>/<model sha>-<code sha>/chunk_*.npz`,
+Per-case results are cached in chunks (`<cache>/<set>/<how it was made>/<model sha>-<code sha>/chunk_*.npz`,
 written atomically), so an interrupted run continues where it stopped and a changed
 model or pipeline never reuses stale numbers.
 """
@@ -10,15 +10,20 @@ model or pipeline never reuses stale numbers.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from controllers.convae.dataset import TeamDataset, generate, load, write_atomic
 from controllers.evaluation import paper
-from controllers.evaluation.common import (LoadedModel, ensure_dir, figure_path, score, source_fingerprint)
+from controllers.evaluation.common import (EvalPlanner, LoadedModel, ensure_dir, figure_path, load_planner, score,
+                                           source_fingerprint)
 from controllers.evaluation.config import DatasetSpec, EvalConfig, TeamSetConfig
 from controllers.evaluation.plots import (SnapshotPanel, diff_hist_counts, histograms, image_extent,
                                           power_hist_counts, snapshot_grid, snapshot_title)
@@ -47,15 +52,13 @@ def team(ds: TeamDataset, row: int) -> tuple[np.ndarray, np.ndarray]:
     return ds.task_xy[row, : ds.n_task[row]], ds.relay_xy[row, : ds.n_relay[row]]
 
 
-def evaluate_chunk(model: LoadedModel, ds: TeamDataset, rows: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-case arrays `(C,)` for data set rows `rows`: expert, CNN and CNN + refine scores."""
-    out: dict[str, list] = {k: [] for k in ("expert_relays", "expert_lambda2", "expert_power")}
-    for v in VARIANTS:
-        out.update({f"{v}_relays": [], f"{v}_lambda2": [], f"{v}_power": []})
+def evaluate_chunk(planner: EvalPlanner, part: TeamDataset) -> dict[str, np.ndarray]:
+    """Per-case arrays `(C,)` for the rows of `part`: expert, CNN and CNN + refine scores."""
+    out: dict[str, list] = {f"{k}_{q}": [] for k in ("expert", *VARIANTS) for q in ("relays", "lambda2", "power")}
     out["cnn_seconds"] = []
-    for r in rows:
-        task_xy, expert_xy = team(ds, int(r))
-        raw, refined, seconds = model.planner.plan_both(task_xy)
+    for r in range(len(part)):
+        task_xy, expert_xy = team(part, r)
+        raw, refined, seconds = planner.plan_both(task_xy)
         for key, relays in (("expert", expert_xy), ("cnn", raw.relay_xy), ("refine", refined.relay_xy)):
             s = score(task_xy, relays)
             out[f"{key}_relays"].append(s.n_relay)
@@ -63,14 +66,51 @@ def evaluate_chunk(model: LoadedModel, ds: TeamDataset, rows: np.ndarray) -> dic
             out[f"{key}_power"].append(s.power_dbm)
         out["cnn_seconds"].append(seconds)
     arrays = {k: np.asarray(v, np.int64 if k.endswith("_relays") else np.float64) for k, v in out.items()}
-    arrays["index"] = ds.index[rows]
-    arrays["n_task"] = ds.n_task[rows]
+    arrays["index"] = part.index
+    arrays["n_task"] = part.n_task
     return arrays
+
+
+_WORKER: dict[str, EvalPlanner] = {}  # the planner of a worker process
+
+
+def _init_worker(model_path: str, threads: int) -> None:
+    torch.set_num_threads(threads)
+    _WORKER["planner"] = load_planner(Path(model_path)).planner
+
+
+def _evaluate_in_worker(k: int, part: TeamDataset) -> tuple[int, dict[str, np.ndarray]]:
+    return k, evaluate_chunk(_WORKER["planner"], part)
+
+
+def evaluated_chunks(cfg: EvalConfig, model: LoadedModel, todo: list[tuple[int, TeamDataset]]
+                     ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    """(chunk number, arrays) for every chunk in `todo`, in this process or in `cfg.workers` processes.
+
+    Workers are spawned (not forked: a fork after torch's OpenMP started can hang) and
+    each loads the model once; results come back in completion order.
+    """
+    if cfg.workers <= 1 or len(todo) <= 1:
+        for k, part in todo:
+            yield k, evaluate_chunk(model.planner, part)
+        return
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(min(cfg.workers, len(todo)), mp_context=ctx, initializer=_init_worker,
+                             initargs=(str(model.path), cfg.threads)) as pool:
+        futures = [pool.submit(_evaluate_in_worker, k, part) for k, part in todo]
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
 
 
 def cache_dir(cfg: EvalConfig, spec: DatasetSpec, model: LoadedModel) -> Path:
     """Where per-case results of this data set, model and pipeline code live."""
-    return cfg.cache_root / spec.name / f"{model.info['sha256'][:12]}-{source_fingerprint()}"
+    made = f"seed{spec.seed}-agents{spec.task_agents[0]}-{spec.task_agents[1]}-px{spec.image_size}"
+    return cfg.cache_root / spec.name / made / f"{model.info['sha256'][:12]}-{source_fingerprint()}"
 
 
 def evaluate_set(cfg: EvalConfig, spec: DatasetSpec, ts: TeamSetConfig, model: LoadedModel
@@ -90,11 +130,11 @@ def evaluate_set(cfg: EvalConfig, spec: DatasetSpec, ts: TeamSetConfig, model: L
     bar = tqdm(total=len(ds), initial=done, unit="team", disable=not cfg.progress, smoothing=0.05,
                desc=f"{spec.name}: expert vs CNN")
     t0 = time.perf_counter()
-    for k, rows in enumerate(chunks):
-        if parts[k] is None:
-            parts[k] = evaluate_chunk(model, ds, rows)
-            write_atomic(cache / f"chunk_{k:05d}.npz", parts[k])
-            bar.update(len(rows))
+    todo = [(k, ds.subset(rows)) for k, rows in enumerate(chunks) if parts[k] is None]
+    for k, arrays in evaluated_chunks(cfg, model, todo):
+        parts[k] = arrays
+        write_atomic(cache / f"chunk_{k:05d}.npz", arrays)
+        bar.update(len(arrays["index"]))
     bar.close()
     arrays = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]} if parts else {}
     source = {"name": spec.name, "path": str(path), "cases": len(ds), "seed": spec.seed,
