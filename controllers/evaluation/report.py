@@ -117,7 +117,8 @@ def section_testset(rec: dict) -> list[str]:
     out = _table(["metric", "paper", "ours: CNN", "ours: CNN + refine"], rows)
     out += ["", f"Expert (reference, from the data set): connected at 0 dBm in {_pct(e['connected_at_0dBm'], e['cases'])}"
             f" cases, {_num(e['relays_mean'], '.2f')} relays on average. CNN pipeline: "
-            f"{_num(st.get('cnn_seconds_median'), '.3f')} s per team (median, during this run).", ""]
+            f"{_num(st.get('cnn_seconds_median'), '.3f')} s per team (median, timed when each case was evaluated; "
+            "the timing suite measures it properly).", ""]
     out += ["By task team size:", ""] + _by_size_table(st["by_size"])
     out += ["", "Histogram counts behind the figure (power bins in dBm; the last column counts cases above "
             f"{paper.POWER_BINS_DBM[-1]:g} dBm or never connected):", ""] + _power_hist_table(st)

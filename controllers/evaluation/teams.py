@@ -22,11 +22,11 @@ from tqdm import tqdm
 
 from controllers.convae.dataset import TeamDataset, generate, load, write_atomic
 from controllers.evaluation import paper
-from controllers.evaluation.common import (EvalPlanner, LoadedModel, ensure_dir, figure_path, load_planner, score,
+from controllers.evaluation.common import (REFERENCE, EvalError, EvalPlanner, LoadedModel, ensure_dir, figure_path, load_planner, score,
                                            source_fingerprint)
 from controllers.evaluation.config import DatasetSpec, EvalConfig, TeamSetConfig
-from controllers.evaluation.plots import (SnapshotPanel, diff_hist_counts, histograms, image_extent,
-                                          power_hist_counts, snapshot_grid, snapshot_title)
+from controllers.evaluation.plots import (SnapshotPanel, diff_hist_counts, histograms, power_hist_counts,
+                                          snapshot_grid, snapshot_title)
 from controllers.evaluation.snapshots import plan_background
 from controllers.expert import optimize
 from sim.radio import CONNECTED_TOL
@@ -41,8 +41,6 @@ def ensure_dataset(spec: DatasetSpec, cfg: EvalConfig) -> tuple[Path, TeamDatase
     try:
         generate(path, spec.generate_config(), workers=cfg.workers, progress=cfg.progress)
     except ValueError as exc:  # a folder made with other arguments, or an unwritable one
-        from controllers.evaluation.common import EvalError
-
         raise EvalError(str(exc)) from None
     return path, load(path)
 
@@ -214,7 +212,7 @@ def run_testset(cfg: EvalConfig, model: LoadedModel) -> dict:
     return {"data": [source], "stats": summarize(a, rng), "figures": [rel]}
 
 
-def example_panels(cfg: EvalConfig, model: LoadedModel, examples: list[tuple[str, np.ndarray, np.ndarray, dict | None]]
+def example_panels(model: LoadedModel, examples: list[tuple[str, np.ndarray, np.ndarray, dict | None]]
                    ) -> list[tuple[SnapshotPanel, dict]]:
     """Panels (and their numbers) for example teams: (label, task (N, 2), expert relays or None, paper values)."""
     out = []
@@ -222,7 +220,7 @@ def example_panels(cfg: EvalConfig, model: LoadedModel, examples: list[tuple[str
         seconds = 0.0
         if expert_xy is None:  # the paper's teams: solve them with the generalization expert (hybrid, MST seed)
             t0 = time.perf_counter()
-            expert_xy = optimize(task_xy, None, method="hybrid").relay_xy
+            expert_xy = optimize(task_xy, None, REFERENCE, method="hybrid").relay_xy
             seconds = time.perf_counter() - t0
         raw = model.planner.plan_detailed(task_xy, 0.0)  # refine is off by default
         e, c = score(task_xy, expert_xy), score(task_xy, raw.relay_xy)
@@ -251,8 +249,7 @@ def run_generalization(cfg: EvalConfig, model: LoadedModel) -> dict:
         per_set[spec.name] = summarize(a, rng)
         per_set[spec.name]["paper_cases"] = paper.GENERALIZATION_CASES.get(spec.task_agents[0])
         if ts.examples and source["cases"]:
-            path, ds = cfg.data_root / spec.name, load(cfg.data_root / spec.name)
-            task_xy, expert_xy = team(ds, 0)
+            task_xy, expert_xy = team(load(cfg.data_root / spec.name), 0)
             examples.append((f"{spec.name} case 0", task_xy, expert_xy, None))
     both = {k: np.concatenate([a[k] for a in arrays]) for k in arrays[0]}
     names = " + ".join(f"{s['cases']} × {s['task_agents'][0]}" for s in sources)
@@ -261,7 +258,7 @@ def run_generalization(cfg: EvalConfig, model: LoadedModel) -> dict:
     if ts.examples:
         paper_ex = [(name, np.asarray(ex["task_xy"], float), None,
                      {k: v for k, v in ex.items() if k != "task_xy"}) for name, ex in paper.GENERALIZATION_EXAMPLES.items()]
-        drawn = example_panels(cfg, model, paper_ex + examples)
+        drawn = example_panels(model, paper_ex + examples)
         path, rel = figure_path(cfg.out, "generalization", cfg.mode, "examples")
         snapshot_grid([p for p, _ in drawn], path, 160.0, ncols=2,
                       suptitle="generalization examples (320 m windows); title: method (λ2, power to connect in dBm)")

@@ -47,6 +47,15 @@ def _timed(fn) -> tuple[float, object]:
     return time.perf_counter() - t0, out
 
 
+def _refined(planner, x: np.ndarray) -> np.ndarray:
+    """The CNN pipeline with the planner's expert refinement (connected at the requested power)."""
+    planner.refine = True
+    try:
+        return planner.plan(x, 0.0)
+    finally:
+        planner.refine = False
+
+
 def run_timing(cfg: EvalConfig, model: LoadedModel) -> dict:
     """Time every method on every drawn team; returns the suite's record."""
     tc = cfg.timing
@@ -96,11 +105,3 @@ def run_timing(cfg: EvalConfig, model: LoadedModel) -> dict:
     return {"rows": rows, "missing_totals": missing, "warmup_seconds_median": float(np.median(build)) if build else None,
             "repeats": tc.repeats, "sdp_iters": tc.sdp_iters, "figures": [rel]}
 
-
-def _refined(planner, x: np.ndarray) -> np.ndarray:
-    """The CNN pipeline with the planner's expert refinement (connected at the requested power)."""
-    planner.refine = True
-    try:
-        return planner.plan(x, 0.0)
-    finally:
-        planner.refine = False
