@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from controllers.convae.extract import ExtractConfig, extract_relays
+from controllers.convae.extract import ExtractConfig, extract_relays, prune
 from controllers.convae.images import render, size_for_extent
 from controllers.convae.model import ConvAE, load_model
 from controllers.expert import ExpertConfig, mst_seed, optimize
@@ -116,10 +116,15 @@ class ConvAEPlanner:
     """The ConvAE pipeline: render, infer, extract (paper §III), optionally refine."""
 
     def __init__(self, model: ConvAE, meta: dict | None = None, refine: bool = False,
-                 extract: ExtractConfig = ExtractConfig(), refine_iters: int = 30) -> None:
+                 extract: ExtractConfig = ExtractConfig(), refine_iters: int = 30,
+                 margin_db: float | None = None) -> None:
         self.model = model.eval()
         self.meta = meta or {}
         self.refine = refine
+        # Plan as if the radio were `margin_db` weaker: the team is drawn larger, so relays land
+        # closer together than the range needs and sub-metre placement errors still connect.
+        # Default: the margin stored with the weights (chosen on a validation set), else 0.
+        self.margin_db = float(self.meta.get("margin_db", 0.0) if margin_db is None else margin_db)
         self.extract = extract
         self.refine_config = ExpertConfig(max_iters=refine_iters, polish_iters=refine_iters // 2)
         self.min_size = int(self.meta.get("train_config", {}).get("image_size", 128))
@@ -143,7 +148,8 @@ class ConvAEPlanner:
         task_xy = _check_team(task_xy)
         channel = ChannelModel(check_power(power_dbm))
         centre, s = _team_frame(task_xy, power_dbm)
-        q = (task_xy - centre) * s  # model space: 0 dBm, centred
+        s *= 10.0 ** (self.margin_db / (10.0 * REFERENCE.decay))
+        q = (task_xy - centre) * s  # model space: 0 dBm (less the margin), centred
         size = size_for_extent(float(np.abs(q).max()), minimum=self.min_size)
         inp = render(q, size)
         out = self.infer(inp[None])[0]
@@ -157,16 +163,25 @@ class ConvAEPlanner:
         return _finish(task_xy, relays / s + centre, needed, channel, (inp, out))
 
     def _refine(self, q: np.ndarray, relays: np.ndarray, max_relays: int | None) -> np.ndarray:
-        """A few expert steps from the CNN's proposal; relays on the long gaps if it is disconnected."""
+        """A few expert steps from the CNN's proposal (model space, 0 dBm).
+
+        A disconnected proposal first gets relays on its remaining long gaps (so it is
+        connected by construction); after the ascent, relays the team no longer needs are
+        pruned, and the survivors get a few more steps.
+        """
         if len(q) + len(relays) < 2:
             return relays
         if not connected(np.vstack([q, relays]), REFERENCE):
             relays = fill_gaps(q, relays, REFERENCE)
-        if max_relays is not None and len(relays) > max_relays:
+        if len(relays) == 0 or (max_relays is not None and len(relays) > max_relays):
             return relays
-        if len(relays) == 0 or algebraic_connectivity(np.vstack([q, relays]), REFERENCE) < 1e-9:
+        if algebraic_connectivity(np.vstack([q, relays]), REFERENCE) < 1e-9:
             return relays
-        return optimize(q, relays, REFERENCE, self.refine_config, "hybrid").relay_xy
+        relays = optimize(q, relays, REFERENCE, self.refine_config, "gradient").relay_xy
+        kept = prune(q, relays, REFERENCE)
+        if 0 < len(kept) < len(relays):
+            kept = optimize(q, kept, REFERENCE, self.refine_config, "gradient").relay_xy
+        return kept if len(kept) < len(relays) else relays
 
 
 __all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]

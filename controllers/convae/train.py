@@ -128,8 +128,10 @@ def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, s
 
 
 def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export: Path | None = None,
-          max_minutes: float | None = None, progress: bool = True) -> Path:
+          max_minutes: float | None = None, progress: bool = True, threads: int | None = None) -> Path:
     """Train (or continue) a run; returns the path of the final model file."""
+    if threads:
+        torch.set_num_threads(threads)
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     rank = 0
     if distributed:
@@ -259,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bf16", choices=["auto", "on", "off"], default=d.bf16)
     ap.add_argument("--checkpoint-minutes", type=float, default=d.checkpoint_minutes)
     ap.add_argument("--eval-every", type=int, default=d.eval_every)
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads (default: all cores; 1 is as fast on 2 hyperthreads and robust to other load)")
     args = ap.parse_args(argv)
     cfg = TrainConfig(image_size=args.image_size, width=args.width, skip=args.topology == "skip", batch=args.batch,
                       lr=args.lr, epochs=args.epochs, budget_minutes=args.budget_minutes, augment=not args.no_augment, seed=args.seed, bf16=args.bf16,
@@ -266,7 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if cfg.image_size % 64 or cfg.image_size < 64:
             raise ValueError("--image-size must be a multiple of 64")
-        train(args.data, args.run, cfg, resume=args.resume, export=args.export, max_minutes=args.max_minutes)
+        train(args.data, args.run, cfg, resume=args.resume, export=args.export, max_minutes=args.max_minutes,
+              threads=args.threads)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
