@@ -63,6 +63,7 @@ class PatrolConfig:
     lookahead: float = 5.0  # m, carrot distance ahead of a task robot's due point
     drive: DriveConfig = DriveConfig()  # one robot model, so one set of limits for both teams
     progress: bool = True  # tqdm bar on stderr
+    torch_threads: int = 1  # CNN inference threads; see make_planner
     city_xml: Path = CITY_XML
     robot_xml: Path = ROBOT_XML
 
@@ -99,7 +100,8 @@ class PatrolResult:
     times: np.ndarray  # (T,) planning tick times, s
     lambda2: np.ndarray  # (T,) measured λ2 at each tick
     relays_in_use: np.ndarray  # (T,) K
-    relays_needed: np.ndarray  # (T,)
+    relays_needed: np.ndarray  # (T,) the planner's count before capping
+    relays_available: np.ndarray  # (T,) working relays at each tick
     task_xy: np.ndarray  # (S, N, 2) at every record tick
     relay_xy: np.ndarray  # (S, M, 2)
     timing: Timing
@@ -136,6 +138,12 @@ def make_planner(cfg: PatrolConfig) -> Planner:
     if cfg.planner == "expert":
         return ExpertPlanner()
     if cfg.planner == "convae":
+        # One thread: the loop is sequential and a 128-px image is small work. Measured on the
+        # shared 2-core box: 32 ms per inference with 1 thread, 456 ms with torch's default 2
+        # threads while another process kept both cores busy (spinning OpenMP workers).
+        import torch
+
+        torch.set_num_threads(max(1, cfg.torch_threads))
         try:
             if cfg.weights is not None:
                 return ConvAEPlanner.load(cfg.weights, refine=not cfg.raw)
@@ -194,6 +202,7 @@ class _PatrolLoop:
         self.lam: list[float] = []
         self.in_use: list[int] = []
         self.needed: list[int] = []
+        self.available: list[int] = []
         self.task_rec: list[np.ndarray] = []  # (N, 2) per record tick
         self.relay_rec: list[np.ndarray] = []  # (M, 2) per record tick
         self.events: list[tuple[float, str]] = []
@@ -238,6 +247,7 @@ class _PatrolLoop:
         self.lam.append(lam)
         self.in_use.append(len(result.target_xy))
         self.needed.append(result.relays_needed)
+        self.available.append(int(self.hl.available.sum()))
         frame = PlanFrame(
             t=t, tick=len(self.ticks) - 1, power_dbm=self.cfg.power_dbm, task_xy=task_xy, relay_xy=relay_xy,
             relay_active=active, target_xy=result.target_xy, links=links, link_rate=rates, lambda2=lam,
@@ -284,6 +294,7 @@ class _PatrolLoop:
         return PatrolResult(
             config=self.cfg, times=np.array(self.ticks), lambda2=np.array(self.lam),
             relays_in_use=np.array(self.in_use), relays_needed=np.array(self.needed),
+            relays_available=np.array(self.available),
             task_xy=np.array(self.task_rec).reshape(-1, n, 2), relay_xy=np.array(self.relay_rec).reshape(-1, m, 2),
             timing=self.timing, wall=wall, paths=paths, events=self.events, warnings=self.world.warnings(),
             min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1])
@@ -463,9 +474,9 @@ def summary(res: PatrolResult) -> str:
         f"{cfg.power_dbm:g} dBm (d_c {ChannelModel(cfg.power_dbm).cutoff_distance:.0f} m), {cfg.duration:g} s simulated",
         f"min λ2 {res.lambda2.min():.4g} at t = {res.times[i]:.1f} s; connected at "
         f"{100 * res.connected_share:.1f}% of {len(res.lambda2)} planning ticks",
-        f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}); "
-        f"planner wanted more than available at {int(np.sum(res.relays_needed > res.relays_in_use))} ticks "
-        f"(max needed {res.relays_needed.max()})",
+        f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
+        f"of {cfg.n_relay}; planner wanted more than were available at "
+        f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()})",
         f"real-time factor {res.real_time_factor:.1f}x ({res.wall:.1f} s wall for {cfg.duration:g} s); "
         f"physics {tm.physics:.1f} s, planning {tm.planning:.1f} s, recording {tm.recording:.1f} s, "
         f"control {tm.control:.1f} s; setup {tm.setup:.1f} s",
