@@ -46,6 +46,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--planner", choices=("convae", "expert", "seed"), default="convae")
     p.add_argument("--raw", action="store_true")
+    p.add_argument("--weights", type=Path, default=None, help="ConvAE weights (default: the shipped model)")
     p.add_argument("--duration", type=float, default=600.0)
     p.add_argument("--sim-dt", type=float, default=PatrolConfig.sim_dt)
     p.add_argument("--ctrl-dt", type=float, default=PatrolConfig.ctrl_dt)
@@ -54,7 +55,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         out = a.out or Path(tmp)
         planner = _SeedPlanner() if a.planner == "seed" else None
-        cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, sim_dt=a.sim_dt,
+        cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, weights=a.weights, sim_dt=a.sim_dt,
                       ctrl_dt=a.ctrl_dt, out_dir=out, name="bench", progress=False)
         t0 = time.perf_counter()
         try:
