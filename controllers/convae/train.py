@@ -22,9 +22,11 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
 import math
+import signal
+import threading
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +36,7 @@ from torch import nn
 
 from controllers.convae.dataset import TeamDataset, load
 from controllers.convae.images import render, usable_half_extent
-from controllers.convae.model import ConvAE, ConvAEConfig, save_model
+from controllers.convae.model import ConvAE, ConvAEConfig, load_model, save_model
 
 # the 8 symmetries of the square as 2x2 matrices acting on row vectors (x, y)
 DIHEDRAL = np.array([[[c * a, -s * b], [s * a, c * b]] for a, b in ((1, 1), (1, -1))
@@ -119,6 +121,10 @@ def validate(model: nn.Module, ds: TeamDataset, rows: np.ndarray, cfg: TrainConf
     return total / count
 
 
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: TrainConfig,
                      history: list[dict], rng: np.random.Generator, elapsed: float) -> None:
     tmp = path.with_suffix(".tmp")
@@ -128,7 +134,8 @@ def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, s
 
 
 def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export: Path | None = None,
-          max_minutes: float | None = None, progress: bool = True, threads: int | None = None) -> Path:
+          max_minutes: float | None = None, progress: bool = True, threads: int | None = None,
+          init: Path | None = None, budget_minutes: float | None = None) -> Path:
     """Train (or continue) a run; returns the path of the final model file."""
     if threads:
         torch.set_num_threads(threads)
@@ -156,7 +163,15 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
     model = ConvAE(ConvAEConfig(cfg.width, cfg.skip)).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, history, elapsed = 0, [], 0.0
+    init_from: dict | None = None
     rng = np.random.default_rng([cfg.seed, rank])
+    if init is not None and not (resume and ckpt_path.exists()):
+        start, start_meta = load_model(init)  # fine-tuning: same architecture, weights from a model file
+        if start.cfg != model.cfg:
+            raise ValueError(f"--init {init} is a {start.cfg}, this run trains a {model.cfg}")
+        model.load_state_dict(start.state_dict())
+        init_from = {"path": str(init), "samples_seen": start_meta.get("samples_seen"),
+                     "minutes": start_meta.get("minutes"), "data": start_meta.get("data")}
     if resume and ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         cfg = TrainConfig(**ck["cfg"])
@@ -164,6 +179,8 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
         opt.load_state_dict(ck["opt"])
         step, history, elapsed = ck["step"], ck["history"], ck["elapsed"]
         rng.bit_generator.state = ck["rng"]
+        if budget_minutes is not None:  # a resumed run may be given a new time budget
+            cfg = replace(cfg, budget_minutes=budget_minutes)
         if is_main:
             print(f"resumed {run} at step {step} ({elapsed / 60:.1f} min trained so far)")
     elif ckpt_path.exists() and not resume:
@@ -192,34 +209,45 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
                 frac = float(t)
         return frac
 
-    while done_fraction() < 1.0:
-        rows = train_rows[rng.integers(0, len(train_rows), cfg.batch)]
-        x, y = batch_images(ds, rows, cfg.image_size, rng if cfg.augment else None)
-        for group in opt.param_groups:
-            group["lr"] = lr_at(step, done_fraction(), cfg)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
-            pred = net(x.contiguous(memory_format=torch.channels_last))
-        loss = ((pred.float() - y) ** 2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        step += 1
-        loss_now = float(loss.detach())
-        loss_ema = loss_now if loss_ema is None else 0.98 * loss_ema + 0.02 * loss_now
-        bar.update(1)
-        bar.set_postfix(loss=f"{loss_ema:.2e}", lr=f"{group['lr']:.1e}", refresh=False)
-        now = time.perf_counter()
-        finishing = done_fraction() >= 1.0
-        if is_main and (step % cfg.eval_every == 0 or finishing):
-            history.append({"step": step, "samples": step * cfg.batch * world, "train_mse": loss_ema,
-                            "val_mse": validate(model, ds, val_rows, cfg, use_bf16),
-                            "minutes": (elapsed + now - t_start) / 60})
-            bar.write(f"step {step}: train {loss_ema:.3e} val {history[-1]['val_mse']:.3e}")
-        if is_main and (now - t_ckpt > cfg.checkpoint_minutes * 60 or finishing):
-            _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + now - t_start)
-            t_ckpt = now
-        if max_minutes is not None and now - t_start > max_minutes * 60:
-            break
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():
+        old_handler = signal.signal(signal.SIGTERM, _raise_interrupt)  # `kill` checkpoints like Ctrl-C
+    try:
+        while done_fraction() < 1.0:
+            rows = train_rows[rng.integers(0, len(train_rows), cfg.batch)]
+            x, y = batch_images(ds, rows, cfg.image_size, rng if cfg.augment else None)
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step, done_fraction(), cfg)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
+                pred = net(x.contiguous(memory_format=torch.channels_last))
+            loss = ((pred.float() - y) ** 2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            loss_now = float(loss.detach())
+            loss_ema = loss_now if loss_ema is None else 0.98 * loss_ema + 0.02 * loss_now
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss_ema:.2e}", lr=f"{group['lr']:.1e}", refresh=False)
+            now = time.perf_counter()
+            finishing = done_fraction() >= 1.0
+            if is_main and (step % cfg.eval_every == 0 or finishing):
+                history.append({"step": step, "samples": step * cfg.batch * world, "train_mse": loss_ema,
+                                "val_mse": validate(model, ds, val_rows, cfg, use_bf16),
+                                "minutes": (elapsed + now - t_start) / 60})
+                bar.write(f"step {step}: train {loss_ema:.3e} val {history[-1]['val_mse']:.3e}")
+            if is_main and (now - t_ckpt > cfg.checkpoint_minutes * 60 or finishing):
+                _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + now - t_start)
+                t_ckpt = now
+            if max_minutes is not None and now - t_start > max_minutes * 60:
+                break
+    except KeyboardInterrupt:
+        if is_main:  # keep every finished step: the run resumes exactly here
+            _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + time.perf_counter() - t_start)
+        raise
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGTERM, old_handler)
     bar.close()
     final = run / "model.pt"
     if is_main:
@@ -227,7 +255,8 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
         meta = {"train_config": asdict(cfg), "data": str(data), "samples_in_data": len(ds), "steps": step,
                 "total_steps": total_steps, "samples_seen": step * cfg.batch * world,
                 "minutes": (elapsed + time.perf_counter() - t_start) / 60, "bf16": use_bf16,
-                "history": history, "torch": torch.__version__, "world_size": world}
+                "history": history, "torch": torch.__version__, "world_size": world,
+                "init_from": init_from}
         save_model(final, model, meta)
         if export is not None:
             save_model(export, model, meta)
@@ -247,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run", type=Path, required=True, help="run folder: checkpoints and the final model.pt")
     ap.add_argument("--resume", action="store_true", help="continue the run in --run from its checkpoint")
     ap.add_argument("--export", type=Path, default=None, help="also write the final model here")
+    ap.add_argument("--init", type=Path, default=None, help="start from this model file's weights (fine-tuning)")
     ap.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this wall time")
     ap.add_argument("--image-size", type=int, default=d.image_size)
     ap.add_argument("--width", type=int, default=d.width)
@@ -271,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
         if cfg.image_size % 64 or cfg.image_size < 64:
             raise ValueError("--image-size must be a multiple of 64")
         train(args.data, args.run, cfg, resume=args.resume, export=args.export, max_minutes=args.max_minutes,
-              threads=args.threads)
+              threads=args.threads, init=args.init,
+              budget_minutes=args.budget_minutes if args.resume else None)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
