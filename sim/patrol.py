@@ -35,6 +35,10 @@ from sim.world.routes import PATROL_SPEED, RouteSet, carrots, due_positions, rou
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, PARK_XY, ROBOT_XML, SceneConfig, World, build_world
 
 
+MAX_EVENT_LINES = 12
+"""Events printed in the summary (all of them are in the recordings)."""
+
+
 class InputError(Exception):
     """Bad command-line input: reported as one line on stderr, exit status 2."""
 
@@ -496,8 +500,10 @@ def summary(res: PatrolResult) -> str:
                      f"of {len(res.task_xy)} pose samples")
     if res.min_upright < 0.5:
         lines.append(f"a robot tipped over (min uprightness {res.min_upright:.2f})")
-    for t, e in res.events:
+    for t, e in res.events[:MAX_EVENT_LINES]:
         lines.append(f"event t = {t:.1f} s: {e}")
+    if len(res.events) > MAX_EVENT_LINES:
+        lines.append(f"... {len(res.events) - MAX_EVENT_LINES} more events in the recordings")
     return "\n".join(lines)
 
 
