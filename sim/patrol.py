@@ -117,6 +117,7 @@ class PatrolResult:
     warnings: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     min_upright: float = 1.0
     robot_contacts: int = 0  # record ticks with a robot-robot contact
+    max_lateral: float = 0.0  # m/s^2, largest measured |v ω| of any robot at the record ticks
     building_contacts: int = 0  # record ticks with a robot-building contact
 
     @property
@@ -216,6 +217,7 @@ class _PatrolLoop:
         self.pending: list[str] = []  # events to attach to the next PlanFrame
         self.min_up = 1.0
         self.hits = [0, 0]  # record ticks with robot-robot / robot-building contact
+        self.max_lat = 0.0  # m/s^2
         self.first: TickResult | None = None
 
     def start(self) -> None:
@@ -276,6 +278,8 @@ class _PatrolLoop:
         xy, yaw = w.xy(), w.yaw()
         self.min_up = min(self.min_up, float(w.uprightness().min()) if w.n_robots else 1.0)
         rr, rb = w.collisions()
+        if w.n_robots:
+            self.max_lat = max(self.max_lat, float(np.max(np.abs(w.forward_speed() * w.yaw_rate()))))
         self.hits[0] += rr > 0
         self.hits[1] += rb > 0
         self.task_rec.append(xy[:n])
@@ -305,7 +309,8 @@ class _PatrolLoop:
             relays_available=np.array(self.available), kept_previous=np.array(self.kept, dtype=bool),
             task_xy=np.array(self.task_rec).reshape(-1, n, 2), relay_xy=np.array(self.relay_rec).reshape(-1, m, 2),
             timing=self.timing, wall=wall, paths=paths, events=self.events, warnings=self.world.warnings(),
-            min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1])
+            min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1],
+            max_lateral=self.max_lat)
 
 
 def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResult:
@@ -493,6 +498,8 @@ def summary(res: PatrolResult) -> str:
         f"physics {tm.physics:.1f} s, planning {tm.planning:.1f} s, recording {tm.recording:.1f} s, "
         f"control {tm.control:.1f} s; setup {tm.setup:.1f} s",
     ]
+    lines.append(f"physics: max lateral acceleration {res.max_lateral:.2f} m/s^2 (cap {cfg.drive.max_lat_accel:g}), "
+                 f"min uprightness {res.min_upright:.3f}, MuJoCo warnings {int(np.sum(res.warnings))}")
     if np.any(res.warnings):
         lines.append(f"MuJoCo warnings: {res.warnings.tolist()}")
     if res.robot_contacts or res.building_contacts:

@@ -207,7 +207,7 @@ def test_expert_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFix
     out = capsys.readouterr().out
     assert code == 0, out
     assert "connected at 100.0%" in out
-    assert "collisions:" not in out and "tipped" not in out and "MuJoCo warnings" not in out
+    assert "collisions:" not in out and "tipped" not in out and "MuJoCo warnings 0" in out
     for line in out.splitlines():
         if line.startswith("recording ("):
             assert Path(line.split(": ", 1)[1]).is_file()
