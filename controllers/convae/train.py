@@ -35,7 +35,7 @@ import torch.distributed as dist
 from torch import nn
 
 from controllers.convae.dataset import TeamDataset, load
-from controllers.convae.images import render, usable_half_extent
+from controllers.convae.images import render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, load_model, save_model
 
 # the 8 symmetries of the square as 2x2 matrices acting on row vectors (x, y)
@@ -59,14 +59,33 @@ class TrainConfig:
     seed: int = 0
     bf16: str = "auto"  # "on" | "off" | "auto": measured at start-up
     budget_minutes: float | None = None  # if set, the schedule runs on wall time: stop at the budget
+    size_buckets: bool = False  # centre each team and render it at the smallest size that fits, as the planner does
     checkpoint_minutes: float = 3.0
     eval_every: int = 500  # steps between validation passes
 
 
-def batch_images(ds: TeamDataset, rows: np.ndarray, size: int, rng: np.random.Generator | None
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Render task and relay images `(B, 1, S, S)` for `rows`, optionally under random symmetries."""
+def team_frames(ds: TeamDataset, max_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, the planner's frame: (task bounding-box centre (S, 2), smallest image size (S,)).
+
+    The planner centres a team on its bounding box and renders it at the smallest size
+    (multiple of 64, at least 128) that holds it; training in the same frames shows the net
+    what it will see and spends less time on empty pixels.
+    """
+    centre = 0.5 * (np.nanmin(ds.task_xy, axis=1) + np.nanmax(ds.task_xy, axis=1))  # (S, 2)
+    both = np.concatenate([ds.task_xy, ds.relay_xy], axis=1) - centre[:, None]
+    reach = np.nanmax(np.abs(both), axis=(1, 2))  # (S,)
+    sizes = np.array([size_for_extent(r) for r in reach])
+    return centre, np.minimum(sizes, max_size)
+
+
+def batch_images(ds: TeamDataset, rows: np.ndarray, size: int, rng: np.random.Generator | None,
+                 offset: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Render task and relay images `(B, 1, S, S)` for `rows`, optionally under random symmetries.
+
+    `offset` `(S, 2)`, if given, is subtracted from every position of a sample first."""
     task, relay = ds.task_xy[rows], ds.relay_xy[rows]
+    if offset is not None:
+        task, relay = task - offset[rows, None], relay - offset[rows, None]
     if rng is not None:
         g = DIHEDRAL[rng.integers(0, 8, len(rows))]  # (B, 2, 2)
         task = np.einsum("bkj,bij->bki", task, g)
@@ -160,6 +179,13 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
                          f"covers {usable_half_extent(cfg.image_size):.0f} m: use a larger image or other data")
     train_rows, val_rows = _split(len(ds), cfg)
     val_rows = val_rows[:1000]
+    offset, buckets = None, {cfg.image_size: train_rows}
+    if cfg.size_buckets:
+        offset, sizes = team_frames(ds, cfg.image_size)
+        buckets = {int(sz): train_rows[sizes[train_rows] == sz] for sz in np.unique(sizes[train_rows])}
+    bucket_sizes = np.array(sorted(buckets))
+    bucket_p = np.array([len(buckets[b]) for b in bucket_sizes], float)
+    bucket_p /= bucket_p.sum()
     model = ConvAE(ConvAEConfig(cfg.width, cfg.skip)).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, history, elapsed = 0, [], 0.0
@@ -214,8 +240,10 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
         old_handler = signal.signal(signal.SIGTERM, _raise_interrupt)  # `kill` checkpoints like Ctrl-C
     try:
         while done_fraction() < 1.0:
-            rows = train_rows[rng.integers(0, len(train_rows), cfg.batch)]
-            x, y = batch_images(ds, rows, cfg.image_size, rng if cfg.augment else None)
+            size = int(bucket_sizes[rng.choice(len(bucket_sizes), p=bucket_p)])
+            pool = buckets[size]
+            rows = pool[rng.integers(0, len(pool), cfg.batch)]
+            x, y = batch_images(ds, rows, size, rng if cfg.augment else None, offset)
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, done_fraction(), cfg)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
@@ -287,15 +315,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget-minutes", type=float, default=None,
                     help="train for this wall time, the LR schedule following the clock (equal-budget runs)")
     ap.add_argument("--no-augment", action="store_true")
+    ap.add_argument("--size-buckets", action="store_true",
+                    help="centre teams and render each batch at the smallest image size that fits (as the planner)")
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--bf16", choices=["auto", "on", "off"], default=d.bf16)
     ap.add_argument("--checkpoint-minutes", type=float, default=d.checkpoint_minutes)
     ap.add_argument("--eval-every", type=int, default=d.eval_every)
     ap.add_argument("--threads", type=int, default=None,
-                    help="torch threads (default: all cores; 1 is as fast on 2 hyperthreads and robust to other load)")
+                    help="torch threads (default: all cores; 1 keeps its speed when other processes share the cores)")
     args = ap.parse_args(argv)
     cfg = TrainConfig(image_size=args.image_size, width=args.width, skip=args.topology == "skip", batch=args.batch,
-                      lr=args.lr, epochs=args.epochs, budget_minutes=args.budget_minutes, augment=not args.no_augment, seed=args.seed, bf16=args.bf16,
+                      lr=args.lr, epochs=args.epochs, budget_minutes=args.budget_minutes,
+                      size_buckets=args.size_buckets, augment=not args.no_augment, seed=args.seed, bf16=args.bf16,
                       checkpoint_minutes=args.checkpoint_minutes, eval_every=args.eval_every)
     try:
         if cfg.image_size % 64 or cfg.image_size < 64:

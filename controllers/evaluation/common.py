@@ -88,6 +88,7 @@ def model_summary(path: Path, meta: dict, arch: dict) -> dict:
         "samples_in_data": meta.get("samples_in_data"), "world_size": meta.get("world_size"),
         "image_size": cfg.get("image_size"), "width": cfg.get("width"), "skip": cfg.get("skip"),
         "batch": cfg.get("batch"), "lr": cfg.get("lr"), "val_mse": hist[-1].get("val_mse"),
+        "margin_db": meta.get("margin_db", 0.0), "init_from": meta.get("init_from"),
     }
 
 

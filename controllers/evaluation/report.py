@@ -61,7 +61,12 @@ def run_block(rec: dict) -> list[str]:
     train = (f"trained {_num(mod.get('training_minutes'), '.0f')} min, {mod.get('steps') or DASH} steps, "
              f"{mod.get('samples_seen') or DASH} samples seen on `{mod.get('train_data') or DASH}` "
              f"({mod.get('samples_in_data') or DASH} teams); {mod.get('image_size')} px, width {mod.get('width')}, "
-             f"skips {mod.get('skip')}; final validation MSE {_num(mod.get('val_mse'), '.2e')}")
+             f"skips {mod.get('skip')}; final validation MSE {_num(mod.get('val_mse'), '.2e')}; "
+             f"inference margin {_num(mod.get('margin_db', 0.0), '.2f')} dB")
+    init = mod.get("init_from")
+    if init:
+        train += (f"; fine-tuned from a model trained {_num(init.get('minutes'), '.0f')} min "
+                  f"({init.get('samples_seen') or DASH} samples) on `{init.get('data') or DASH}`")
     lines.append(f"- **Model:** `{mod['path']}` (sha256 {mod['sha256']}): {train}")
     for d in rec.get("data", []):
         lines.append(f"- **Data:** `{d['path']}`: {d['cases']:,} teams of {d['task_agents'][0]}-{d['task_agents'][1]} "
