@@ -145,10 +145,12 @@ def _raise_interrupt(signum: int, frame: object) -> None:
 
 
 def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: TrainConfig,
-                     history: list[dict], rng: np.random.Generator, elapsed: float) -> None:
+                     history: list[dict], rng: np.random.Generator, elapsed: float,
+                     init_from: dict | None = None) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "cfg": asdict(cfg),
-                "history": history, "rng": rng.bit_generator.state, "elapsed": elapsed}, tmp)
+                "history": history, "rng": rng.bit_generator.state, "elapsed": elapsed,
+                "init_from": init_from}, tmp)
     tmp.replace(path)
 
 
@@ -170,6 +172,9 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
     except OSError as exc:
         raise ValueError(f"cannot write to run folder {run}: {exc.strerror}") from None
     ckpt_path = run / "last.pt"
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False) if resume and ckpt_path.exists() else None
+    if ck is not None:  # a resumed run keeps its own hyperparameters
+        cfg = TrainConfig(**ck["cfg"])
     torch.manual_seed(cfg.seed)
     torch.set_flush_denormal(True)  # subnormal activations would slow the CPU kernels
     ds = load(data)
@@ -191,16 +196,20 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
     step, history, elapsed = 0, [], 0.0
     init_from: dict | None = None
     rng = np.random.default_rng([cfg.seed, rank])
-    if init is not None and not (resume and ckpt_path.exists()):
+    if ck is not None:
+        init_from = ck.get("init_from")
+    if init is not None and ck is not None and init_from is None:  # record where a resumed fine-tune began
+        init_meta = load_model(init)[1]
+        init_from = {"path": str(init), "samples_seen": init_meta.get("samples_seen"),
+                     "minutes": init_meta.get("minutes"), "data": init_meta.get("data")}
+    if init is not None and ck is None:
         start, start_meta = load_model(init)  # fine-tuning: same architecture, weights from a model file
         if start.cfg != model.cfg:
             raise ValueError(f"--init {init} is a {start.cfg}, this run trains a {model.cfg}")
         model.load_state_dict(start.state_dict())
         init_from = {"path": str(init), "samples_seen": start_meta.get("samples_seen"),
                      "minutes": start_meta.get("minutes"), "data": start_meta.get("data")}
-    if resume and ckpt_path.exists():
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        cfg = TrainConfig(**ck["cfg"])
+    if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         step, history, elapsed = ck["step"], ck["history"], ck["elapsed"]
@@ -265,13 +274,14 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
                                 "minutes": (elapsed + now - t_start) / 60})
                 bar.write(f"step {step}: train {loss_ema:.3e} val {history[-1]['val_mse']:.3e}")
             if is_main and (now - t_ckpt > cfg.checkpoint_minutes * 60 or finishing):
-                _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + now - t_start)
+                _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + now - t_start, init_from)
                 t_ckpt = now
             if max_minutes is not None and now - t_start > max_minutes * 60:
                 break
     except KeyboardInterrupt:
         if is_main:  # keep every finished step: the run resumes exactly here
-            _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + time.perf_counter() - t_start)
+            _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + time.perf_counter() - t_start,
+                             init_from)
         raise
     finally:
         if old_handler is not None:
@@ -279,7 +289,8 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
     bar.close()
     final = run / "model.pt"
     if is_main:
-        _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + time.perf_counter() - t_start)
+        _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + time.perf_counter() - t_start,
+                             init_from)
         meta = {"train_config": asdict(cfg), "data": str(data), "samples_in_data": len(ds), "steps": step,
                 "total_steps": total_steps, "samples_seen": step * cfg.batch * world,
                 "minutes": (elapsed + time.perf_counter() - t_start) / 60, "bf16": use_bf16,
