@@ -7,10 +7,6 @@ assignment never has two straight-line paths that cross: uncrossing two crossing
 shortens their sum by the triangle inequality. Relays driving straight to their targets
 therefore do not cut across each other's paths, which keeps them from colliding.
 
-An optional extra cost `(M, K)` lets the caller bias the choice (the high-level controller
-uses it to send spare relays, rather than relays that are holding links up, to posts far
-away); the sum of distances plus that bias is still minimized exactly, but paths may then cross.
-
 Relays that are failed are never assigned. Relays left over (more available than targets)
 are *parked*: they stay where they are, stopped, until a later plan needs them. Parking in
 place costs no travel and keeps them out of the way of relays that are moving.
@@ -30,9 +26,8 @@ def travel_cost(relay_xy: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("mkd,mkd->mk", diff, diff))
 
 
-def assign_relays(relay_xy: np.ndarray, available: np.ndarray, target_xy: np.ndarray,
-                  extra_cost: np.ndarray | None = None) -> np.ndarray:
-    """Relay index for each target, `(K,)` int, minimizing total travel (+ `extra_cost` `(M, K)`).
+def assign_relays(relay_xy: np.ndarray, available: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
+    """Relay index for each target, `(K,)` int, minimizing total travel.
 
     relay_xy (M, 2) measured positions; available (M,) bool (not failed); target_xy (K, 2)
     with K <= available.sum() (cap the plan first). Raises ValueError otherwise.
@@ -45,8 +40,6 @@ def assign_relays(relay_xy: np.ndarray, available: np.ndarray, target_xy: np.nda
     if len(target_xy) == 0:
         return np.zeros(0, dtype=int)
     cost = travel_cost(relay_xy[avail], target_xy)  # (A, K)
-    if extra_cost is not None:
-        cost = cost + np.asarray(extra_cost, dtype=float)[avail]
     rows, cols = linear_sum_assignment(cost)
     out = np.empty(len(target_xy), dtype=int)
     out[cols] = avail[rows]

@@ -12,24 +12,19 @@ planner wanted more (`Plan.relays_needed`) the tick records it.
 
 Make-before-break: plans jump (the minimum spanning tree of a patrolling team changes
 edges as the robots move; the CNN flips between nearby configurations), and a relay that
-drives off to a far post takes its links with it. So (1) a relay that is serving the
-network is charged `jump_penalty` extra for any target farther than `settle_tol`, which
-makes the assignment send a spare relay there when one is available; and (2) a serving
-relay the new plan leaves out *holds* its post, still active, until every assigned relay
-is within `settle_tol` of its target (or `hold_timeout` passes); then it parks where it
-stands. The old links stay up while the new configuration forms.
+drives off to a far post takes its links with it. A serving relay the new plan leaves out
+therefore *holds* its post, still active, until the new network is up: until the task
+robots and the assigned relays, where they measurably are, reach `release_ratio` of the
+plan's own λ2 (or `hold_timeout` passes). Then it parks where it stands. Measured on the
+Fig. 8 patrol with the shipped, refined ConvAE (180 s): 87.3% of planning ticks connected
+without holding, 98.6% with it. (Sending spare relays rather than serving ones to far
+posts, by an assignment penalty, made it worse.)
 
-Plan hysteresis: symmetric teams have several equally good relay configurations, and a
-planner (the CNN especially) can flip between them from one tick to the next (measured
-with an early checkpoint on the Fig. 8 patrol: jumps of 30-110 m between configurations
-whose λ2 differed by < 5%), and relays driving between two good configurations pass
-through bad ones. So the previous targets are *tracked*: a few steps of λ2 ascent
-(`controllers.expert.optimize`, gradient method, `track_iters`) from the last targets with
-the task robots where they are now. A smooth new plan (every target within `settle_tol` of
-a tracked one) is taken as is; a jump is taken only when the tracked configuration's λ2
-falls below `keep_ratio` of the new plan's (for instance when the task team's spanning
-tree changes and the old posts cannot follow); otherwise the tracked targets are used.
-`keep_ratio = inf` turns hysteresis off (every plan is taken).
+Tried and dropped (measured on the same patrol, refined ConvAE): deferring plan jumps until
+a second plan confirmed them (98.3% vs 98.6% without, i.e. no gain: the CNN's flips between
+mirror-image configurations last several ticks), and tracking the previous targets by λ2
+ascent over jumps (100%, but the relays then followed our own optimizer rather than the
+planner at ~80% of ticks).
 
 Targets are clipped into the drivable box (the district inside the buildings, from the
 world), so that a relay driving straight to a target never meets a building.
@@ -43,8 +38,7 @@ from typing import Protocol
 
 import numpy as np
 
-from controllers.assignment import assign_relays, travel_cost
-from controllers.expert import ExpertConfig, optimize
+from controllers.assignment import assign_relays
 from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity, check_positions
 
 
@@ -71,11 +65,8 @@ class HighLevelConfig:
     power_dbm: float = 21.0
     plan_dt: float = 0.5  # s of simulated time between planning ticks (2 Hz, paper §V-D)
     target_box: tuple[float, float, float, float] | None = None  # (xmin, xmax, ymin, ymax) m
-    settle_tol: float = 15.0  # m; a new configuration is in place when every relay is this close
+    release_ratio: float = 0.5  # holding relays are released once the measured new network has this x the plan's λ2
     hold_timeout: float = 60.0  # s; a released relay holds its post at most this long
-    jump_penalty: float = 1000.0  # m of extra cost for sending a serving relay farther than settle_tol
-    keep_ratio: float = 0.8  # keep tracking the previous targets over a jump while their λ2 >= this x the new plan's
-    track_iters: int = 10  # λ2-ascent steps that carry the previous targets along with the task robots
 
 
 @dataclass(frozen=True)
@@ -88,7 +79,6 @@ class TickResult:
     relay_holding: np.ndarray  # (M,) bool, released by the plan but holding until it is in place
     relays_needed: int  # planner's count before capping
     planner_ms: float
-    kept_previous: bool = False  # the plan was a jump; the tracked previous targets were used (hysteresis)
     input_image: np.ndarray | None = None
     output_image: np.ndarray | None = None
     events: list[str] = field(default_factory=list)
@@ -107,7 +97,6 @@ class HighLevelController:
         self._hold_since = np.zeros(n_relay)  # (M,) s
         self.goal_xy = np.zeros((n_relay, 2))  # (M, 2) waypoint per relay (meaningful where active)
         self._short = 0  # shortfall last reported, to log changes only
-        self._targets = np.zeros((0, 2))  # (K, 2) targets of the last tick
         self._channel = ChannelModel(cfg.power_dbm)
 
     @property
@@ -136,18 +125,26 @@ class HighLevelController:
             targets = np.stack([np.clip(targets[:, 0], x0, x1), np.clip(targets[:, 1], y0, y1)], axis=1)
         return plan, targets, ms
 
-    def _hold(self, t: float, relay_xy: np.ndarray | None, targets: np.ndarray, target_relay: np.ndarray,
-              events: list[str]) -> np.ndarray:
+    def _new_network_up(self, task_xy: np.ndarray, relay_xy: np.ndarray, targets: np.ndarray,
+                        target_relay: np.ndarray) -> bool:
+        """True when task robots + assigned relays, as measured, carry release_ratio of the plan's λ2."""
+        if len(task_xy) + len(targets) < 2:
+            return True
+        lam_plan = algebraic_connectivity(np.vstack([task_xy, targets]), self._channel)
+        lam_now = algebraic_connectivity(np.vstack([task_xy, relay_xy[target_relay]]), self._channel)
+        return lam_now > CONNECTED_TOL and lam_now >= self.cfg.release_ratio * lam_plan
+
+    def _hold(self, t: float, task_xy: np.ndarray | None, relay_xy: np.ndarray | None, targets: np.ndarray,
+              target_relay: np.ndarray, events: list[str]) -> np.ndarray:
         """Relays `(M,)` bool that keep their old post this tick (make-before-break)."""
         assigned = np.zeros(self.n_relay, dtype=bool)
         assigned[target_relay] = True
         released = self.active & ~assigned & ~self.failed
         fresh = released & ~self.holding
         self._hold_since[fresh] = t
-        if relay_xy is None or not released.any():
+        if relay_xy is None or task_xy is None or not released.any():
             return np.zeros(self.n_relay, dtype=bool)
-        lag = np.hypot(*(relay_xy[target_relay] - targets).T) if len(targets) else np.zeros(0)
-        settled = bool(np.all(lag <= self.cfg.settle_tol))
+        settled = self._new_network_up(task_xy, relay_xy, targets, target_relay)
         hold = released & (not settled) & (t - self._hold_since < self.cfg.hold_timeout)  # (M,) bool
         if fresh.any() and hold[fresh].any():
             events.append(f"relays {np.flatnonzero(fresh & hold).tolist()} hold their posts until the new plan is in place")
@@ -157,35 +154,15 @@ class HighLevelController:
             events.append(f"relays {np.flatnonzero(done & self.holding).tolist()} released ({why})")
         return hold
 
-    def _tracked_previous(self, task_xy: np.ndarray, targets: np.ndarray) -> np.ndarray | None:
-        """Hysteresis: the last targets carried along `(K, 2)` when `targets` jump and they stay
-        nearly as good; None to take the new plan."""
-        old = self._targets
-        if (not np.isfinite(self.cfg.keep_ratio) or len(old) != len(targets) or len(targets) == 0
-                or len(old) > int(self.available.sum())):
-            return None
-        if algebraic_connectivity(np.vstack([task_xy, old]), self._channel) <= CONNECTED_TOL:
-            return None  # the old configuration broke: no gradient can mend it
-        tracked = optimize(task_xy, old, self._channel, ExpertConfig(max_iters=self.cfg.track_iters),
-                           "gradient").relay_xy
-        d = travel_cost(tracked, targets)  # (K, K)
-        match = assign_relays(tracked, np.ones(len(tracked), bool), targets)  # tracked index per new target
-        if d[match, np.arange(len(targets))].max() <= self.cfg.settle_tol:
-            return None  # smooth: follow the planner
-        lam_new = algebraic_connectivity(np.vstack([task_xy, targets]), self._channel)
-        lam_old = algebraic_connectivity(np.vstack([task_xy, tracked]), self._channel)
-        return tracked if lam_old > CONNECTED_TOL and lam_old >= self.cfg.keep_ratio * lam_new else None
-
     def _finish(self, plan: PlanLike, targets: np.ndarray, target_relay: np.ndarray, ms: float,
-                events: list[str], t: float = 0.0, relay_xy: np.ndarray | None = None,
-                kept: bool = False) -> TickResult:
+                events: list[str], t: float = 0.0, task_xy: np.ndarray | None = None,
+                relay_xy: np.ndarray | None = None) -> TickResult:
         """Update active set and waypoints (holding relays keep their last goal); log changes."""
-        hold = self._hold(t, relay_xy, targets, target_relay, events)
+        hold = self._hold(t, task_xy, relay_xy, targets, target_relay, events)
         self.active[:] = hold
         self.active[target_relay] = True
         self.holding = hold
         self.goal_xy[target_relay] = targets
-        self._targets = targets.copy()
         needed = int(getattr(plan, "relays_needed", len(targets)))
         short = max(0, needed - int(self.available.sum()))
         if short != self._short:
@@ -194,7 +171,7 @@ class HighLevelController:
             self._short = short
         return TickResult(target_xy=targets, target_relay=target_relay, relay_active=self.active.copy(),
                           relay_holding=self.holding.copy(),
-                          relays_needed=needed, planner_ms=ms, kept_previous=kept,
+                          relays_needed=needed, planner_ms=ms,
                           input_image=getattr(plan, "input_image", None),
                           output_image=getattr(plan, "output_image", None), events=events)
 
@@ -216,14 +193,5 @@ class HighLevelController:
         task_xy = check_positions(task_xy, "task_xy")
         plan, targets, ms = self._plan(task_xy)
         relay_xy = check_positions(relay_xy, "relay_xy")
-        tracked = self._tracked_previous(task_xy, targets)
-        kept = tracked is not None
-        if kept:
-            targets = tracked
-        target_relay = assign_relays(relay_xy, self.available, targets, self._jump_cost(relay_xy, targets))
-        return self._finish(plan, targets, target_relay, ms, [], t, relay_xy, kept)
-
-    def _jump_cost(self, relay_xy: np.ndarray, targets: np.ndarray) -> np.ndarray:
-        """Extra assignment cost `(M, K)`: serving relays pay `jump_penalty` for far targets."""
-        far = travel_cost(relay_xy, targets) > self.cfg.settle_tol  # (M, K)
-        return np.where(self.active[:, None] & far, self.cfg.jump_penalty, 0.0)
+        target_relay = assign_relays(relay_xy, self.available, targets)
+        return self._finish(plan, targets, target_relay, ms, [], t, task_xy, relay_xy)

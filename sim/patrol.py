@@ -68,7 +68,6 @@ class PatrolConfig:
     drive: DriveConfig = DriveConfig()  # one robot model, so one set of limits for both teams
     progress: bool = True  # tqdm bar on stderr
     torch_threads: int = 1  # CNN inference threads; see make_planner
-    hysteresis: bool = True  # track the previous targets over plan jumps (controllers/high_level.py)
     city_xml: Path = CITY_XML
     robot_xml: Path = ROBOT_XML
 
@@ -107,7 +106,6 @@ class PatrolResult:
     relays_in_use: np.ndarray  # (T,) K
     relays_needed: np.ndarray  # (T,) the planner's count before capping
     relays_available: np.ndarray  # (T,) working relays at each tick
-    kept_previous: np.ndarray  # (T,) bool: planner jumped, previous targets kept (hysteresis)
     task_xy: np.ndarray  # (S, N, 2) at every record tick
     relay_xy: np.ndarray  # (S, M, 2)
     timing: Timing
@@ -210,7 +208,6 @@ class _PatrolLoop:
         self.in_use: list[int] = []
         self.needed: list[int] = []
         self.available: list[int] = []
-        self.kept: list[bool] = []
         self.task_rec: list[np.ndarray] = []  # (N, 2) per record tick
         self.relay_rec: list[np.ndarray] = []  # (M, 2) per record tick
         self.events: list[tuple[float, str]] = []
@@ -257,7 +254,6 @@ class _PatrolLoop:
         self.in_use.append(len(result.target_xy))
         self.needed.append(result.relays_needed)
         self.available.append(int(self.hl.available.sum()))
-        self.kept.append(result.kept_previous)
         frame = PlanFrame(
             t=t, tick=len(self.ticks) - 1, power_dbm=self.cfg.power_dbm, task_xy=task_xy, relay_xy=relay_xy,
             relay_active=active, target_xy=result.target_xy, links=links, link_rate=rates, lambda2=lam,
@@ -306,7 +302,7 @@ class _PatrolLoop:
         return PatrolResult(
             config=self.cfg, times=np.array(self.ticks), lambda2=np.array(self.lam),
             relays_in_use=np.array(self.in_use), relays_needed=np.array(self.needed),
-            relays_available=np.array(self.available), kept_previous=np.array(self.kept, dtype=bool),
+            relays_available=np.array(self.available),
             task_xy=np.array(self.task_rec).reshape(-1, n, 2), relay_xy=np.array(self.relay_rec).reshape(-1, m, 2),
             timing=self.timing, wall=wall, paths=paths, events=self.events, warnings=self.world.warnings(),
             min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1],
@@ -327,8 +323,7 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
         raise InputError(str(exc)) from None
     planner = planner if planner is not None else make_planner(cfg)
     hl = HighLevelController(planner, cfg.n_relay,
-                             HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
-                                             keep_ratio=HighLevelConfig.keep_ratio if cfg.hysteresis else np.inf))
+                             HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX))
     loop = _PatrolLoop(cfg, world, hl, routes_for(cfg.n_task, cfg.seed, cfg.task_speed))
     loop.start()
     failures = sorted((round(t / cfg.ctrl_dt), r) for r, t in cfg.failures)  # (control tick, relay)
@@ -432,8 +427,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--assert-connected", action="store_true", help="exit 1 if λ2 <= 5e-4 at any planning tick")
     p.add_argument("--fail-relay", type=_failure, action="append", default=[], metavar="ID@T",
                    help="relay ID stops working at T seconds (repeatable)")
-    p.add_argument("--no-hysteresis", action="store_true",
-                   help="take every plan as is (no tracking of the previous targets over plan jumps)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -464,7 +457,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
     return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
                         planner=a.planner, raw=a.raw, weights=a.weights, out_dir=a.out, name=a.name,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
-                        progress=not a.no_progress, hysteresis=not a.no_hysteresis)
+                        progress=not a.no_progress)
 
 
 def _check_writable(out: Path) -> None:
@@ -492,8 +485,7 @@ def summary(res: PatrolResult) -> str:
         f"{100 * res.connected_share:.1f}% of {len(res.lambda2)} planning ticks",
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
         f"of {cfg.n_relay}; planner wanted more than were available at "
-        f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()}); "
-        f"plan jumps declined (previous targets kept) at {int(res.kept_previous.sum())} ticks",
+        f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()})",
         f"real-time factor {res.real_time_factor:.1f}x ({res.wall:.1f} s wall for {cfg.duration:g} s); "
         f"physics {tm.physics:.1f} s, planning {tm.planning:.1f} s, recording {tm.recording:.1f} s, "
         f"control {tm.control:.1f} s; setup {tm.setup:.1f} s",

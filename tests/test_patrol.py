@@ -125,49 +125,20 @@ def test_failure_caps_the_plan_and_records_the_shortfall() -> None:
     assert any("needs 3 relays, 2 available" in e for e in res.events)
 
 
-def test_released_relay_holds_until_the_new_plan_is_in_place() -> None:
-    """Make-before-break: a relay the new plan drops stays active until the others arrive."""
+def test_released_relay_holds_until_the_new_network_is_up() -> None:
+    """Make-before-break: a relay the new plan drops stays active until the new links exist."""
+    tasks = np.array([[-150.0, 0.0], [150.0, 0.0], [0.0, 330.0]])
     a = np.array([[0.0, 0.0], [100.0, 0.0]])
-    b = np.array([[0.0, 0.0], [0.0, 150.0]])  # the second post moves far away
-    hl = HighLevelController(_Scripted([a, b, b, b]), 3, HighLevelConfig(settle_tol=5.0, keep_ratio=np.inf))
-    tasks = np.zeros((2, 2))
-    _, start = hl.start(tasks, np.array([[0.0, 0.0], [100.0, 0.0], [0.0, 140.0]]))
-    res = hl.tick(0.5, tasks, start)  # relay 2 (parked near the new post) takes it
+    b = np.array([[0.0, 0.0], [0.0, 165.0]])  # the second post moves to reach the third task robot
+    hl = HighLevelController(_Scripted([a, b, b]), 3, HighLevelConfig(power_dbm=21.0))
+    _, start = hl.start(tasks, np.array([[0.0, 0.0], [100.0, 0.0], [0.0, 40.0]]))
+    res = hl.tick(0.5, tasks, start)  # spare relay 2 is nearest the new post
     assert res.target_relay.tolist() == [0, 2]
     assert res.relay_holding.tolist() == [False, True, False] and res.relay_active.all()
     arrived = start.copy()
     arrived[2] = b[1]
     res = hl.tick(1.0, tasks, arrived)
     assert not res.relay_holding.any() and res.relay_active.tolist() == [True, False, True]
-
-
-def test_a_far_post_goes_to_a_spare_while_the_serving_relay_holds() -> None:
-    """Plan jump with a spare available: the spare drives, the relay holding the link stays."""
-    a = np.array([[0.0, 0.0], [100.0, 0.0]])
-    b = np.array([[0.0, 0.0], [100.0, 120.0]])  # post 1 jumps 120 m
-    hl = HighLevelController(_Scripted([a, b]), 3, HighLevelConfig(settle_tol=5.0, keep_ratio=np.inf))
-    _, start = hl.start(np.zeros((2, 2)), np.array([[0.0, 0.0], [100.0, 0.0], [-100.0, 0.0]]))
-    res = hl.tick(0.5, np.zeros((2, 2)), start)
-    # plain distance would send relay 1 (120 m) instead of spare relay 2 (256 m)
-    assert res.target_relay.tolist() == [0, 2]
-    assert res.relay_holding.tolist() == [False, True, False]
-
-
-def test_plan_flicker_is_ignored_until_the_old_plan_degrades() -> None:
-    """Hysteresis: an equally good configuration elsewhere is not worth a jump; a broken one is."""
-    a, b = np.array([[0.0, 0.0]]), np.array([[0.0, 30.0]])
-    far = np.array([[0.0, 300.0]])
-    planner = _Scripted([a, b, a, b, far])
-    hl = HighLevelController(planner, 2, HighLevelConfig(power_dbm=21.0, settle_tol=5.0))
-    tasks = np.array([[-150.0, 0.0], [150.0, 0.0]])  # hops of 150 m, d_c = 203 m
-    _, start = hl.start(tasks, np.zeros((2, 2)))
-    for k in range(3):  # b, a, b: all within 5% of each other
-        res = hl.tick(0.5 * (k + 1), tasks, start)
-        np.testing.assert_allclose(res.target_xy, a)
-    moved = tasks + [0.0, 300.0]  # the team drove north: the old post is out of range
-    res = hl.tick(2.5, moved, start)
-    assert not res.kept_previous
-    np.testing.assert_allclose(res.target_xy, far)
 
 
 def test_targets_are_clipped_into_the_drivable_box() -> None:
