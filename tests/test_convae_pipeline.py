@@ -230,3 +230,21 @@ def test_expert_planner_caps_relays():
     assert full.connected and len(full.relay_xy) == full.relays_needed == 4
     assert len(capped.relay_xy) == 2 and capped.relays_needed == 4 and not capped.connected
     assert len(allocate_relays(task, CH, 1)) == 1
+
+
+def test_margin_choice_and_storage(tmp_path):
+    from controllers.convae.margin import choose
+
+    rows = [{"margin_db": 0.0, "connected": 0.90}, {"margin_db": 0.5, "connected": 0.962},
+            {"margin_db": 0.75, "connected": 0.965}]
+    assert choose(rows, 0.005)["margin_db"] == 0.5
+    save_model(tmp_path / "m.pt", ConvAE(ConvAEConfig(width=8)), {"margin_db": 0.5})
+    planner = ConvAEPlanner.load(tmp_path / "m.pt")
+    assert planner.margin_db == 0.5
+    assert ConvAEPlanner.load(tmp_path / "m.pt", margin_db=0.0).margin_db == 0.0
+    # the margin enlarges the team in model space: the input image's blobs sit further apart
+    team = np.array([[-30.0, 0.0], [30.0, 0.0]])
+    a = ConvAEPlanner.load(tmp_path / "m.pt", margin_db=0.0).plan_detailed(team).input_image
+    b = planner.plan_detailed(team).input_image
+    col = lambda img: np.argmax(img[img.shape[0] // 2, : img.shape[1] // 2])
+    assert col(b) < col(a)

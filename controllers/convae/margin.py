@@ -1,0 +1,80 @@
+"""Choose the planner's inference margin on a validation set and store it with the weights.
+
+The ConvAE places relays to within about a metre; links near the 29.8 m cutoff leave
+less slack than that. Planning as if the radio were `m` dB weaker draws the team larger
+by 10^(m / 10n), so relays land closer than the range needs. The margin is chosen on
+held-out *validation* teams (never the test set): the smallest margin whose raw-CNN
+connectivity at 0 dBm is within `--tolerance` of the best one tried.
+
+    python -m controllers.convae.margin --model runs/x/model.pt --val data/val256 --write assets/models/convae.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from controllers.convae.dataset import load
+from controllers.convae.model import load_model, save_model
+from controllers.planner import ConvAEPlanner
+from sim.radio import ChannelModel, connected
+
+
+def score_margin(planner: ConvAEPlanner, task_xy: list[np.ndarray], expert_relays: np.ndarray) -> dict:
+    """Raw-CNN fraction connected at 0 dBm and mean relay difference vs the expert."""
+    ch = ChannelModel()
+    ok, diff = [], []
+    for team, n_expert in zip(task_xy, expert_relays):
+        relays = planner.plan(team)
+        c = connected(np.vstack([team, relays]), ch)
+        ok.append(c)
+        if c:
+            diff.append(len(relays) - n_expert)
+    return {"margin_db": planner.margin_db, "connected": float(np.mean(ok)),
+            "relay_diff_mean": float(np.mean(diff)) if diff else float("nan")}
+
+
+def choose(rows: list[dict], tolerance: float) -> dict:
+    best = max(r["connected"] for r in rows)
+    return min((r for r in rows if r["connected"] >= best - tolerance), key=lambda r: r["margin_db"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m controllers.convae.margin", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", type=Path, required=True)
+    ap.add_argument("--val", type=Path, required=True, help="validation data set (not the test set)")
+    ap.add_argument("--margins", default="0,0.25,0.5,0.75", help="comma-separated margins in dB")
+    ap.add_argument("--teams", type=int, default=500)
+    ap.add_argument("--tolerance", type=float, default=0.005, help="connected-fraction tie tolerance")
+    ap.add_argument("--write", type=Path, default=None, help="write the weights with the chosen margin here")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    try:
+        model, meta = load_model(args.model)
+        ds = load(args.val)
+        n = min(args.teams, len(ds))
+        teams = [ds.task_xy[i, : ds.n_task[i]] for i in range(n)]
+        rows = []
+        for m in tqdm([float(x) for x in args.margins.split(",")], desc="margins", unit="margin"):
+            rows.append(score_margin(ConvAEPlanner(model, meta, margin_db=m), teams, ds.n_relay[:n]))
+            tqdm.write(f"margin {m:.2f} dB: connected {100 * rows[-1]['connected']:.1f} %, "
+                       f"relays vs expert {rows[-1]['relay_diff_mean']:+.3f}")
+        pick = choose(rows, args.tolerance)
+        print(f"chosen margin {pick['margin_db']:.2f} dB on {n} validation teams from {args.val}")
+        if args.write is not None:
+            save_model(args.write, model, {**meta, "margin_db": pick["margin_db"],
+                                           "margin_selection": {"val": str(args.val), "teams": n, "rows": rows}})
+            print(f"wrote {args.write}")
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
