@@ -154,10 +154,9 @@ class ConvAEPlanner:
         inp = render(q, size)
         out = self.infer(inp[None])[0]
         relays = extract_relays(out, q, REFERENCE, self.extract)
-        needed = len(relays)
         if self.refine:
             relays = self._refine(q, relays, max_relays)
-            needed = max(needed, len(relays))
+        needed = len(relays)  # before capping at max_relays
         if max_relays is not None and len(relays) > max_relays:
             relays = relays[:max_relays]  # brightest peaks first
         return _finish(task_xy, relays / s + centre, needed, channel, (inp, out))

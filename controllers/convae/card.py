@@ -135,13 +135,17 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
         "```bash",
         "python -m controllers.convae.dataset generate --task-agents 2-6 --samples 31000 --image-size 128 --seed 1 --out data/train128",
         "python -m controllers.convae.dataset generate --task-agents 2-6 --samples 60000 --image-size 256 --seed 2 "
-        "--method gradient --out data/train256   # the card's model used the first shards finished",
+        "--method gradient --out data/train256",
         "python -m controllers.convae.train --data data/train128 --run runs/convae-skip64 --budget-minutes 42 "
         "--epochs 100 --bf16 on --threads 1",
+        "python -m controllers.convae.dataset generate --task-agents 2-6 --samples 500 --image-size 256 --seed 1003 "
+        "--out data/val256",
         "python -m controllers.convae.train --data data/train256 --run runs/convae-skip64-256 --init "
-        "runs/convae-skip64/model.pt --image-size 256 --lr 3e-4 --budget-minutes 50 --epochs 100 --bf16 on "
-        "--export assets/models/convae.pt",
-        "python -m controllers.convae.card",
+        "runs/convae-skip64/model.pt --image-size 256 --size-buckets --lr 3e-4 --budget-minutes 45 --epochs 100 "
+        "--bf16 on --threads 1",
+        "python -m controllers.convae.margin --model runs/convae-skip64-256/model.pt --val data/val256 "
+        "--write assets/models/convae.pt",
+        "python -m controllers.evaluate all --quick && python -m controllers.convae.card",
         "```",
         "Each command is resumable (`--resume` for training; the same arguments for data generation). To train "
         "further from the shipped weights, pass `--init assets/models/convae.pt` and add the minutes to the "
