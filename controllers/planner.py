@@ -13,6 +13,7 @@ convolutional) instead of failing.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +40,16 @@ class Plan:
     output_image: np.ndarray | None = None  # (S, S) ConvAE output
     lambda2: float = 0.0  # of [task; relay] at the requested power
     connected: bool = False
+
+
+@functools.lru_cache(maxsize=1)
+def _cpu_has_bf16() -> bool:
+    """True on x86 CPUs with native bf16 matrix units (AMX or AVX512-BF16)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 def _team_frame(task_xy: np.ndarray, power_dbm: float) -> tuple[np.ndarray, float]:
@@ -117,8 +128,12 @@ class ConvAEPlanner:
 
     def __init__(self, model: ConvAE, meta: dict | None = None, refine: bool = False,
                  extract: ExtractConfig = ExtractConfig(), refine_iters: int = 30,
-                 margin_db: float | None = None) -> None:
-        self.model = model.eval()
+                 margin_db: float | None = None, precision: str = "auto") -> None:
+        if precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
+        # bf16 with channels_last runs ~3x faster where the CPU has bf16 units (AMX / AVX512-BF16)
+        self.bf16 = precision == "bf16" or (precision == "auto" and _cpu_has_bf16())
+        self.model = model.eval().to(memory_format=torch.channels_last) if self.bf16 else model.eval()
         self.meta = meta or {}
         self.refine = refine
         # Plan as if the radio were `margin_db` weaker: the team is drawn larger, so relays land
@@ -139,7 +154,11 @@ class ConvAEPlanner:
     def infer(self, images: np.ndarray) -> np.ndarray:
         """Batch of task images `(B, S, S)` -> relay images `(B, S, S)`."""
         x = torch.from_numpy(np.ascontiguousarray(images, np.float32))[:, None]
-        return self.model(x)[:, 0].clamp_(0.0, 1.0).numpy()
+        if not self.bf16:
+            return self.model(x)[:, 0].clamp_(0.0, 1.0).numpy()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = self.model(x.contiguous(memory_format=torch.channels_last))
+        return y[:, 0].float().clamp_(0.0, 1.0).numpy()
 
     def plan(self, task_xy: np.ndarray, power_dbm: float = 0.0) -> np.ndarray:
         return self.plan_detailed(task_xy, power_dbm).relay_xy

@@ -248,3 +248,13 @@ def test_margin_choice_and_storage(tmp_path):
     b = planner.plan_detailed(team).input_image
     col = lambda img: np.argmax(img[img.shape[0] // 2, : img.shape[1] // 2])
     assert col(b) < col(a)
+
+
+def test_precision_options(tmp_path):
+    save_model(tmp_path / "m.pt", ConvAE(ConvAEConfig(width=8)), {})
+    img = render(np.array([[0.0, 0.0], [20.0, 5.0]]), 128)[None]
+    a = ConvAEPlanner.load(tmp_path / "m.pt", precision="fp32").infer(img)
+    b = ConvAEPlanner.load(tmp_path / "m.pt", precision="bf16").infer(img)
+    assert np.abs(a - b).max() < 0.05 * max(np.abs(a).max(), 1e-3) + 1e-2
+    with pytest.raises(ValueError, match="precision"):
+        ConvAEPlanner.load(tmp_path / "m.pt", precision="fp16")
