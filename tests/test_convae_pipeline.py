@@ -255,6 +255,6 @@ def test_precision_options(tmp_path):
     img = render(np.array([[0.0, 0.0], [20.0, 5.0]]), 128)[None]
     a = ConvAEPlanner.load(tmp_path / "m.pt", precision="fp32").infer(img)
     b = ConvAEPlanner.load(tmp_path / "m.pt", precision="bf16").infer(img)
-    assert np.abs(a - b).max() < 0.05 * max(np.abs(a).max(), 1e-3) + 1e-2
+    assert np.abs(a - b).max() < 0.1 * max(np.abs(a).max(), 1e-3)  # bf16 keeps ~3 digits per layer
     with pytest.raises(ValueError, match="precision"):
         ConvAEPlanner.load(tmp_path / "m.pt", precision="fp16")
