@@ -251,6 +251,7 @@ def test_margin_choice_and_storage(tmp_path):
 
 
 def test_precision_options(tmp_path):
+    torch.manual_seed(0)
     save_model(tmp_path / "m.pt", ConvAE(ConvAEConfig(width=8)), {})
     img = render(np.array([[0.0, 0.0], [20.0, 5.0]]), 128)[None]
     a = ConvAEPlanner.load(tmp_path / "m.pt", precision="fp32").infer(img)
