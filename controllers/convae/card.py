@@ -134,22 +134,24 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
         "## Retrain",
         "```bash",
         "python -m controllers.convae.dataset generate --task-agents 2-6 --samples 31000 --image-size 128 --seed 1 --out data/train128",
-        "python -m controllers.convae.dataset generate --task-agents 2-6 --samples 60000 --image-size 256 --seed 2 "
-        "--method gradient --out data/train256",
-        "python -m controllers.convae.train --data data/train128 --run runs/convae-skip64 --budget-minutes 42 "
-        "--epochs 100 --bf16 on --threads 1",
         "python -m controllers.convae.dataset generate --task-agents 2-6 --samples 500 --image-size 256 --seed 1003 "
         "--out data/val256",
-        "python -m controllers.convae.train --data data/train256 --run runs/convae-skip64-256 --init "
-        "runs/convae-skip64/model.pt --image-size 256 --size-buckets --lr 3e-4 --budget-minutes 45 --epochs 100 "
-        "--bf16 on --threads 1",
-        "python -m controllers.convae.margin --model runs/convae-skip64-256/model.pt --val data/val256 "
-        "--write assets/models/convae.pt",
+        "python -m controllers.convae.train --data data/train128 --run runs/convae-skip64 --budget-minutes 42 "
+        "--epochs 100 --bf16 on --threads 1",
+        "python -m controllers.convae.margin --model runs/convae-skip64/model.pt --val data/val256 "
+        "--margins 0,0.25,0.5 --write assets/models/convae.pt",
         "python -m controllers.evaluate all --quick && python -m controllers.convae.card",
         "```",
         "Each command is resumable (`--resume` for training; the same arguments for data generation). To train "
         "further from the shipped weights, pass `--init assets/models/convae.pt` and add the minutes to the "
         "cumulative budget above.",
+        "",
+        "## Tried and not shipped (2026-12-13, one run, validation set `data/val256`)",
+        "- Fine-tuning these weights for 32 min on 60k 256-px teams (`--image-size 256 --size-buckets --lr 3e-4 "
+        "--init ...`, 57k samples seen) lowered the validation MSE (2.6e-3 to 2.0e-3) but *lowered* raw-CNN "
+        "connectivity at 0 dBm from 66.8 % to 45.4 % (margin 0; 74.2 % only at a 1 dB margin with +1.2 relays). "
+        "Pixel MSE is a poor proxy for connectivity: the next study should score checkpoints by connectivity.",
+        "- Margins above 0.5 dB buy connectivity with extra relays (0.5 dB: +7 points, +0.37 relays on validation).",
         "",
     ]
     out.write_text("\n".join(lines))
