@@ -13,7 +13,6 @@ convolutional) instead of failing.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +21,7 @@ import torch
 
 from controllers.convae.extract import ExtractConfig, extract_relays, prune
 from controllers.convae.images import render, size_for_extent
-from controllers.convae.model import ConvAE, load_model
+from controllers.convae.model import ConvAE, cpu_has_bf16, load_model
 from controllers.expert import ExpertConfig, mst_seed, optimize
 from sim.radio import ChannelModel, algebraic_connectivity, check_positions, check_power, connected, pairwise_distances
 
@@ -40,16 +39,6 @@ class Plan:
     output_image: np.ndarray | None = None  # (S, S) ConvAE output
     lambda2: float = 0.0  # of [task; relay] at the requested power
     connected: bool = False
-
-
-@functools.lru_cache(maxsize=1)
-def _cpu_has_bf16() -> bool:
-    """True on x86 CPUs with native bf16 matrix units (AMX or AVX512-BF16)."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 def _team_frame(task_xy: np.ndarray, power_dbm: float) -> tuple[np.ndarray, float]:
@@ -132,7 +121,7 @@ class ConvAEPlanner:
         if precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
         # bf16 with channels_last runs ~3x faster where the CPU has bf16 units (AMX / AVX512-BF16)
-        self.bf16 = precision == "bf16" or (precision == "auto" and _cpu_has_bf16())
+        self.bf16 = precision == "bf16" or (precision == "auto" and cpu_has_bf16())
         self.model = model.eval().to(memory_format=torch.channels_last) if self.bf16 else model.eval()
         self.meta = meta or {}
         self.refine = refine

@@ -57,7 +57,7 @@ def test_dihedral_group():
 
 
 def test_extraction_recovers_expert_relays():
-    rng = np.random.default_rng(0)
+    np.random.default_rng(0)
     cfg = dsmod.GenerateConfig(samples=12, image_size=128)
     ok = 0
     for i in range(12):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from controllers.expert import ExpertConfig, SdpStep, mst_seed, optimize, relay_laplacian_jacobian
+from controllers.expert import SdpStep, mst_seed, optimize, relay_laplacian_jacobian
 from controllers.paper_figures import FIGURES, case
 from sim.radio import ChannelModel, adjacency, algebraic_connectivity, laplacian
 

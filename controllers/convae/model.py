@@ -13,6 +13,7 @@ blobs with sub-pixel accuracy from the early, high-resolution features (MEASURED
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -61,6 +62,17 @@ class ConvAE(nn.Module):
             if self.cfg.skip:
                 x = x + feats[-2 - k]  # the encoder output at this resolution
         return x
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_bf16() -> bool:
+    """True on x86 CPUs with native bf16 matrix units (AMX or AVX512-BF16), where bf16 autocast
+    runs 2-3x faster; elsewhere it is emulated and slower."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 def save_model(path: Path, model: ConvAE, meta: dict | None = None) -> None:

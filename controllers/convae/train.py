@@ -36,7 +36,7 @@ from torch import nn
 
 from controllers.convae.dataset import TeamDataset, load
 from controllers.convae.images import render, size_for_extent, usable_half_extent
-from controllers.convae.model import ConvAE, ConvAEConfig, load_model, save_model
+from controllers.convae.model import ConvAE, ConvAEConfig, cpu_has_bf16, load_model, save_model
 
 # the 8 symmetries of the square as 2x2 matrices acting on row vectors (x, y)
 DIHEDRAL = np.array([[[c * a, -s * b], [s * a, c * b]] for a, b in ((1, 1), (1, -1))
@@ -57,7 +57,7 @@ class TrainConfig:
     val_fraction: float = 0.03
     augment: bool = True
     seed: int = 0
-    bf16: str = "auto"  # "on" | "off" | "auto": measured at start-up
+    bf16: str = "auto"  # "on" | "off" | "auto": on where the CPU has bf16 units (a timing probe misjudged under load)
     budget_minutes: float | None = None  # if set, the schedule runs on wall time: stop at the budget
     size_buckets: bool = False  # centre each team and render it at the smallest size that fits, as the planner does
     checkpoint_minutes: float = 3.0
@@ -100,23 +100,6 @@ def lr_at(step: int, progress: float, cfg: TrainConfig) -> float:
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
     return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
-
-
-def _bf16_faster(model: nn.Module, size: int, batch: int) -> bool:
-    """Time a few training steps with and without bf16 autocast; keep the faster."""
-    x = torch.rand(batch, 1, size, size).contiguous(memory_format=torch.channels_last)
-    opt = torch.optim.SGD(model.parameters(), lr=0.0)
-    times = {}
-    for use in (False, True):
-        for k in range(4):
-            if k == 1:
-                t0 = time.perf_counter()
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use):
-                loss = model(x).float().square().mean()
-            opt.zero_grad()
-            loss.backward()
-        times[use] = time.perf_counter() - t0
-    return times[True] < 0.9 * times[False]
 
 
 def _split(n: int, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -224,7 +207,7 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
     total_steps = int(math.ceil(cfg.epochs * len(train_rows) / (cfg.batch * world)))
     use_bf16 = {"on": True, "off": False}.get(cfg.bf16)
     if use_bf16 is None:
-        use_bf16 = _bf16_faster(model, cfg.image_size, cfg.batch)
+        use_bf16 = cpu_has_bf16()
     net: nn.Module = nn.parallel.DistributedDataParallel(model) if distributed else model
     from tqdm import tqdm
 
