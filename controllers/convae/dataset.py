@@ -85,6 +85,29 @@ def make_sample(seed: int, index: int, cfg: GenerateConfig) -> dict:
     return {"task": team, "relay": res.relay_xy, "seed_relay": res.seed_xy, "lambda2": res.lambda2}
 
 
+def stream_samples(cfg: GenerateConfig, worker: int, workers: int, queue, stop) -> None:
+    """Feed fresh samples to a trainer: put `(task (n, 2), relay (m, 2), worker, cpu_seconds)` on `queue`.
+
+    Worker `worker` of `workers` solves samples worker, worker + workers, ... of `cfg.seed`
+    (the same per-sample seeds as `generate`), until `stop` (an Event) is set. Runs in its
+    own process; `cpu_seconds` is the process's CPU time so far, so the trainer can
+    report what the fresh data cost.
+    """
+    import queue as _queue
+
+    i = worker
+    while not stop.is_set():
+        s = make_sample(cfg.seed, i, cfg)
+        item = (s["task"], s["relay"], worker, time.process_time())
+        while not stop.is_set():
+            try:
+                queue.put(item, timeout=0.5)
+                break
+            except _queue.Full:
+                continue
+        i += workers
+
+
 def _pad(arrays: list[np.ndarray]) -> np.ndarray:
     k = max(len(a) for a in arrays)
     out = np.full((len(arrays), k, 2), np.nan, np.float64)

@@ -9,6 +9,11 @@ multiple of 64 runs through the same weights.
 features of the same resolution). They cost nothing in speed and let the decoder place
 blobs with sub-pixel accuracy from the early, high-resolution features (MEASURED.md:
 +33 points of "connected at 0 dBm" at equal training time).
+
+`coord=True` appends two coordinate channels (x and y of each pixel centre in metres from
+the image centre, divided by 160 m) to the input, "CoordConv" style: a convolution alone
+cannot tell where in the image it is. The scale is physical, not per image, so the same
+weights still run on every image size.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ class ConvAEConfig:
 
     width: int = 64  # channels of every hidden layer (the paper: 128)
     skip: bool = True  # U-Net style additive skips (the paper: False)
+    coord: bool = False  # two coordinate input channels (CoordConv; the paper: False)
 
 
 class ConvAE(nn.Module):
@@ -41,7 +47,7 @@ class ConvAE(nn.Module):
         super().__init__()
         self.cfg = cfg
         w = cfg.width
-        enc = [nn.Conv2d(1, w, 8, 2, 3), nn.Conv2d(w, w, 8, 2, 3)] + [nn.Conv2d(w, w, 4, 2, 1) for _ in range(4)]
+        enc = [nn.Conv2d(3 if cfg.coord else 1, w, 8, 2, 3), nn.Conv2d(w, w, 8, 2, 3)] + [nn.Conv2d(w, w, 4, 2, 1) for _ in range(4)]
         dec = [nn.ConvTranspose2d(w, w, 4, 2, 1) for _ in range(4)] + [
             nn.ConvTranspose2d(w, w, 8, 2, 3), nn.ConvTranspose2d(w, 1, 8, 2, 3)]
         self.encoder = nn.ModuleList(enc)
@@ -50,6 +56,8 @@ class ConvAE(nn.Module):
         self.dec_act = nn.ReLU()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.cfg.coord:
+            x = torch.cat([x, coord_channels(x)], dim=1)
         feats = []
         for layer in self.encoder:
             x = self.enc_act(layer(x))
@@ -62,6 +70,20 @@ class ConvAE(nn.Module):
             if self.cfg.skip:
                 x = x + feats[-2 - k]  # the encoder output at this resolution
         return x
+
+
+COORD_SCALE_M = 160.0  # metres per unit of the coordinate channels
+
+
+def coord_channels(x: torch.Tensor) -> torch.Tensor:
+    """`(B, 2, H, W)` pixel-centre coordinates (x right, y up, metres / COORD_SCALE_M) for images `x`."""
+    from controllers.convae.images import METERS_PER_PX
+
+    b, _, h, w = x.shape
+    cols = (torch.arange(w, dtype=x.dtype, device=x.device) - (w - 1) / 2) * (METERS_PER_PX / COORD_SCALE_M)
+    rows = ((h - 1) / 2 - torch.arange(h, dtype=x.dtype, device=x.device)) * (METERS_PER_PX / COORD_SCALE_M)
+    grid = torch.stack([cols[None, :].expand(h, w), rows[:, None].expand(h, w)])
+    return grid[None].expand(b, 2, h, w)
 
 
 @functools.lru_cache(maxsize=1)

@@ -21,6 +21,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
+import json
 import math
 import signal
 import threading
@@ -59,9 +60,19 @@ class TrainConfig:
     seed: int = 0
     bf16: str = "auto"  # "on" | "off" | "auto": on where the CPU has bf16 units (a timing probe misjudged under load)
     budget_minutes: float | None = None  # if set, the schedule runs on wall time: stop at the budget
+    # if set, the schedule runs on this process's CPU time (immune to other load: equal-budget studies)
+    budget_cpu_minutes: float | None = None
     size_buckets: bool = False  # centre each team and render it at the smallest size that fits, as the planner does
     checkpoint_minutes: float = 3.0
     eval_every: int = 500  # steps between validation passes
+    coord: bool = False  # CoordConv input channels (ConvAEConfig.coord)
+    loss: str = "mse"  # "mse" | "peak": squared error weighted by 1 + peak_weight * target
+    peak_weight: float = 15.0
+    schedule: str = "cosine"  # "cosine" | "constant" (after the warm-up)
+    max_samples: int | None = None  # train on a seeded random subset of this many training rows
+    fresh_workers: int = 0  # expert processes feeding new samples into a rolling pool while training
+    fresh_pool: int = 4096  # size of that pool (it starts as a random part of the fixed set)
+    snapshots: int = 0  # also write model files at 1/k, 2/k, ... of the run (learning curves)
 
 
 def team_frames(ds: TeamDataset, max_size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -96,9 +107,12 @@ def batch_images(ds: TeamDataset, rows: np.ndarray, size: int, rng: np.random.Ge
 
 
 def lr_at(step: int, progress: float, cfg: TrainConfig) -> float:
-    """Linear warm-up over `warmup_steps`, then cosine decay to 2% of the peak at progress 1."""
+    """Linear warm-up over `warmup_steps`, then cosine decay to 2% of the peak at progress 1
+    (or the peak throughout, for `schedule="constant"`)."""
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
+    if cfg.schedule == "constant":
+        return cfg.lr
     return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
@@ -123,23 +137,100 @@ def validate(model: nn.Module, ds: TeamDataset, rows: np.ndarray, cfg: TrainConf
     return total / count
 
 
+def loss_fn(pred: torch.Tensor, y: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """MSE, or for `loss="peak"` squared error weighted toward the blobs (1 + w * target)."""
+    err = (pred.float() - y) ** 2
+    if cfg.loss == "peak":
+        return ((1.0 + cfg.peak_weight * y) * err).mean()
+    return err.mean()
+
+
+class FreshFeed:
+    """Expert worker processes that keep replacing the oldest rows of a training pool.
+
+    The pool is a `TeamDataset` (NaN padded); `drain()` copies whatever the workers have
+    solved into it, oldest slot first, and never waits: the trainer never idles on data.
+    """
+
+    def __init__(self, ds: TeamDataset, rows: np.ndarray, data: Path, cfg: TrainConfig) -> None:
+        import multiprocessing as mp
+
+        from controllers.convae.dataset import GenerateConfig
+
+        manifest = json.loads((data / "manifest.json").read_text()) if (data / "manifest.json").exists() else {}
+        self.gen = GenerateConfig(task_agents=tuple(manifest.get("task_agents", (2, 6))),
+                                  image_size=int(manifest.get("image_size", cfg.image_size)),
+                                  method=manifest.get("method", "hybrid"),
+                                  seed=10_000 + int(manifest.get("seed", 0)) + cfg.seed)  # never the fixed set's
+        pick = np.random.default_rng([cfg.seed, 7]).choice(rows, min(cfg.fresh_pool, len(rows)), replace=False)
+        base = ds.subset(np.sort(pick))
+        pad_t, pad_r = max(base.task_xy.shape[1], 8), max(base.relay_xy.shape[1], 32)
+        self.pool = TeamDataset(_widen(base.task_xy, pad_t), _widen(base.relay_xy, pad_r), base.n_task.copy(),
+                                base.n_relay.copy(), base.lambda2.copy(), base.index.copy())
+        self.received, self.next_slot, self.worker_cpu = 0, 0, {}
+        ctx = mp.get_context("spawn")  # a fork of a process running torch's thread pools can hang
+        self.queue, self.stop = ctx.Queue(maxsize=256), ctx.Event()
+        from controllers.convae.dataset import stream_samples
+
+        self.procs = [ctx.Process(target=stream_samples, args=(self.gen, w, cfg.fresh_workers, self.queue, self.stop),
+                                  daemon=True) for w in range(cfg.fresh_workers)]
+        for proc in self.procs:
+            proc.start()
+
+    def drain(self) -> int:
+        """Move every solved sample into the pool; returns how many arrived."""
+        import queue as _queue
+
+        got = 0
+        while True:
+            try:
+                task, relay, worker, cpu = self.queue.get_nowait()
+            except _queue.Empty:
+                return got
+            k, pt, pr = self.next_slot, self.pool.task_xy.shape[1], self.pool.relay_xy.shape[1]
+            self.pool.task_xy[k] = np.nan
+            self.pool.relay_xy[k] = np.nan
+            self.pool.task_xy[k, : min(len(task), pt)] = task[:pt]
+            self.pool.relay_xy[k, : min(len(relay), pr)] = relay[:pr]
+            self.pool.n_task[k], self.pool.n_relay[k] = len(task), len(relay)
+            self.next_slot = (k + 1) % len(self.pool)
+            self.received += 1
+            self.worker_cpu[worker] = cpu
+            got += 1
+
+    def close(self) -> None:
+        self.stop.set()
+        for proc in self.procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+
+
+def _widen(xy: np.ndarray, k: int) -> np.ndarray:
+    """NaN-pad `(S, K, 2)` to `(S, max(K, k), 2)`."""
+    out = np.full((len(xy), max(xy.shape[1], k), 2), np.nan)
+    out[:, : xy.shape[1]] = xy
+    return out
+
+
 def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
 def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: TrainConfig,
                      history: list[dict], rng: np.random.Generator, elapsed: float,
-                     init_from: dict | None = None) -> None:
+                     init_from: dict | None = None, cpu_elapsed: float = 0.0) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "cfg": asdict(cfg),
                 "history": history, "rng": rng.bit_generator.state, "elapsed": elapsed,
-                "init_from": init_from}, tmp)
+                "init_from": init_from, "cpu_elapsed": cpu_elapsed}, tmp)
     tmp.replace(path)
 
 
 def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export: Path | None = None,
           max_minutes: float | None = None, progress: bool = True, threads: int | None = None,
-          init: Path | None = None, budget_minutes: float | None = None) -> Path:
+          init: Path | None = None, budget_minutes: float | None = None,
+          budget_cpu_minutes: float | None = None) -> Path:
     """Train (or continue) a run; returns the path of the final model file."""
     if threads:
         torch.set_num_threads(threads)
@@ -167,16 +258,26 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
                          f"covers {usable_half_extent(cfg.image_size):.0f} m: use a larger image or other data")
     train_rows, val_rows = _split(len(ds), cfg)
     val_rows = val_rows[:1000]
+    if cfg.max_samples is not None and cfg.max_samples < len(train_rows):
+        sub = np.random.default_rng([cfg.seed, 3]).choice(train_rows, cfg.max_samples, replace=False)
+        train_rows = np.sort(sub)
     offset, buckets = None, {cfg.image_size: train_rows}
+    train_ds, feed = ds, None
+    if cfg.fresh_workers:
+        if cfg.size_buckets:
+            raise ValueError("fresh samples (--fresh-workers) train at one image size: drop --size-buckets")
+        feed = FreshFeed(ds, train_rows, data, cfg)
+        train_ds = feed.pool
+        buckets = {cfg.image_size: np.arange(len(train_ds))}
     if cfg.size_buckets:
         offset, sizes = team_frames(ds, cfg.image_size)
         buckets = {int(sz): train_rows[sizes[train_rows] == sz] for sz in np.unique(sizes[train_rows])}
     bucket_sizes = np.array(sorted(buckets))
     bucket_p = np.array([len(buckets[b]) for b in bucket_sizes], float)
     bucket_p /= bucket_p.sum()
-    model = ConvAE(ConvAEConfig(cfg.width, cfg.skip)).to(memory_format=torch.channels_last)
+    model = ConvAE(ConvAEConfig(cfg.width, cfg.skip, cfg.coord)).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    step, history, elapsed = 0, [], 0.0
+    step, history, elapsed, cpu_elapsed = 0, [], 0.0, 0.0
     init_from: dict | None = None
     rng = np.random.default_rng([cfg.seed, rank])
     if ck is not None:
@@ -196,9 +297,12 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         step, history, elapsed = ck["step"], ck["history"], ck["elapsed"]
+        cpu_elapsed = ck.get("cpu_elapsed", 0.0)
         rng.bit_generator.state = ck["rng"]
         if budget_minutes is not None:  # a resumed run may be given a new time budget
             cfg = replace(cfg, budget_minutes=budget_minutes)
+        if budget_cpu_minutes is not None:
+            cfg = replace(cfg, budget_cpu_minutes=budget_cpu_minutes)
         if is_main:
             print(f"resumed {run} at step {step} ({elapsed / 60:.1f} min trained so far)")
     elif ckpt_path.exists() and not resume:
@@ -213,14 +317,23 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
 
     bar = tqdm(total=total_steps, initial=step, unit="step", disable=not (progress and is_main),
                desc=f"train {run.name} ({'bf16' if use_bf16 else 'fp32'})")
-    t_start, t_ckpt = time.perf_counter(), time.perf_counter()
+    t_start, t_ckpt, cpu_start = time.perf_counter(), time.perf_counter(), time.process_time()
+
+    def cpu_now() -> float:
+        return cpu_elapsed + time.process_time() - cpu_start
+
+    snaps_done = len(list(run.glob("snap_*.pt")))
     loss_ema = None
     net.train()
     def done_fraction() -> float:
         """Fraction of the run done: by steps, or by wall time when a budget is set (rank 0's clock)."""
-        frac = step / total_steps
+        frac = step / total_steps  # a time budget, if set, replaces --epochs as the end of the run
         if cfg.budget_minutes is not None:
-            frac = max(frac, (elapsed + time.perf_counter() - t_start) / (60 * cfg.budget_minutes))
+            frac = (elapsed + time.perf_counter() - t_start) / (60 * cfg.budget_minutes)
+        if cfg.budget_cpu_minutes is not None:
+            cpu_frac = cpu_now() / (60 * cfg.budget_cpu_minutes)
+            frac = cpu_frac if cfg.budget_minutes is None else max(frac, cpu_frac)
+        if cfg.budget_minutes is not None or cfg.budget_cpu_minutes is not None:
             if distributed:  # every rank must stop at the same step
                 t = torch.tensor([frac])
                 dist.broadcast(t, 0)
@@ -232,15 +345,17 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
         old_handler = signal.signal(signal.SIGTERM, _raise_interrupt)  # `kill` checkpoints like Ctrl-C
     try:
         while done_fraction() < 1.0:
+            if feed is not None:
+                feed.drain()
             size = int(bucket_sizes[rng.choice(len(bucket_sizes), p=bucket_p)])
             pool = buckets[size]
             rows = pool[rng.integers(0, len(pool), cfg.batch)]
-            x, y = batch_images(ds, rows, size, rng if cfg.augment else None, offset)
+            x, y = batch_images(train_ds, rows, size, rng if cfg.augment else None, offset)
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, done_fraction(), cfg)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
                 pred = net(x.contiguous(memory_format=torch.channels_last))
-            loss = ((pred.float() - y) ** 2).mean()
+            loss = loss_fn(pred, y, cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -256,29 +371,41 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
                                 "val_mse": validate(model, ds, val_rows, cfg, use_bf16),
                                 "minutes": (elapsed + now - t_start) / 60})
                 bar.write(f"step {step}: train {loss_ema:.3e} val {history[-1]['val_mse']:.3e}")
+            if is_main and cfg.snapshots and done_fraction() >= (snaps_done + 1) / cfg.snapshots - 1e-9:
+                snaps_done += 1
+                save_model(run / f"snap_{snaps_done:02d}.pt", model, {
+                    "train_config": asdict(cfg), "data": str(data), "steps": step,
+                    "samples_seen": step * cfg.batch * world, "minutes": (elapsed + now - t_start) / 60,
+                    "cpu_minutes": cpu_now() / 60, "fraction": snaps_done / cfg.snapshots})
             if is_main and (now - t_ckpt > cfg.checkpoint_minutes * 60 or finishing):
-                _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + now - t_start, init_from)
+                _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + now - t_start, init_from,
+                                 cpu_now())
                 t_ckpt = now
             if max_minutes is not None and now - t_start > max_minutes * 60:
                 break
     except KeyboardInterrupt:
         if is_main:  # keep every finished step: the run resumes exactly here
             _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + time.perf_counter() - t_start,
-                             init_from)
+                             init_from, cpu_now())
         raise
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
+        if feed is not None:
+            feed.close()
     bar.close()
     final = run / "model.pt"
     if is_main:
         _save_checkpoint(ckpt_path, model, opt, step, cfg, history, rng, elapsed + time.perf_counter() - t_start,
-                             init_from)
+                         init_from, cpu_now())
         meta = {"train_config": asdict(cfg), "data": str(data), "samples_in_data": len(ds), "steps": step,
                 "total_steps": total_steps, "samples_seen": step * cfg.batch * world,
                 "minutes": (elapsed + time.perf_counter() - t_start) / 60, "bf16": use_bf16,
                 "history": history, "torch": torch.__version__, "world_size": world,
-                "init_from": init_from}
+                "init_from": init_from, "cpu_minutes": cpu_now() / 60}
+        if feed is not None:
+            meta["fresh"] = {"workers": cfg.fresh_workers, "samples_received": feed.received,
+                             "worker_cpu_minutes": sum(feed.worker_cpu.values()) / 60, "seed": feed.gen.seed}
         save_model(final, model, meta)
         if export is not None:
             save_model(export, model, meta)
@@ -290,7 +417,7 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
     return final
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     d = TrainConfig()
     ap = argparse.ArgumentParser(prog="python -m controllers.convae.train", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -307,7 +434,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=d.lr)
     ap.add_argument("--epochs", type=float, default=d.epochs)
     ap.add_argument("--budget-minutes", type=float, default=None,
-                    help="train for this wall time, the LR schedule following the clock (equal-budget runs)")
+                    help="train for this wall time, the LR schedule following the clock")
+    ap.add_argument("--budget-cpu-minutes", type=float, default=None,
+                    help="train for this much CPU time of the training process (equal-budget runs that other "
+                         "load on the machine does not distort)")
+    ap.add_argument("--coord", action="store_true", help="add CoordConv coordinate input channels")
+    ap.add_argument("--loss", choices=["mse", "peak"], default=d.loss,
+                    help="peak: squared error weighted by 1 + --peak-weight * target")
+    ap.add_argument("--peak-weight", type=float, default=d.peak_weight)
+    ap.add_argument("--schedule", choices=["cosine", "constant"], default=d.schedule)
+    ap.add_argument("--max-samples", type=int, default=None, help="train on a random subset of this many samples")
+    ap.add_argument("--fresh-workers", type=int, default=d.fresh_workers,
+                    help="expert processes that keep feeding new samples (drawn like --data's) into the pool")
+    ap.add_argument("--fresh-pool", type=int, default=d.fresh_pool, help="rolling pool size with --fresh-workers")
+    ap.add_argument("--snapshots", type=int, default=d.snapshots,
+                    help="also write snap_XX.pt model files at 1/k ... k/k of the run")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--size-buckets", action="store_true",
                     help="centre teams and render each batch at the smallest image size that fits (as the planner)")
@@ -317,17 +458,31 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-every", type=int, default=d.eval_every)
     ap.add_argument("--threads", type=int, default=None,
                     help="torch threads (default: all cores; 1 keeps its speed when other processes share the cores)")
-    args = ap.parse_args(argv)
-    cfg = TrainConfig(image_size=args.image_size, width=args.width, skip=args.topology == "skip", batch=args.batch,
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar (logs)")
+    return ap
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The TrainConfig a command line asks for."""
+    return TrainConfig(image_size=args.image_size, width=args.width, skip=args.topology == "skip", batch=args.batch,
                       lr=args.lr, epochs=args.epochs, budget_minutes=args.budget_minutes,
+                      budget_cpu_minutes=args.budget_cpu_minutes, coord=args.coord, loss=args.loss,
+                      peak_weight=args.peak_weight, schedule=args.schedule, max_samples=args.max_samples,
+                      fresh_workers=args.fresh_workers, fresh_pool=args.fresh_pool, snapshots=args.snapshots,
                       size_buckets=args.size_buckets, augment=not args.no_augment, seed=args.seed, bf16=args.bf16,
                       checkpoint_minutes=args.checkpoint_minutes, eval_every=args.eval_every)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = config_from_args(args)
     try:
         if cfg.image_size % 64 or cfg.image_size < 64:
             raise ValueError("--image-size must be a multiple of 64")
         train(args.data, args.run, cfg, resume=args.resume, export=args.export, max_minutes=args.max_minutes,
-              threads=args.threads, init=args.init,
-              budget_minutes=args.budget_minutes if args.resume else None)
+              threads=args.threads, init=args.init, progress=not args.no_progress,
+              budget_minutes=args.budget_minutes if args.resume else None,
+              budget_cpu_minutes=args.budget_cpu_minutes if args.resume else None)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,294 @@
+"""A controlled model study: named ConvAE variants, one training budget, one score.
+
+Every variant trains from scratch for the same CPU time of its training process
+(`--budget-cpu-minutes`: other load on the machine slows a run down but does not change
+what it gets), on one thread, so that two variants can share the 2 cores ("lanes").
+Each run writes model snapshots at equal fractions of its budget; every snapshot is
+scored the same way, on the same held-out validation teams, with the planner's own
+pipeline and the evaluation's own scoring (`controllers.evaluation`): raw CNN, 0 dBm,
+no refine, no margin. Results are JSON files under `docs/results/study/`; the report
+`docs/MODEL_STUDY.md` and its figure are generated from them, never typed.
+
+    python -m controllers.convae.study list
+    python -m controllers.convae.study run --variants skip,paper,skip-coord --lanes 2
+    python -m controllers.convae.study report
+
+A finished variant is skipped on the next `run` (its result file exists); an
+interrupted one resumes from its training checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One arm of the study: what it changes relative to the baseline, as training flags."""
+
+    name: str
+    lever: str  # which question it answers ("baseline", "topology", "loss", ...)
+    summary: str
+    flags: tuple[str, ...] = ()  # extra `controllers.convae.train` arguments
+    data: str = "train128"  # key of StudyConfig.data
+
+
+BASE_FLAGS = ("--image-size", "128", "--width", "64", "--topology", "skip")
+
+VARIANTS: dict[str, Variant] = {v.name: v for v in [
+    Variant("skip", "baseline", "skip connections, width 64, 128-px teams, fixed 31k set, MSE, cosine LR"),
+    Variant("paper", "topology", "the paper's topology (no skips), otherwise the baseline",
+            ("--topology", "paper")),
+    Variant("skip-coord", "topology", "baseline + CoordConv input channels", ("--coord",)),
+    Variant("skip-peak", "loss", "squared error weighted 1 + 15 x target (toward blob peaks)",
+            ("--loss", "peak", "--peak-weight", "15")),
+    Variant("skip-4k", "data size", "a 4,000-sample subset of the fixed set (repeated ~7x)",
+            ("--max-samples", "4000")),
+    Variant("skip-fresh", "fresh data", "one expert worker feeding new samples into a rolling 4,096 pool",
+            ("--fresh-workers", "1", "--fresh-pool", "4096")),
+    Variant("skip-w32", "width", "width 32", ("--width", "32")),
+    Variant("skip-w128", "width", "width 128 (the paper's)", ("--width", "128")),
+    Variant("skip-256", "resolution", "trained on 256-px teams (60k), each at the smallest image that holds it",
+            ("--image-size", "256", "--size-buckets"), data="train256"),
+    Variant("skip-const", "LR schedule", "constant learning rate after the warm-up (no cosine decay)",
+            ("--schedule", "constant")),
+]}
+
+DATA_HINTS = {
+    "train128": "python -m controllers.convae.dataset generate --task-agents 2-6 --samples 31000 --seed 1 "
+                "--image-size 128 --out data/train128",
+    "train256": "python -m controllers.convae.dataset generate --task-agents 2-6 --samples 60000 --seed 2 "
+                "--image-size 256 --method gradient --out data/train256",
+    "val": "python -m controllers.convae.dataset generate --task-agents 2-6 --samples 500 --seed 1003 "
+           "--image-size 256 --out data/val256",
+}
+
+
+@dataclass
+class StudyConfig:
+    """Where the study reads and writes, and the budget every variant gets."""
+
+    budget_cpu_minutes: float = 8.0
+    snapshots: int = 4
+    lanes: int = 2  # variants trained at once, one thread each
+    val: Path = ROOT / "data" / "val256"
+    teams: int = 500
+    runs: Path = ROOT / "runs" / "study"
+    results: Path = ROOT / "docs" / "results" / "study"
+    data: dict[str, Path] = field(default_factory=lambda: {"train128": ROOT / "data" / "train128",
+                                                           "train256": ROOT / "data" / "train256"})
+    seed: int = 0
+    progress: bool = True
+    extra_flags: tuple[str, ...] = ()  # appended to every variant's training flags (tests: tiny runs)
+
+
+class StudyError(ValueError):
+    """A user-facing problem, printed as one line."""
+
+
+def train_command(v: Variant, cfg: StudyConfig) -> list[str]:
+    """The `controllers.convae.train` command line of variant `v` under the study's budget."""
+    data = cfg.data.get(v.data)
+    if data is None:
+        raise StudyError(f"variant {v.name} needs data set {v.data!r}, which this study does not define")
+    return [sys.executable, "-m", "controllers.convae.train", "--data", str(data), "--run", str(cfg.runs / v.name),
+            *BASE_FLAGS, *v.flags, "--budget-cpu-minutes", str(cfg.budget_cpu_minutes),
+            "--snapshots", str(cfg.snapshots), "--threads", "1", "--seed", str(cfg.seed),
+            "--eval-every", "1000", *cfg.extra_flags]
+
+
+def score_model(path: Path, ds, rows: np.ndarray, margin_db: float = 0.0) -> dict:
+    """Raw-CNN statistics of a model file on data set rows: the evaluation's own scoring.
+
+    Uses `EvalPlanner` (the planner's pipeline) and `controllers.evaluation.teams.variant_stats`
+    on per-case `score()`s, exactly as the test-set suite scores its "CNN" column.
+    """
+    import torch
+
+    from controllers.evaluation.common import EvalPlanner, score
+    from controllers.evaluation.teams import team, variant_stats
+
+    torch.set_num_threads(1)
+    planner = EvalPlanner.load(path, margin_db=margin_db)
+    a: dict[str, list] = {f"{k}_{q}": [] for k in ("expert", "cnn") for q in ("relays", "lambda2", "power")}
+    for r in rows:
+        task_xy, expert_xy = team(ds, int(r))
+        relays = planner.plan_detailed(task_xy, 0.0).relay_xy
+        for key, rel in (("expert", expert_xy), ("cnn", relays)):
+            s = score(task_xy, rel)
+            a[f"{key}_relays"].append(s.n_relay)
+            a[f"{key}_lambda2"].append(s.lambda2)
+            a[f"{key}_power"].append(s.power_dbm)
+    arrays = {k: np.asarray(v, np.int64 if k.endswith("_relays") else np.float64) for k, v in a.items()}
+    st = variant_stats(arrays, "cnn", (-3, 3))
+    conn = arrays["cnn_power"] == 0.0
+    exact = arrays["cnn_relays"] == arrays["expert_relays"]
+    return {"cases": st["cases"], "connected": st["fraction_connected"], "power_mean_dbm": st["power_mean_dbm"],
+            "never_connected": st["never_connected"], "relay_diff_mean": st["relay_diff_mean"],
+            "relays_mean": st["relays_mean"], "expert_relays_mean": float(arrays["expert_relays"].mean()),
+            "exact_count": float(exact.mean()), "missing_relay_failures": int((~conn & (
+                arrays["cnn_relays"] < arrays["expert_relays"])).sum()),
+            "lambda2_ratio_median": st["lambda2_ratio_median"], "margin_db": margin_db}
+
+
+def _load_val(cfg: StudyConfig):
+    from controllers.convae.dataset import load
+
+    try:
+        ds = load(cfg.val)
+    except ValueError:
+        raise StudyError(f"no validation teams in {cfg.val}; make them with `{DATA_HINTS['val']}`") from None
+    return ds, np.arange(min(cfg.teams, len(ds)))
+
+
+def result_path(cfg: StudyConfig, name: str) -> Path:
+    return cfg.results / f"{name}.json"
+
+
+def run_variant(v: Variant, cfg: StudyConfig, log) -> dict:
+    """Train (or resume) variant `v`, score its snapshots, write and return its result record."""
+    from controllers.convae.model import load_model
+
+    run = cfg.runs / v.name
+    cmd = train_command(v, cfg)
+    if (run / "last.pt").exists():
+        cmd.append("--resume")
+    run.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with open(run / "train.log", "a") as out:
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+        rc = subprocess.call(cmd + ["--no-progress"], stdout=out, stderr=subprocess.STDOUT,
+                             cwd=ROOT, env=env)
+    if rc != 0:
+        tail = (run / "train.log").read_text().strip().splitlines()[-1:] or ["(no output)"]
+        raise StudyError(f"training {v.name} failed (exit {rc}): {tail[0]}; see {run / 'train.log'}")
+    log(f"{v.name}: trained in {(time.perf_counter() - t0) / 60:.1f} min wall; scoring snapshots")
+    ds, rows = _load_val(cfg)
+    curve = []
+    for snap in sorted(run.glob("snap_*.pt")):
+        meta = load_model(snap)[1]
+        s = score_model(snap, ds, rows)
+        curve.append({"snapshot": snap.name, "cpu_minutes": meta.get("cpu_minutes"), "steps": meta.get("steps"),
+                      "samples_seen": meta.get("samples_seen"), "wall_minutes": meta.get("minutes"), **s})
+        log(f"{v.name}: {snap.name} ({meta.get('cpu_minutes', 0):.1f} CPU min): "
+            f"connected {100 * s['connected']:.1f} %")
+    model_meta = load_model(run / "model.pt")[1]
+    final = score_model(run / "model.pt", ds, rows)
+    record = {
+        "variant": asdict(v), "budget_cpu_minutes": cfg.budget_cpu_minutes, "val": _rel(cfg.val),
+        "teams": int(len(rows)), "command": " ".join(["python", *cmd[1:]]).replace(str(ROOT) + "/", ""),
+        "train": {k: model_meta.get(k) for k in ("steps", "samples_seen", "samples_in_data", "minutes",
+                                                 "cpu_minutes", "bf16", "fresh", "torch")},
+        "final": final, "final_margin_0p5": score_model(run / "model.pt", ds, rows, margin_db=0.5),
+        "curve": curve, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": {"cpus": os.cpu_count()},
+    }
+    cfg.results.mkdir(parents=True, exist_ok=True)
+    tmp = result_path(cfg, v.name).with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    tmp.replace(result_path(cfg, v.name))
+    log(f"{v.name}: connected {100 * final['connected']:.1f} % -> {_rel(result_path(cfg, v.name))}")
+    return record
+
+
+def _rel(p: Path) -> str:
+    try:
+        return str(Path(p).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(p)
+
+
+def run_study(names: list[str], cfg: StudyConfig) -> list[dict]:
+    """Run every named variant not yet finished, `cfg.lanes` at a time; returns all their records."""
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise StudyError(f"unknown variant(s) {', '.join(unknown)}; `python -m controllers.convae.study list` "
+                         "shows them")
+    for key in {VARIANTS[n].data for n in names}:
+        if key not in cfg.data or not any(Path(cfg.data[key]).glob("shard_*.npz")):
+            raise StudyError(f"training data {key!r} missing in {cfg.data.get(key)}; make it with "
+                             f"`{DATA_HINTS.get(key, 'controllers.convae.dataset generate')}`")
+    _load_val(cfg)
+    try:
+        cfg.results.mkdir(parents=True, exist_ok=True)
+        cfg.runs.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StudyError(f"cannot write the study's folders: {exc}") from None
+    todo = [n for n in names if not result_path(cfg, n).exists()]
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(names), initial=len(names) - len(todo), unit="variant", disable=not cfg.progress,
+               desc=f"study ({cfg.budget_cpu_minutes:g} CPU min each, {cfg.lanes} lanes)")
+
+    def one(name: str) -> dict:
+        rec = run_variant(VARIANTS[name], cfg, bar.write)
+        bar.update(1)
+        return rec
+
+    with ThreadPoolExecutor(max_workers=max(1, cfg.lanes)) as pool:
+        list(pool.map(one, todo))
+    bar.close()
+    return [json.loads(result_path(cfg, n).read_text()) for n in names]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m controllers.convae.study", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("list", help="the registered variants")
+    r = sub.add_parser("run", help="train and score variants (skips finished ones)")
+    d = StudyConfig()
+    r.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated names (default: all)")
+    r.add_argument("--budget-cpu-minutes", type=float, default=d.budget_cpu_minutes)
+    r.add_argument("--snapshots", type=int, default=d.snapshots, help="learning-curve points per run")
+    r.add_argument("--lanes", type=int, default=d.lanes, help="variants trained at once (one core each)")
+    r.add_argument("--val", type=Path, default=d.val, help="held-out validation teams")
+    r.add_argument("--teams", type=int, default=d.teams)
+    r.add_argument("--runs", type=Path, default=d.runs, help="training runs (checkpoints, snapshots)")
+    r.add_argument("--results", type=Path, default=d.results, help="result JSON files")
+    rep = sub.add_parser("report", help="write docs/MODEL_STUDY.md and its figure from the result files")
+    rep.add_argument("--results", type=Path, default=d.results)
+    rep.add_argument("--out", type=Path, default=ROOT / "docs" / "MODEL_STUDY.md")
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "list":
+            for v in VARIANTS.values():
+                print(f"{v.name:12s} {v.lever:12s} {v.summary}")
+            return 0
+        if args.cmd == "run":
+            cfg = StudyConfig(budget_cpu_minutes=args.budget_cpu_minutes, snapshots=args.snapshots,
+                              lanes=args.lanes, val=args.val, teams=args.teams, runs=args.runs,
+                              results=args.results)
+            recs = run_study([n for n in args.variants.split(",") if n], cfg)
+            for rec in recs:
+                print(f"{rec['variant']['name']:12s} connected {100 * rec['final']['connected']:.1f} %")
+            print(f"results in {_rel(cfg.results)}; `python -m controllers.convae.study report` writes the report")
+            return 0
+        from controllers.convae.study_report import write_report
+
+        path = write_report(args.results, args.out)
+        print(f"wrote {_rel(path)}")
+        return 0
+    except StudyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\ninterrupted: finished variants are kept, the running ones resume from their checkpoints",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
