@@ -46,6 +46,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--planner", choices=("convae", "expert", "seed"), default="convae")
     p.add_argument("--raw", action="store_true")
+    p.add_argument("--refine-iters", type=int, default=PatrolConfig.refine_iters,
+                   help="L-BFGS iterations of the ConvAE refinement per tick")
     p.add_argument("--weights", type=Path, default=None, help="ConvAE weights (default: the shipped model)")
     p.add_argument("--duration", type=float, default=600.0)
     p.add_argument("--sim-dt", type=float, default=PatrolConfig.sim_dt)
@@ -55,7 +57,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         out = a.out or Path(tmp)
         planner = _SeedPlanner() if a.planner == "seed" else None
-        cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, weights=a.weights, sim_dt=a.sim_dt,
+        cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, weights=a.weights,
+                      refine_iters=a.refine_iters, sim_dt=a.sim_dt,
                       ctrl_dt=a.ctrl_dt, out_dir=out, name="bench", progress=False)
         t0 = time.perf_counter()
         try:
@@ -68,7 +71,7 @@ def main() -> int:
     tm = res.timing
     n_plan = len(res.lambda2)
     print(f"patrol benchmark: {cfg.n_task} task + {cfg.n_relay} relay, {cfg.duration:g} s simulated, "
-          f"planner {cfg.planner}{' raw' if cfg.raw else ''}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
+          f"planner {cfg.planner}{' raw' if cfg.raw else f' (refine {cfg.refine_iters} its)'}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
           f"plan_dt {cfg.plan_dt:g} s, record_dt {cfg.record_dt:g} s; cpus {os.cpu_count()}, "
           f"load {os.getloadavg()[0]:.1f}")
     print(f"  physics   {tm.physics:7.2f} s  ({cfg.duration / cfg.sim_dt / max(tm.physics, 1e-9):,.0f} mj_step/s)")

@@ -54,6 +54,10 @@ class PatrolConfig:
     seed: int | None = None  # None: the Fig. 8 ring-road patrol; K: seeded street loops
     planner: str = "convae"  # "convae" | "expert"
     raw: bool = False  # ConvAE without the refinement step
+    # L-BFGS iterations of the refinement (ConvAEPlanner.refine_iters; the planner's default is 30).
+    # Fig. 8 patrol, 180 s: 15 iterations keep the median λ2 (0.059 vs 0.060) and relays in use
+    # (3.28 vs 3.20) of 30 at 2/3 of the planning time; 8 lose a third of the λ2.
+    refine_iters: int = 15
     weights: Path | None = None  # ConvAE weights; None: the shipped model
     out_dir: Path = Path("recordings")
     name: str | None = None  # recording base name; default from the settings
@@ -150,9 +154,7 @@ def make_planner(cfg: PatrolConfig) -> Planner:
 
         torch.set_num_threads(max(1, cfg.torch_threads))
         try:
-            if cfg.weights is not None:
-                return ConvAEPlanner.load(cfg.weights, refine=not cfg.raw)
-            return ConvAEPlanner.load(refine=not cfg.raw)
+            return ConvAEPlanner.load(cfg.weights, refine=not cfg.raw, refine_iters=cfg.refine_iters)
         except (FileNotFoundError, ValueError) as exc:
             raise InputError(str(exc).strip().splitlines()[0] if str(exc).strip() else "cannot load ConvAE weights") from None
     raise InputError(f"unknown planner {cfg.planner!r}; use convae or expert")
@@ -421,6 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner", choices=("convae", "expert"), default="convae",
                    help="convae: shipped CNN with refinement (paper's online planner, default); expert: the optimization")
     p.add_argument("--raw", action="store_true", help="ConvAE without refinement")
+    p.add_argument("--refine-iters", type=int, default=PatrolConfig.refine_iters,
+                   help=f"L-BFGS iterations of the ConvAE's refinement per tick (default {PatrolConfig.refine_iters})")
     p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: assets/models/convae.pt)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
     p.add_argument("--name", default=None, help="recording base name (default from the settings)")
@@ -436,6 +440,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
     a = build_parser().parse_args(argv)
     if a.agents < 2:
         raise InputError(f"--agents must be at least 2 task robots, got {a.agents}")
+    if a.refine_iters < 1:
+        raise InputError(f"--refine-iters must be at least 1, got {a.refine_iters}")
     if a.relays < 0:
         raise InputError(f"--relays must be >= 0, got {a.relays}")
     if not math.isfinite(a.duration) or a.duration <= 0:
@@ -455,7 +461,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--name must be a plain file name without folders, got {a.name!r}")
     _check_writable(a.out)
     return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
-                        planner=a.planner, raw=a.raw, weights=a.weights, out_dir=a.out, name=a.name,
+                        planner=a.planner, raw=a.raw, refine_iters=a.refine_iters, weights=a.weights, out_dir=a.out, name=a.name,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
                         progress=not a.no_progress)
 

@@ -185,9 +185,20 @@ def lambda2_gradient(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.n
     For a simple eigenvalue, dλ2 = vᵀ dL v = Σ_{i<j} dA_ij (v_i - v_j)², so
     ∂λ2/∂x_i = Σ_j (v_i - v_j)² ∂A_ij/∂x_i.
     """
-    lam, v = fiedler(xy, channel)
-    dv2 = (v[:, None] - v[None, :]) ** 2
-    return lam, np.einsum("ij,ijk->ik", dv2, rate_gradient(xy, channel))
+    # One pass over the pair distances for λ2 and its gradient: this is the inner loop of the
+    # expert (and of the planner's refinement), called tens of times per solve.
+    xy = check_positions(xy, min_agents=2)
+    diff = xy[:, None, :] - xy[None, :, :]
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))  # (N, N)
+    a = channel.rate(dist)
+    np.fill_diagonal(a, 0.0)
+    w, vecs = np.linalg.eigh(laplacian(a))
+    v = vecs[:, 1]
+    off = dist > 0
+    coef = np.zeros_like(dist)  # (N, N): (v_i - v_j)² R'(d_ij) / d_ij
+    coef[off] = ((v[:, None] - v[None, :]) ** 2)[off] * channel.rate_slope(dist[off]) / dist[off]
+    # Σ_j coef_ij (x_i - x_j) = x_i Σ_j coef_ij - Σ_j coef_ij x_j
+    return float(w[1]), coef.sum(axis=1)[:, None] * xy - coef @ xy
 
 
 def power_to_connect(xy: np.ndarray, channel: ChannelModel | None = None, step_db: float = 0.2,

@@ -171,6 +171,15 @@ def test_team_links_match_the_radio_model() -> None:
 
 # ---- the command --------------------------------------------------------------------------
 
+def test_default_planner_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The user's command as shipped (ConvAE + refinement, shipped weights), 120 s, --assert-connected."""
+    code = patrol.main(["--agents", "5", "--power", "21", "--duration", "120", "--assert-connected",
+                        "--out", str(tmp_path), "--no-progress"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "connected at 100.0%" in out and "MuJoCo warnings 0" in out
+
+
 def test_expert_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """120 s of the Fig. 8 patrol with the expert planner, --assert-connected: exit 0."""
     code = patrol.main(["--agents", "5", "--power", "21", "--duration", "120", "--planner", "expert",
