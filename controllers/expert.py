@@ -31,7 +31,7 @@ from sim.radio import (
     ChannelModel,
     algebraic_connectivity,
     check_positions,
-    lambda2_gradient,
+    lambda2_gradient_unchecked,
     pairwise_distances,
     rate_gradient,
     adjacency,
@@ -196,7 +196,7 @@ def _quasi_newton(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelMod
     n_task = len(task_xy)
 
     def evaluate(z: np.ndarray) -> tuple[float, np.ndarray]:
-        lam, grad = lambda2_gradient(np.vstack([task_xy, z.reshape(-1, 2)]), channel)
+        lam, grad = lambda2_gradient_unchecked(np.vstack([task_xy, z.reshape(-1, 2)]), channel)
         return lam, grad[n_task:].ravel()
 
     z = relay_xy.ravel().copy()

@@ -54,10 +54,10 @@ class PatrolConfig:
     seed: int | None = None  # None: the Fig. 8 ring-road patrol; K: seeded street loops
     planner: str = "convae"  # "convae" | "expert"
     raw: bool = False  # ConvAE without the refinement step
-    # L-BFGS iterations of the refinement (ConvAEPlanner.refine_iters; the planner's default is 30).
-    # Fig. 8 patrol, 180 s: 15 iterations keep the median λ2 (0.059 vs 0.060) and relays in use
-    # (3.28 vs 3.20) of 30 at 2/3 of the planning time; 8 lose a third of the λ2.
-    refine_iters: int = 15
+    # L-BFGS iterations of the refinement per tick (ConvAEPlanner.refine_iters). Fig. 8 patrol,
+    # 600 s (benchmarks/bench_patrol.py): 30 keep every tick connected; 20 and 15 plan ~15% faster
+    # but leave pruned, marginal networks that the lagging relays lose at 4% of ticks.
+    refine_iters: int = 30
     weights: Path | None = None  # ConvAE weights; None: the shipped model
     out_dir: Path = Path("recordings")
     name: str | None = None  # recording base name; default from the settings

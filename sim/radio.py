@@ -118,6 +118,17 @@ class ChannelModel:
         near = self._rbar_slope(np.minimum(safe, self._dt), self._c)
         return np.where(d <= self._dt, near, np.where(d < self._dc, self._slope, 0.0))
 
+    def rate_and_slope(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`(rate(d), rate_slope(d))` in one pass: the optimizer's inner loop needs both."""
+        d = np.asarray(d, dtype=float)
+        near_d = np.minimum(np.maximum(d, 1e-9), self._dt)
+        u = self._c * near_d ** (-self.decay / 2.0)
+        inside = d <= self._dt
+        rate = np.where(inside, erf(u), np.maximum(self.cutoff_rate + self._slope * (d - self._dt), 0.0))
+        near_slope = -(self.decay / np.sqrt(np.pi)) * np.exp(-(u * u)) * u / near_d
+        slope = np.where(inside, near_slope, np.where(d < self._dc, self._slope, 0.0))
+        return rate, slope
+
     def distance_scale(self, reference: "ChannelModel") -> float:
         """Factor s = d_c(reference) / d_c(self) with rate_self(d) == rate_reference(s d).
 
@@ -185,18 +196,25 @@ def lambda2_gradient(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.n
     For a simple eigenvalue, dλ2 = vᵀ dL v = Σ_{i<j} dA_ij (v_i - v_j)², so
     ∂λ2/∂x_i = Σ_j (v_i - v_j)² ∂A_ij/∂x_i.
     """
-    # One pass over the pair distances for λ2 and its gradient: this is the inner loop of the
-    # expert (and of the planner's refinement), called tens of times per solve.
-    xy = check_positions(xy, min_agents=2)
+    return lambda2_gradient_unchecked(check_positions(xy, min_agents=2), channel)
+
+
+def lambda2_gradient_unchecked(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.ndarray]:
+    """`lambda2_gradient` for a float `(N, 2)` array already known finite, N >= 2.
+
+    One pass over the pair distances for λ2 and its gradient: this is the inner loop of the
+    expert and of the planner's refinement, called tens of times per solve (~0.1 ms at N = 10).
+    """
     diff = xy[:, None, :] - xy[None, :, :]
     dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))  # (N, N)
-    a = channel.rate(dist)
+    a, slope = channel.rate_and_slope(dist)
     np.fill_diagonal(a, 0.0)
-    w, vecs = np.linalg.eigh(laplacian(a))
+    lap = -a
+    lap[np.diag_indices_from(lap)] = a.sum(axis=1)
+    w, vecs = np.linalg.eigh(lap)
     v = vecs[:, 1]
-    off = dist > 0
-    coef = np.zeros_like(dist)  # (N, N): (v_i - v_j)² R'(d_ij) / d_ij
-    coef[off] = ((v[:, None] - v[None, :]) ** 2)[off] * channel.rate_slope(dist[off]) / dist[off]
+    # (N, N): (v_i - v_j)² R'(d_ij) / d_ij, zero on the diagonal and for coincident agents
+    coef = (v[:, None] - v[None, :]) ** 2 * slope / np.where(dist > 0, dist, np.inf)
     # Σ_j coef_ij (x_i - x_j) = x_i Σ_j coef_ij - Σ_j coef_ij x_j
     return float(w[1]), coef.sum(axis=1)[:, None] * xy - coef @ xy
 
