@@ -112,6 +112,21 @@ def _finish(task_xy: np.ndarray, relay_xy: np.ndarray, needed: int, channel: Cha
     return Plan(relay_xy, needed, inp, out, lam, len(team) >= 2 and connected(team, channel))
 
 
+def min_image_size(meta: dict) -> int:
+    """Smallest image the planner renders a team in, for weights with training metadata `meta`.
+
+    The net is fully convolutional but not size-invariant: its six stride-2 layers and zero
+    padding make the output depend on where in the frame, and in how large a frame, a team
+    sits. Rendering a small team in a larger image than training used breaks it (measured on
+    150 validation teams: a model trained on 128-px images connects 19 % of them rendered at
+    256 px against 63 % at the smallest size that holds them). So a team is drawn in the
+    smallest image that holds it, and never smaller than the smallest training size: the
+    training size, or 128 px for runs trained in per-team frames (`size_buckets`).
+    """
+    tc = meta.get("train_config", {})
+    return 128 if tc.get("size_buckets") else int(tc.get("image_size", 128))
+
+
 class ConvAEPlanner:
     """The ConvAE pipeline: render, infer, extract (paper §III), optionally refine."""
 
@@ -131,7 +146,7 @@ class ConvAEPlanner:
         self.margin_db = float(self.meta.get("margin_db", 0.0) if margin_db is None else margin_db)
         self.extract = extract
         self.refine_config = ExpertConfig(max_iters=refine_iters, polish_iters=refine_iters // 2)
-        self.min_size = int(self.meta.get("train_config", {}).get("image_size", 128))
+        self.min_size = min_image_size(self.meta)
 
     @classmethod
     def load(cls, path: Path | str | None = None, refine: bool = False, **kwargs) -> "ConvAEPlanner":

@@ -259,3 +259,13 @@ def test_precision_options(tmp_path):
     assert np.abs(a - b).max() < 0.1 * max(np.abs(a).max(), 1e-3)  # bf16 keeps ~3 digits per layer
     with pytest.raises(ValueError, match="precision"):
         ConvAEPlanner.load(tmp_path / "m.pt", precision="fp16")
+
+
+def test_planner_draws_teams_in_the_smallest_frame_training_used(tmp_path):
+    """A run trained in per-team frames (size buckets from 128 px) is fed 128-px images for small teams."""
+    team = np.array([[-20.0, 0.0], [20.0, 0.0]])
+    for tc, size in (({"image_size": 256, "size_buckets": True}, 128), ({"image_size": 256}, 256),
+                     ({"image_size": 128}, 128)):
+        save_model(tmp_path / "m.pt", ConvAE(ConvAEConfig(width=8)), {"train_config": tc})
+        plan = ConvAEPlanner.load(tmp_path / "m.pt").plan_detailed(team)
+        assert plan.input_image.shape == (size, size), tc
