@@ -71,15 +71,17 @@ def test_equal_budget_runs_score_and_report(tmp_path, tiny_data):
         assert len(rec["curve"]) == 2
         assert rec["curve"][0]["cpu_minutes"] < rec["curve"][1]["cpu_minutes"]
         assert 0.0 <= rec["final"]["connected"] <= 1.0 and rec["final"]["cases"] == 6
-    assert load_model(tmp_path / "runs" / "skip-peak" / "model.pt")[1]["train_config"]["loss"] == "peak"
+    assert load_model(tmp_path / "runs" / "0.04cpumin" / "skip-peak" / "model.pt")[1]["train_config"]["loss"] == "peak"
     # a second run skips finished variants
-    mtime = (tmp_path / "res" / "skip.json").stat().st_mtime
+    mtime = (tmp_path / "res" / "skip--0.04cpumin.json").stat().st_mtime
     study.run_study(["skip"], cfg)
-    assert (tmp_path / "res" / "skip.json").stat().st_mtime == mtime
+    assert (tmp_path / "res" / "skip--0.04cpumin.json").stat().st_mtime == mtime
+    longer = study.score_run(DEFAULT_WEIGHTS, "shipped", "the shipped weights", replace(cfg, teams=4))
+    assert json.loads(longer.read_text())["final"]["cases"] == 4
     out = write_report(tmp_path / "res", tmp_path / "docs" / "MODEL_STUDY.md")
     text = out.read_text()
-    assert "`skip-peak`" in text and "| `skip` |" in text and (tmp_path / "docs" / "figures" /
-                                                                 "model_study_curves.png").stat().st_size > 5000
+    assert "`skip-peak`" in text and "| `skip` |" in text and "| `shipped` |" in text and (tmp_path / "docs" / "figures" /
+                                                                 "model_study_curves_0.04cpumin.png").stat().st_size > 5000
 
 
 def test_study_scoring_agrees_with_the_evaluation(tiny_data):

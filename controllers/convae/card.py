@@ -69,15 +69,35 @@ def _suite_rows(results: Path) -> list[str]:
     return rows
 
 
+def stages(meta: dict) -> list[dict]:
+    """The training stages behind a model file, oldest first, from its nested `init_from` records."""
+    def stage(m: dict) -> dict:
+        tc = m.get("train_config", {})
+        return {"data": m.get("data"), "minutes": m.get("minutes"), "samples_seen": m.get("samples_seen"),
+                "image_size": tc.get("image_size"), "size_buckets": tc.get("size_buckets"), "lr": tc.get("lr")}
+
+    chain = [stage(meta)]
+    parent = meta.get("init_from")
+    while parent:
+        rec = dict(parent)
+        if rec.get("image_size") is None and rec.get("path") and Path(rec["path"]).exists():
+            pm = load_model(Path(rec["path"]))[1]
+            rec = {**stage(pm), "init_from": pm.get("init_from"), **{k: v for k, v in rec.items() if v is not None}}
+        chain.append({k: rec.get(k) for k in ("data", "minutes", "samples_seen", "image_size", "size_buckets", "lr")})
+        parent = rec.get("init_from")
+    return chain[::-1]
+
+
 def write_card(model_path: Path, results: Path, out: Path) -> Path:
     _, meta = load_model(model_path)
     cfg = meta.get("train_config", {})
+    chain = stages(meta)
     init = meta.get("init_from") or {}
     init_meta: dict = {}
     if init.get("path") and Path(init["path"]).exists():
         init_meta = load_model(Path(init["path"]))[1]
-    total_min = (meta.get("minutes") or 0) + (init.get("minutes") or 0)
-    total_seen = (meta.get("samples_seen") or 0) + (init.get("samples_seen") or 0)
+    total_min = sum(st.get("minutes") or 0 for st in chain)
+    total_seen = sum(st.get("samples_seen") or 0 for st in chain)
     curve = out.parent / "learning_curve.png"
     _learning_curve(meta.get("history", []), init_meta.get("history", []), curve)
     rows = _suite_rows(results)
@@ -102,15 +122,11 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
         "",
         "## Training (this machine: 2 CPU cores, no GPU)",
     ]
-    if init:
-        lines.append(f"1. {init.get('minutes', 0):.0f} min on `{init.get('data')}` (128-px teams), "
-                     f"{init.get('samples_seen'):,} samples seen.")
-        lines.append(f"2. {meta.get('minutes', 0):.0f} min fine-tuning on `{meta.get('data')}` "
-                     f"({cfg.get('image_size')}-px teams, the paper's test distribution), "
-                     f"{meta.get('samples_seen'):,} samples seen.")
-    else:
-        lines.append(f"- {meta.get('minutes', 0):.0f} min on `{meta.get('data')}`, {meta.get('samples_seen'):,} "
-                     "samples seen.")
+    for k, st in enumerate(chain, 1):
+        frame = "each team in the smallest frame that holds it" if st.get("size_buckets") else "fixed frame"
+        lines.append(f"{k}. {st.get('minutes') or 0:.0f} min on `{st.get('data')}` ({st.get('image_size')}-px teams, "
+                     f"{frame}, peak learning rate {st.get('lr')}), {st.get('samples_seen') or 0:,} samples seen"
+                     + (" (from the previous stage's weights)." if k > 1 else "."))
     lines += [
         f"- Cumulative budget: **{total_min:.0f} min** of wall time, {total_seen:,} samples seen (the paper: "
         "595k samples × 14 epochs on a GPU).",

@@ -103,7 +103,7 @@ def train_command(v: Variant, cfg: StudyConfig) -> list[str]:
     data = cfg.data.get(v.data)
     if data is None:
         raise StudyError(f"variant {v.name} needs data set {v.data!r}, which this study does not define")
-    return [sys.executable, "-m", "controllers.convae.train", "--data", str(data), "--run", str(cfg.runs / v.name),
+    return [sys.executable, "-m", "controllers.convae.train", "--data", str(data), "--run", str(run_dir(cfg, v.name)),
             *BASE_FLAGS, *v.flags, "--budget-cpu-minutes", str(cfg.budget_cpu_minutes),
             "--snapshots", str(cfg.snapshots), "--threads", "1", "--seed", str(cfg.seed),
             "--eval-every", "1000", *cfg.extra_flags]
@@ -143,6 +143,20 @@ def score_model(path: Path, ds, rows: np.ndarray, margin_db: float = 0.0) -> dic
             "lambda2_ratio_median": st["lambda2_ratio_median"], "margin_db": margin_db}
 
 
+def expert_slack(ds, rows: np.ndarray) -> dict:
+    """Share of the expert's own configurations still connected 0.5 and 1 dB below 0 dBm:
+    how much placement error the targets the CNN imitates can absorb."""
+    from controllers.evaluation.teams import team
+    from sim.radio import ChannelModel, connected
+
+    out = {}
+    for db in (0.5, 1.0):
+        ch = ChannelModel(-db)
+        out[f"connected_at_minus_{db:g}dB"] = float(np.mean([connected(np.vstack(team(ds, int(r))), ch)
+                                                              for r in rows]))
+    return out
+
+
 def _load_val(cfg: StudyConfig):
     from controllers.convae.dataset import load
 
@@ -153,15 +167,24 @@ def _load_val(cfg: StudyConfig):
     return ds, np.arange(min(cfg.teams, len(ds)))
 
 
+def budget_tag(cfg: StudyConfig) -> str:
+    """`8cpumin`: results and runs of different budgets live side by side."""
+    return f"{cfg.budget_cpu_minutes:g}cpumin"
+
+
 def result_path(cfg: StudyConfig, name: str) -> Path:
-    return cfg.results / f"{name}.json"
+    return cfg.results / f"{name}--{budget_tag(cfg)}.json"
+
+
+def run_dir(cfg: StudyConfig, name: str) -> Path:
+    return cfg.runs / budget_tag(cfg) / name
 
 
 def run_variant(v: Variant, cfg: StudyConfig, log) -> dict:
     """Train (or resume) variant `v`, score its snapshots, write and return its result record."""
     from controllers.convae.model import load_model
 
-    run = cfg.runs / v.name
+    run = run_dir(cfg, v.name)
     cmd = train_command(v, cfg)
     if (run / "last.pt").exists():
         cmd.append("--resume")
@@ -192,6 +215,7 @@ def run_variant(v: Variant, cfg: StudyConfig, log) -> dict:
         "train": {k: model_meta.get(k) for k in ("steps", "samples_seen", "samples_in_data", "minutes",
                                                  "cpu_minutes", "bf16", "fresh", "torch")},
         "final": final, "final_margin_0p5": score_model(run / "model.pt", ds, rows, margin_db=0.5),
+        "val_expert": expert_slack(ds, rows),
         "curve": curve, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": {"cpus": os.cpu_count()},
     }
@@ -208,6 +232,30 @@ def _rel(p: Path) -> str:
         return str(Path(p).resolve().relative_to(ROOT))
     except ValueError:
         return str(p)
+
+
+def score_run(model: Path, label: str, summary: str, cfg: StudyConfig) -> Path:
+    """Score any model file (e.g. a longer, multi-stage run) the study's way; written to
+    `<results>/longer/<label>.json` and reported beside, not inside, the equal-budget tables."""
+    from controllers.convae.card import stages
+    from controllers.convae.model import load_model
+
+    try:
+        meta = load_model(model)[1]
+    except (FileNotFoundError, ValueError) as exc:
+        raise StudyError(str(exc)) from None
+    ds, rows = _load_val(cfg)
+    chain = stages(meta)
+    record = {"variant": {"name": label, "lever": "longer run", "summary": summary}, "model": _rel(model),
+              "val": _rel(cfg.val), "teams": int(len(rows)), "stages": chain,
+              "train": {"minutes": sum(st.get("minutes") or 0 for st in chain),
+                        "samples_seen": sum(st.get("samples_seen") or 0 for st in chain)},
+              "final": score_model(model, ds, rows), "final_margin_0p5": score_model(model, ds, rows, margin_db=0.5),
+              "val_expert": expert_slack(ds, rows)}
+    out = cfg.results / "longer" / f"{label}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1))
+    return out
 
 
 def run_study(names: list[str], cfg: StudyConfig) -> list[dict]:
@@ -258,6 +306,13 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--teams", type=int, default=d.teams)
     r.add_argument("--runs", type=Path, default=d.runs, help="training runs (checkpoints, snapshots)")
     r.add_argument("--results", type=Path, default=d.results, help="result JSON files")
+    sc = sub.add_parser("score", help="score a model file (a longer run) the study's way, for the report")
+    sc.add_argument("--model", type=Path, required=True)
+    sc.add_argument("--label", required=True, help="its name in the report")
+    sc.add_argument("--summary", default="", help="one line: how it was trained")
+    sc.add_argument("--val", type=Path, default=d.val)
+    sc.add_argument("--teams", type=int, default=d.teams)
+    sc.add_argument("--results", type=Path, default=d.results)
     rep = sub.add_parser("report", help="write docs/MODEL_STUDY.md and its figure from the result files")
     rep.add_argument("--results", type=Path, default=d.results)
     rep.add_argument("--out", type=Path, default=ROOT / "docs" / "MODEL_STUDY.md")
@@ -275,6 +330,10 @@ def main(argv: list[str] | None = None) -> int:
             for rec in recs:
                 print(f"{rec['variant']['name']:12s} connected {100 * rec['final']['connected']:.1f} %")
             print(f"results in {_rel(cfg.results)}; `python -m controllers.convae.study report` writes the report")
+            return 0
+        if args.cmd == "score":
+            cfg = StudyConfig(val=args.val, teams=args.teams, results=args.results)
+            print(f"wrote {_rel(score_run(args.model, args.label, args.summary, cfg))}")
             return 0
         from controllers.convae.study_report import write_report
 

@@ -213,6 +213,15 @@ def _widen(xy: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+def parent_record(path: Path, meta: dict) -> dict:
+    """What a fine-tune stores about the weights it started from, with *their* ancestry
+    (`init_from` nested), so a model file alone tells its whole training budget."""
+    tc = meta.get("train_config", {})
+    return {"path": str(path), "samples_seen": meta.get("samples_seen"), "minutes": meta.get("minutes"),
+            "cpu_minutes": meta.get("cpu_minutes"), "data": meta.get("data"), "image_size": tc.get("image_size"),
+            "size_buckets": tc.get("size_buckets"), "lr": tc.get("lr"), "init_from": meta.get("init_from")}
+
+
 def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
@@ -283,16 +292,13 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
     if ck is not None:
         init_from = ck.get("init_from")
     if init is not None and ck is not None and init_from is None:  # record where a resumed fine-tune began
-        init_meta = load_model(init)[1]
-        init_from = {"path": str(init), "samples_seen": init_meta.get("samples_seen"),
-                     "minutes": init_meta.get("minutes"), "data": init_meta.get("data")}
+        init_from = parent_record(init, load_model(init)[1])
     if init is not None and ck is None:
         start, start_meta = load_model(init)  # fine-tuning: same architecture, weights from a model file
         if start.cfg != model.cfg:
             raise ValueError(f"--init {init} is a {start.cfg}, this run trains a {model.cfg}")
         model.load_state_dict(start.state_dict())
-        init_from = {"path": str(init), "samples_seen": start_meta.get("samples_seen"),
-                     "minutes": start_meta.get("minutes"), "data": start_meta.get("data")}
+        init_from = parent_record(init, start_meta)
     if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
