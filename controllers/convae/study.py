@@ -98,13 +98,20 @@ class StudyError(ValueError):
     """A user-facing problem, printed as one line."""
 
 
+def _merged_flags(v: Variant) -> list[str]:
+    """The baseline's flags with the variant's own values replacing them (one value per flag)."""
+    own = set(a for a in v.flags if a.startswith("--"))
+    base = [x for k, x in zip(BASE_FLAGS[::2], zip(BASE_FLAGS[::2], BASE_FLAGS[1::2])) if k not in own]
+    return [t for pair in base for t in pair] + list(v.flags)
+
+
 def train_command(v: Variant, cfg: StudyConfig) -> list[str]:
     """The `controllers.convae.train` command line of variant `v` under the study's budget."""
     data = cfg.data.get(v.data)
     if data is None:
         raise StudyError(f"variant {v.name} needs data set {v.data!r}, which this study does not define")
     return [sys.executable, "-m", "controllers.convae.train", "--data", str(data), "--run", str(run_dir(cfg, v.name)),
-            *BASE_FLAGS, *v.flags, "--budget-cpu-minutes", str(cfg.budget_cpu_minutes),
+            *_merged_flags(v), "--budget-cpu-minutes", str(cfg.budget_cpu_minutes),
             "--snapshots", str(cfg.snapshots), "--threads", "1", "--seed", str(cfg.seed),
             "--eval-every", "1000", *cfg.extra_flags]
 
@@ -211,7 +218,8 @@ def run_variant(v: Variant, cfg: StudyConfig, log) -> dict:
     final = score_model(run / "model.pt", ds, rows)
     record = {
         "variant": asdict(v), "budget_cpu_minutes": cfg.budget_cpu_minutes, "val": _rel(cfg.val),
-        "teams": int(len(rows)), "command": " ".join(["python", *cmd[1:]]).replace(str(ROOT) + "/", ""),
+        "teams": int(len(rows)),
+        "command": " ".join(["python", *[c for c in cmd[1:] if c != "--resume"]]).replace(str(ROOT) + "/", ""),
         "train": {k: model_meta.get(k) for k in ("steps", "samples_seen", "samples_in_data", "minutes",
                                                  "cpu_minutes", "bf16", "fresh", "torch")},
         "final": final, "final_margin_0p5": score_model(run / "model.pt", ds, rows, margin_db=0.5),

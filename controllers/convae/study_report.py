@@ -39,7 +39,7 @@ def curve_figure(recs: list[dict], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, ax = plt.subplots(1, 2, figsize=(14, 4.5))
     for rec in recs:
         c = rec["curve"]
         if not c:
@@ -56,7 +56,7 @@ def curve_figure(recs: list[dict], path: Path, title: str) -> None:
         a.set_ylim(0, 100)
     ax[0].set_xlabel("training CPU minutes (one thread)")
     ax[1].set_xlabel("training samples seen (thousands)")
-    ax[1].legend(fontsize=8, loc="lower right")
+    ax[1].legend(fontsize=8, loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.suptitle(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
