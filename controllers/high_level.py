@@ -26,6 +26,13 @@ mirror-image configurations last several ticks), and tracking the previous targe
 ascent over jumps (100%, but the relays then followed our own optimizer rather than the
 planner at ~80% of ticks).
 
+Hysteresis (`keep_ratio`): the previous tick's targets are kept while, at the task robots'
+current positions, they still carry 95% of the new plan's λ2; a new plan is taken only when
+it is clearly better or the old one degrades. With the 3-stage ConvAE shipped 2026-12-13
+the plans flip between near-mirror configurations often enough that the Hungarian
+assignment kept sending relays across the map: 91.7% of 1,201 ticks connected over 600 s
+without hysteresis, 98.75% at 0.9, 100% (min λ2 0.026) at 0.95 (`benchmarks/bench_patrol.py`).
+
 Targets are clipped into the drivable box (the district inside the buildings, from the
 world), so that a relay driving straight to a target never meets a building.
 """
@@ -67,6 +74,9 @@ class HighLevelConfig:
     target_box: tuple[float, float, float, float] | None = None  # (xmin, xmax, ymin, ymax) m
     release_ratio: float = 0.5  # holding relays are released once the measured new network has this x the plan's λ2
     hold_timeout: float = 60.0  # s; a released relay holds its post at most this long
+    # Hysteresis: keep the previous tick's targets while, at the task robots' current positions,
+    # they still give this fraction of the new plan's λ2 (0 disables it; see the module docstring).
+    keep_ratio: float = 0.95
 
 
 @dataclass(frozen=True)
@@ -97,6 +107,7 @@ class HighLevelController:
         self._hold_since = np.zeros(n_relay)  # (M,) s
         self.goal_xy = np.zeros((n_relay, 2))  # (M, 2) waypoint per relay (meaningful where active)
         self._short = 0  # shortfall last reported, to log changes only
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None  # last (targets (K, 2), target_relay (K,))
         self._channel = ChannelModel(cfg.power_dbm)
 
     @property
@@ -163,6 +174,7 @@ class HighLevelController:
         self.active[target_relay] = True
         self.holding = hold
         self.goal_xy[target_relay] = targets
+        self._prev = (np.array(targets, dtype=float).reshape(-1, 2).copy(), np.asarray(target_relay).copy())
         needed = int(getattr(plan, "relays_needed", len(targets)))
         short = max(0, needed - int(self.available.sum()))
         if short != self._short:
@@ -193,5 +205,22 @@ class HighLevelController:
         task_xy = check_positions(task_xy, "task_xy")
         plan, targets, ms = self._plan(task_xy)
         relay_xy = check_positions(relay_xy, "relay_xy")
-        target_relay = assign_relays(relay_xy, self.available, targets)
+        kept = self._keep_previous(task_xy, targets)
+        if kept is not None:
+            targets, target_relay = kept
+        else:
+            target_relay = assign_relays(relay_xy, self.available, targets)
         return self._finish(plan, targets, target_relay, ms, [], t, task_xy, relay_xy)
+
+    def _keep_previous(self, task_xy: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The previous (targets, target_relay) if they are still nearly as good as the new plan, else None."""
+        if self._prev is None or self.cfg.keep_ratio <= 0:
+            return None
+        prev_xy, prev_relay = self._prev
+        if self.failed[prev_relay].any() or len(task_xy) + len(prev_xy) < 2 or len(task_xy) + len(targets) < 2:
+            return None
+        lam_old = algebraic_connectivity(np.vstack([task_xy, prev_xy]), self._channel)
+        lam_new = algebraic_connectivity(np.vstack([task_xy, targets]), self._channel)
+        if lam_old > CONNECTED_TOL and lam_old >= self.cfg.keep_ratio * lam_new:
+            return prev_xy, prev_relay
+        return None
