@@ -174,7 +174,7 @@ class HighLevelController:
         self.active[target_relay] = True
         self.holding = hold
         self.goal_xy[target_relay] = targets
-        self._prev = (np.array(targets, dtype=float).reshape(-1, 2).copy(), np.asarray(target_relay).copy())
+        self._prev = (np.array(targets, dtype=float).reshape(-1, 2), np.array(target_relay))
         needed = int(getattr(plan, "relays_needed", len(targets)))
         short = max(0, needed - int(self.available.sum()))
         if short != self._short:

@@ -113,10 +113,7 @@ class ChannelModel:
 
     def rate_slope(self, d: np.ndarray) -> np.ndarray:
         """dR/dd elementwise (≤ 0); zero past d_c, where a link carries no gradient."""
-        d = np.asarray(d, dtype=float)
-        safe = np.maximum(d, 1e-9)
-        near = self._rbar_slope(np.minimum(safe, self._dt), self._c)
-        return np.where(d <= self._dt, near, np.where(d < self._dc, self._slope, 0.0))
+        return self.rate_and_slope(d)[1]
 
     def rate_and_slope(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`(rate(d), rate_slope(d))` in one pass: the optimizer's inner loop needs both."""
@@ -125,7 +122,7 @@ class ChannelModel:
         u = self._c * near_d ** (-self.decay / 2.0)
         inside = d <= self._dt
         rate = np.where(inside, erf(u), np.maximum(self.cutoff_rate + self._slope * (d - self._dt), 0.0))
-        near_slope = -(self.decay / np.sqrt(np.pi)) * np.exp(-(u * u)) * u / near_d
+        near_slope = -(self.decay / np.sqrt(np.pi)) * np.exp(-(u * u)) * u / near_d  # dR̄/dd
         slope = np.where(inside, near_slope, np.where(d < self._dc, self._slope, 0.0))
         return rate, slope
 
@@ -205,13 +202,10 @@ def lambda2_gradient_unchecked(xy: np.ndarray, channel: ChannelModel) -> tuple[f
     One pass over the pair distances for λ2 and its gradient: this is the inner loop of the
     expert and of the planner's refinement, called tens of times per solve (~0.1 ms at N = 10).
     """
-    diff = xy[:, None, :] - xy[None, :, :]
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))  # (N, N)
+    _, dist = pairwise_distances(xy)  # (N, N)
     a, slope = channel.rate_and_slope(dist)
     np.fill_diagonal(a, 0.0)
-    lap = -a
-    lap[np.diag_indices_from(lap)] = a.sum(axis=1)
-    w, vecs = np.linalg.eigh(lap)
+    w, vecs = np.linalg.eigh(laplacian(a))
     v = vecs[:, 1]
     # (N, N): (v_i - v_j)² R'(d_ij) / d_ij, zero on the diagonal and for coincident agents
     coef = (v[:, None] - v[None, :]) ** 2 * slope / np.where(dist > 0, dist, np.inf)

@@ -21,22 +21,8 @@ from tqdm import tqdm
 
 from controllers.convae.dataset import load
 from controllers.convae.model import load_model, save_model
+from controllers.convae.study import score_planner
 from controllers.planner import ConvAEPlanner
-from sim.radio import ChannelModel, connected
-
-
-def score_margin(planner: ConvAEPlanner, task_xy: list[np.ndarray], expert_relays: np.ndarray) -> dict:
-    """Raw-CNN fraction connected at 0 dBm and mean relay difference vs the expert."""
-    ch = ChannelModel()
-    ok, diff = [], []
-    for team, n_expert in zip(task_xy, expert_relays):
-        relays = planner.plan(team)
-        c = connected(np.vstack([team, relays]), ch)
-        ok.append(c)
-        if c:
-            diff.append(len(relays) - n_expert)
-    return {"margin_db": planner.margin_db, "connected": float(np.mean(ok)),
-            "relay_diff_mean": float(np.mean(diff)) if diff else float("nan")}
 
 
 def choose(rows: list[dict], tolerance: float) -> dict:
@@ -58,10 +44,9 @@ def main(argv: list[str] | None = None) -> int:
         model, meta = load_model(args.model)
         ds = load(args.val)
         n = min(args.teams, len(ds))
-        teams = [ds.task_xy[i, : ds.n_task[i]] for i in range(n)]
         rows = []
         for m in tqdm([float(x) for x in args.margins.split(",")], desc="margins", unit="margin"):
-            rows.append(score_margin(ConvAEPlanner(model, meta, margin_db=m), teams, ds.n_relay[:n]))
+            rows.append(score_planner(ConvAEPlanner(model, meta, margin_db=m), ds, np.arange(n)))
             tqdm.write(f"margin {m:.2f} dB: connected {100 * rows[-1]['connected']:.1f} %, "
                        f"relays vs expert {rows[-1]['relay_diff_mean']:+.3f}")
         pick = choose(rows, args.tolerance)

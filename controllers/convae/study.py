@@ -117,22 +117,32 @@ def train_command(v: Variant, cfg: StudyConfig) -> list[str]:
 
 
 def score_model(path: Path, ds, rows: np.ndarray, margin_db: float = 0.0) -> dict:
-    """Raw-CNN statistics of a model file on data set rows: the evaluation's own scoring.
-
-    Uses `EvalPlanner` (the planner's pipeline) and `controllers.evaluation.teams.variant_stats`
-    on per-case `score()`s, exactly as the test-set suite scores its "CNN" column.
-    """
+    """Raw-CNN statistics of a model file on data set rows (see `score_planner`)."""
     import torch
 
-    from controllers.evaluation.common import EvalPlanner, score
-    from controllers.evaluation.teams import team, variant_stats
+    from controllers.planner import ConvAEPlanner
 
     torch.set_num_threads(1)
-    planner = EvalPlanner.load(path, margin_db=margin_db)
+    return score_planner(ConvAEPlanner.load(path, margin_db=margin_db), ds, rows)
+
+
+def score_planner(planner, ds, rows: np.ndarray) -> dict:
+    """Raw-CNN statistics of a `ConvAEPlanner` (its refine flag ignored) on data set rows.
+
+    The evaluation's own scoring: per-case `score()`s summarized by
+    `controllers.evaluation.teams.variant_stats`, as the test-set suite scores its "CNN" column.
+    """
+    from controllers.evaluation.common import score
+    from controllers.evaluation.teams import team, variant_stats
+
     a: dict[str, list] = {f"{k}_{q}": [] for k in ("expert", "cnn") for q in ("relays", "lambda2", "power")}
-    for r in rows:
-        task_xy, expert_xy = team(ds, int(r))
-        relays = planner.plan_detailed(task_xy, 0.0).relay_xy
+    refine, planner.refine = planner.refine, False
+    try:
+        plans = [(task_xy, expert_xy, planner.plan_detailed(task_xy, 0.0).relay_xy)
+                 for task_xy, expert_xy in (team(ds, int(r)) for r in rows)]
+    finally:
+        planner.refine = refine
+    for task_xy, expert_xy, relays in plans:
         for key, rel in (("expert", expert_xy), ("cnn", relays)):
             s = score(task_xy, rel)
             a[f"{key}_relays"].append(s.n_relay)
@@ -147,7 +157,7 @@ def score_model(path: Path, ds, rows: np.ndarray, margin_db: float = 0.0) -> dic
             "relays_mean": st["relays_mean"], "expert_relays_mean": float(arrays["expert_relays"].mean()),
             "exact_count": float(exact.mean()), "missing_relay_failures": int((~conn & (
                 arrays["cnn_relays"] < arrays["expert_relays"])).sum()),
-            "lambda2_ratio_median": st["lambda2_ratio_median"], "margin_db": margin_db}
+            "lambda2_ratio_median": st["lambda2_ratio_median"], "margin_db": planner.margin_db}
 
 
 def expert_slack(ds, rows: np.ndarray) -> dict:

@@ -155,7 +155,7 @@ class FreshFeed:
     def __init__(self, ds: TeamDataset, rows: np.ndarray, data: Path, cfg: TrainConfig) -> None:
         import multiprocessing as mp
 
-        from controllers.convae.dataset import GenerateConfig
+        from controllers.convae.dataset import GenerateConfig, stream_samples
 
         manifest = json.loads((data / "manifest.json").read_text()) if (data / "manifest.json").exists() else {}
         self.gen = GenerateConfig(task_agents=tuple(manifest.get("task_agents", (2, 6))),
@@ -170,8 +170,6 @@ class FreshFeed:
         self.received, self.next_slot, self.worker_cpu = 0, 0, {}
         ctx = mp.get_context("spawn")  # a fork of a process running torch's thread pools can hang
         self.queue, self.stop = ctx.Queue(maxsize=256), ctx.Event()
-        from controllers.convae.dataset import stream_samples
-
         self.procs = [ctx.Process(target=stream_samples, args=(self.gen, w, cfg.fresh_workers, self.queue, self.stop),
                                   daemon=True) for w in range(cfg.fresh_workers)]
         for proc in self.procs:
