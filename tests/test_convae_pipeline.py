@@ -269,3 +269,16 @@ def test_planner_draws_teams_in_the_smallest_frame_training_used(tmp_path):
         save_model(tmp_path / "m.pt", ConvAE(ConvAEConfig(width=8)), {"train_config": tc})
         plan = ConvAEPlanner.load(tmp_path / "m.pt").plan_detailed(team)
         assert plan.input_image.shape == (size, size), tc
+
+
+def test_training_on_two_data_sets_reads_both(tiny_data, tmp_path):
+    other = tmp_path / "other"
+    dsmod.generate(other, dsmod.GenerateConfig(samples=20, shard_size=20, image_size=128, seed=12), workers=1,
+                   progress=False)
+    both = dsmod.load_many([tiny_data, other])
+    a, b = dsmod.load(tiny_data), dsmod.load(other)
+    assert len(both) == len(a) + len(b) and len(np.unique(both.index)) == len(both)
+    np.testing.assert_array_equal(both.n_relay, np.concatenate([a.n_relay, b.n_relay]))
+    cfg = TrainConfig(width=8, batch=4, epochs=0.2, eval_every=2, bf16="off", warmup_steps=2)
+    _, meta = load_model(train([tiny_data, other], tmp_path / "run", cfg, progress=False))
+    assert meta["samples_in_data"] == 60 and meta["data"] == f"{tiny_data},{other}"

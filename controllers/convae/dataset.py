@@ -26,7 +26,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -282,6 +282,28 @@ def load(path: Path) -> TeamDataset:
                      np.concatenate([p["index"] for p in parts]))
     ds = ds.subset(np.argsort(ds.index, kind="stable"))
     return ds.subset(np.flatnonzero(ds.index < cfg["samples"])) if manifest.exists() else ds
+
+
+def _pad_to(a: np.ndarray, k: int) -> np.ndarray:
+    return np.pad(a, ((0, 0), (0, k - a.shape[1]), (0, 0)), constant_values=np.nan)
+
+
+def load_many(paths: Sequence[Path]) -> TeamDataset:
+    """Several data sets as one, in the order given (e.g. a new seed's set beside an older one).
+
+    Sample indices are offset past the previous sets' so that they stay unique.
+    """
+    parts = [load(p) for p in paths]
+    if len(parts) == 1:
+        return parts[0]
+    kt = max(p.task_xy.shape[1] for p in parts)
+    kr = max(p.relay_xy.shape[1] for p in parts)
+    offsets = np.cumsum([0] + [int(p.index.max()) + 1 for p in parts[:-1]])
+    return TeamDataset(np.concatenate([_pad_to(p.task_xy, kt) for p in parts]),
+                       np.concatenate([_pad_to(p.relay_xy, kr) for p in parts]),
+                       np.concatenate([p.n_task for p in parts]), np.concatenate([p.n_relay for p in parts]),
+                       np.concatenate([p.lambda2 for p in parts]),
+                       np.concatenate([p.index + o for p, o in zip(parts, offsets)]))
 
 
 def _parse_range(text: str) -> tuple[int, int]:

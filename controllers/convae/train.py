@@ -29,13 +29,14 @@ import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
 
-from controllers.convae.dataset import TeamDataset, load
+from controllers.convae.dataset import TeamDataset, load_many
 from controllers.convae.images import render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, cpu_has_bf16, load_model, save_model
 
@@ -234,11 +235,13 @@ def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, s
     tmp.replace(path)
 
 
-def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export: Path | None = None,
+def train(data: Path | Sequence[Path], run: Path, cfg: TrainConfig, resume: bool = False, export: Path | None = None,
           max_minutes: float | None = None, progress: bool = True, threads: int | None = None,
           init: Path | None = None, budget_minutes: float | None = None,
           budget_cpu_minutes: float | None = None) -> Path:
-    """Train (or continue) a run; returns the path of the final model file."""
+    """Train (or continue) a run on one data set or several (`data`); returns the final model file."""
+    paths = [Path(data)] if isinstance(data, (str, Path)) else [Path(p) for p in data]
+    data = Path(",".join(map(str, paths)))  # the label runs and model cards record
     if threads:
         torch.set_num_threads(threads)
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
@@ -258,7 +261,7 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
         cfg = TrainConfig(**ck["cfg"])
     torch.manual_seed(cfg.seed)
     torch.set_flush_denormal(True)  # subnormal activations would slow the CPU kernels
-    ds = load(data)
+    ds = load_many(paths)
     reach = float(np.nanmax(np.abs(np.concatenate([ds.task_xy, ds.relay_xy], axis=1))))
     if reach > usable_half_extent(cfg.image_size) + 1e-6:
         raise ValueError(f"{data} has agents up to {reach:.0f} m from the centre; --image-size {cfg.image_size} "
@@ -273,7 +276,7 @@ def train(data: Path, run: Path, cfg: TrainConfig, resume: bool = False, export:
     if cfg.fresh_workers:
         if cfg.size_buckets:
             raise ValueError("fresh samples (--fresh-workers) train at one image size: drop --size-buckets")
-        feed = FreshFeed(ds, train_rows, data, cfg)
+        feed = FreshFeed(ds, train_rows, paths[0], cfg)
         train_ds = feed.pool
         buckets = {cfg.image_size: np.arange(len(train_ds))}
     if cfg.size_buckets:
@@ -425,7 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
     d = TrainConfig()
     ap = argparse.ArgumentParser(prog="python -m controllers.convae.train", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, required=True, help="data set folder (controllers.convae.dataset)")
+    ap.add_argument("--data", type=Path, nargs="+", required=True,
+                    help="data set folder(s) (controllers.convae.dataset); several are trained on as one")
     ap.add_argument("--run", type=Path, required=True, help="run folder: checkpoints and the final model.pt")
     ap.add_argument("--resume", action="store_true", help="continue the run in --run from its checkpoint")
     ap.add_argument("--export", type=Path, default=None, help="also write the final model here")
