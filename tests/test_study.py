@@ -141,3 +141,15 @@ def test_fresh_feed_replaces_pool_rows_with_new_expert_samples(tiny_data):
         assert feed.gen.seed != manifest["seed"]  # never the fixed set's own samples
     finally:
         feed.close()
+
+
+def test_connected_share_by_expert_relay_count():
+    from controllers.convae.study import by_relay_count
+
+    relays = np.array([1, 1, 2, 3, 8, 9, 12])
+    conn = np.array([True, False, True, True, False, False, True])
+    rows = {r["relays"]: r for r in by_relay_count(relays, conn)}
+    assert set(rows) == {"1", "2-3", "8-9", "10+"}  # empty buckets are left out
+    assert rows["1"] == {"relays": "1", "cases": 2, "connected": 0.5}
+    assert rows["2-3"]["connected"] == 1.0 and rows["8-9"]["connected"] == 0.0 and rows["10+"]["cases"] == 1
+    assert sum(r["cases"] for r in rows.values()) == len(relays)

@@ -157,7 +157,22 @@ def score_planner(planner, ds, rows: np.ndarray) -> dict:
             "relays_mean": st["relays_mean"], "expert_relays_mean": float(arrays["expert_relays"].mean()),
             "exact_count": float(exact.mean()), "missing_relay_failures": int((~conn & (
                 arrays["cnn_relays"] < arrays["expert_relays"])).sum()),
-            "lambda2_ratio_median": st["lambda2_ratio_median"], "margin_db": planner.margin_db}
+            "lambda2_ratio_median": st["lambda2_ratio_median"], "margin_db": planner.margin_db,
+            "by_expert_relays": by_relay_count(arrays["expert_relays"], conn)}
+
+
+RELAY_BUCKETS = ((1, 1), (2, 3), (4, 5), (6, 7), (8, 9), (10, 10**6))
+
+
+def by_relay_count(expert_relays: np.ndarray, conn: np.ndarray) -> list[dict]:
+    """Connected share per bucket of the expert's relay count `(S,)`: where the failures are."""
+    out = []
+    for lo, hi in RELAY_BUCKETS:
+        m = (expert_relays >= lo) & (expert_relays <= hi)
+        if m.any():
+            label = str(lo) if lo == hi else (f"{lo}+" if hi > 10**5 else f"{lo}-{hi}")
+            out.append({"relays": label, "cases": int(m.sum()), "connected": float(conn[m].mean())})
+    return out
 
 
 def expert_slack(ds, rows: np.ndarray) -> dict:

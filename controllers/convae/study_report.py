@@ -111,6 +111,21 @@ def _budget_section(recs: list[dict], budget: float, out: Path) -> list[str]:
     return lines + [""]
 
 
+def _failure_section(rec: dict) -> list[str]:
+    """Connected share by the expert's relay count for one scored run (if its record has it)."""
+    f, m = rec["final"].get("by_expert_relays"), rec["final_margin_0p5"].get("by_expert_relays")
+    if not f or not m:
+        return []
+    lines = [f"## Where the failures are: `{rec['variant']['name']}` by the expert's relay count", "",
+             f"Teams the expert serves with {f[0]['relays']} relay(s) connect {_pct(f[0]['connected'])} of the time,"
+             f" those with {f[-1]['relays']} {_pct(f[-1]['connected'])}: in a relay chain every hop must land within"
+             " about a metre of the expert's, and one bad hop disconnects it.", "",
+             "| relays the expert uses | teams | connected at 0 dBm | with a 0.5 dB margin |", "|---|---|---|---|"]
+    for a, b in zip(f, m):
+        lines.append(f"| {a['relays']} | {a['cases']} | {_pct(a['connected'])} | {_pct(b['connected'])} |")
+    return lines + [""]
+
+
 def write_report(results: Path, out: Path) -> Path:
     """Write the report (and one learning-curve figure per budget) from `results`; returns its path."""
     recs = load_results(results)
@@ -171,6 +186,7 @@ def write_report(results: Path, out: Path) -> Path:
                          f" {_num(f['power_mean_dbm'], '.2f')} dBm | {_num(f['relay_diff_mean'], '+.2f')} |"
                          f" {_pct(f['exact_count'])} | {_pct(m['connected'])} ({_num(m['relay_diff_mean'], '+.2f')}) |")
         lines.append("")
+        lines += _failure_section(lb)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
     return out
