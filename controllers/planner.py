@@ -132,14 +132,19 @@ class ConvAEPlanner:
 
     def __init__(self, model: ConvAE, meta: dict | None = None, refine: bool = False,
                  extract: ExtractConfig = ExtractConfig(), refine_iters: int = 30,
-                 margin_db: float | None = None, precision: str = "auto") -> None:
+                 margin_db: float | None = None, precision: str = "auto", ascent: str = "always") -> None:
         if precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
+        if ascent not in ("always", "repair"):
+            raise ValueError(f"ascent must be 'always' or 'repair', got {ascent!r}")
         # bf16 with channels_last runs ~3x faster where the CPU has bf16 units (AMX / AVX512-BF16)
         self.bf16 = precision == "bf16" or (precision == "auto" and cpu_has_bf16())
         self.model = model.eval().to(memory_format=torch.channels_last) if self.bf16 else model.eval()
         self.meta = meta or {}
         self.refine = refine
+        # With refine: "always" climbs λ2 from every proposal; "repair" only from proposals that
+        # needed relays added (a connected CNN proposal is only pruned), for planning at 2 Hz.
+        self.ascent = ascent
         # Plan as if the radio were `margin_db` weaker: the team is drawn larger, so relays land
         # closer together than the range needs and sub-metre placement errors still connect.
         # Default: the margin stored with the weights (chosen on a validation set), else 0.
@@ -189,7 +194,8 @@ class ConvAEPlanner:
 
         A disconnected proposal first gets relays on its remaining long gaps (so it is
         connected by construction); relays the team does not need are pruned, then the
-        survivors climb λ2 (an ascent from a connected start stays connected).
+        survivors climb λ2 (an ascent from a connected start stays connected). With
+        `ascent="repair"` a proposal that was connected as it came is only pruned.
 
         Pruning before the ascent rather than after (then ascending again) costs one ascent
         instead of two: on the Fig. 8 patrol (600 s, 1,201 ticks) planning fell from 29.3 to
@@ -198,13 +204,16 @@ class ConvAEPlanner:
         """
         if len(q) + len(relays) < 2:
             return relays
-        if not connected(np.vstack([q, relays]), REFERENCE):
+        repaired = not connected(np.vstack([q, relays]), REFERENCE)
+        if repaired:
             relays = fill_gaps(q, relays, REFERENCE)
         if len(relays) == 0 or (max_relays is not None and len(relays) > max_relays):
             return relays
         if algebraic_connectivity(np.vstack([q, relays]), REFERENCE) < 1e-9:
             return relays
         relays = prune(q, relays, REFERENCE)
-        return optimize(q, relays, REFERENCE, self.refine_config, "gradient").relay_xy if len(relays) else relays
+        if not len(relays) or (self.ascent == "repair" and not repaired):
+            return relays
+        return optimize(q, relays, REFERENCE, self.refine_config, "gradient").relay_xy
 
 __all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]

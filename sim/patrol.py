@@ -58,6 +58,10 @@ class PatrolConfig:
     # 600 s (benchmarks/bench_patrol.py): 30 keep every tick connected; 20 and 15 plan ~15% faster
     # but leave pruned, marginal networks that the lagging relays lose at 4% of ticks.
     refine_iters: int = 30
+    # ConvAEPlanner.ascent. Fig. 8 patrol, 600 s, shipped weights, same machine state: "always"
+    # 24.4 ms of planning per tick, min λ2 0.041; "repair" (climb λ2 only from CNN proposals that
+    # needed relays added; connected ones are only pruned) 14.7 ms, min λ2 0.019; both 100% connected.
+    refine_ascent: str = "repair"
     weights: Path | None = None  # ConvAE weights; None: the shipped model
     out_dir: Path = Path("recordings")
     name: str | None = None  # recording base name; default from the settings
@@ -154,7 +158,8 @@ def make_planner(cfg: PatrolConfig) -> Planner:
 
         torch.set_num_threads(max(1, cfg.torch_threads))
         try:
-            return ConvAEPlanner.load(cfg.weights, refine=not cfg.raw, refine_iters=cfg.refine_iters)
+            return ConvAEPlanner.load(cfg.weights, refine=not cfg.raw, refine_iters=cfg.refine_iters,
+                                     ascent=cfg.refine_ascent)
         except (FileNotFoundError, ValueError) as exc:
             raise InputError(str(exc).strip().splitlines()[0] if str(exc).strip() else "cannot load ConvAE weights") from None
     raise InputError(f"unknown planner {cfg.planner!r}; use convae or expert")
@@ -425,6 +430,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--raw", action="store_true", help="ConvAE without refinement")
     p.add_argument("--refine-iters", type=int, default=PatrolConfig.refine_iters,
                    help=f"L-BFGS iterations of the ConvAE's refinement per tick (default {PatrolConfig.refine_iters})")
+    p.add_argument("--refine-ascent", choices=("repair", "always"), default=PatrolConfig.refine_ascent,
+                   help="climb λ2 after the CNN only where its proposal needed relays added (repair, default: "
+                        "faster) or from every proposal (always: higher λ2)")
     p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: assets/models/convae.pt)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
     p.add_argument("--name", default=None, help="recording base name (default from the settings)")
@@ -461,7 +469,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--name must be a plain file name without folders, got {a.name!r}")
     _check_writable(a.out)
     return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
-                        planner=a.planner, raw=a.raw, refine_iters=a.refine_iters, weights=a.weights, out_dir=a.out, name=a.name,
+                        planner=a.planner, raw=a.raw, refine_iters=a.refine_iters,
+                        refine_ascent=a.refine_ascent, weights=a.weights, out_dir=a.out, name=a.name,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
                         progress=not a.no_progress)
 
