@@ -238,6 +238,11 @@ def test_margin_choice_and_storage(tmp_path):
     rows = [{"margin_db": 0.0, "connected": 0.90}, {"margin_db": 0.5, "connected": 0.962},
             {"margin_db": 0.75, "connected": 0.965}]
     assert choose(rows, 0.005)["margin_db"] == 0.5
+    # a margin whose extra relays exceed the cap is not a candidate, however well it connects
+    rows = [{**r, "relay_diff_mean": d} for r, d in zip(rows, (0.0, 0.4, 0.6))]
+    assert choose(rows, 0.005, max_extra_relays=0.35)["margin_db"] == 0.0
+    assert choose(rows, 0.005, max_extra_relays=0.5)["margin_db"] == 0.5
+    assert choose(rows, 0.005, max_extra_relays=-1.0)["margin_db"] == 0.0  # none fits: no margin
     save_model(tmp_path / "m.pt", ConvAE(ConvAEConfig(width=8)), {"margin_db": 0.5})
     planner = ConvAEPlanner.load(tmp_path / "m.pt")
     assert planner.margin_db == 0.5
@@ -282,3 +287,24 @@ def test_training_on_two_data_sets_reads_both(tiny_data, tmp_path):
     cfg = TrainConfig(width=8, batch=4, epochs=0.2, eval_every=2, bf16="off", warmup_steps=2)
     _, meta = load_model(train([tiny_data, other], tmp_path / "run", cfg, progress=False))
     assert meta["samples_in_data"] == 60 and meta["data"] == f"{tiny_data},{other}"
+
+
+def test_refine_ascent_repair_only_prunes_connected_proposals(tmp_path):
+    from sim.radio import ChannelModel, algebraic_connectivity, connected
+
+    ch = ChannelModel(0.0)
+    task = np.array([[-25.0, 0.0], [25.0, 5.0], [0.0, 40.0]])
+    raw = ConvAEPlanner.load().plan(task)
+    assert connected(np.vstack([task, raw]), ch)  # the shipped CNN connects this easy team by itself
+    repair = ConvAEPlanner.load(refine=True, ascent="repair").plan(task)
+    always = ConvAEPlanner.load(refine=True, ascent="always").plan(task)
+    np.testing.assert_allclose(repair, raw)  # already pruned by the extraction: left as it came
+    lam = lambda r: algebraic_connectivity(np.vstack([task, r]), ch)
+    assert lam(always) > lam(repair)
+    # a disconnected proposal (an untrained net's) is repaired: connected at the power asked
+    tiny = _tiny_planner(tmp_path, refine=True)
+    tiny.ascent = "repair"
+    wide = np.array([[-90.0, 0.0], [90.0, 10.0], [0.0, 80.0]])
+    assert connected(np.vstack([wide, tiny.plan(wide)]), ch)
+    with pytest.raises(ValueError, match="ascent"):
+        ConvAEPlanner.load(refine=True, ascent="sometimes")

@@ -69,6 +69,21 @@ def _suite_rows(results: Path) -> list[str]:
     return rows
 
 
+def _margin_rows(meta: dict) -> list[str]:
+    """The validation scores the margin was chosen from (stored by `controllers.convae.margin`)."""
+    sel = meta.get("margin_selection") or {}
+    if not sel.get("rows"):
+        return []
+    cap = sel.get("max_extra_relays")
+    lines = ["", f"  Margins tried on {sel.get('teams')} validation teams"
+             + (f" (candidates: at most {cap:+.2f} relays vs the expert on average)" if cap is not None else "") + ":",
+             "", "  | margin (dB) | connected at 0 dBm | relays vs expert |", "  |---|---|---|"]
+    for r in sel["rows"]:
+        mark = " (chosen)" if r.get("margin_db") == meta.get("margin_db") else ""
+        lines.append(f"  | {r['margin_db']:.2f}{mark} | {100 * r['connected']:.1f} % | {r['relay_diff_mean']:+.3f} |")
+    return lines + [""]
+
+
 def stages(meta: dict) -> list[dict]:
     """The training stages behind a model file, oldest first, from its nested `init_from` records."""
     def stage(m: dict) -> dict:
@@ -94,7 +109,8 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
     chain = stages(meta)
     init = meta.get("init_from") or {}
     init_meta: dict = {}
-    if init.get("path") and Path(init["path"]).exists():
+    # (a stage fine-tuned from the shipped file and written back over it must not read itself as its parent)
+    if init.get("path") and Path(init["path"]).exists() and Path(init["path"]).resolve() != model_path.resolve():
         init_meta = load_model(Path(init["path"]))[1]
     total_min = sum(st.get("minutes") or 0 for st in chain)
     total_seen = sum(st.get("samples_seen") or 0 for st in chain)
@@ -117,6 +133,7 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
         f"- Inference margin: {meta.get('margin_db', 0.0):.2f} dB (the planner draws the team as if the radio were "
         "that much weaker, so relays keep slack for sub-metre placement errors; chosen on the validation set "
         "`data/val256`, seed 1003, not on the test set).",
+        *_margin_rows(meta),
         "- Format: `torch.save` of a plain dict (format, version, config, state_dict, meta); loads with "
         "`torch.load(weights_only=True)`; `controllers.convae.model.load_model`.",
         "",
@@ -164,8 +181,13 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
         "python -m controllers.convae.train --data data/train256 --run runs/convae-256-cont "
         "--init runs/convae-skip64-256/model.pt --image-size 256 --size-buckets --lr 2e-4 --budget-cpu-minutes 40 "
         "--epochs 100 --bf16 on --threads 1 --snapshots 4",
-        "python -m controllers.convae.margin --model runs/convae-256-cont/model.pt --val data/val256 "
-        "--margins 0,0.25,0.5 --write assets/models/convae.pt",
+        "python -m controllers.convae.dataset generate --task-agents 2-6 --samples 90000 --image-size 256 --seed 4 "
+        "--method gradient --out data/train256b",
+        "python -m controllers.convae.train --data data/train256b --run runs/convae-256b-lr1e4 "
+        "--init runs/convae-256-cont/model.pt --image-size 256 --size-buckets --lr 1e-4 --budget-cpu-minutes 45 "
+        "--epochs 100 --bf16 on --threads 1 --snapshots 3",
+        "python -m controllers.convae.margin --model runs/convae-256b-lr1e4/model.pt --val data/val256 "
+        "--margins 0,0.25,0.5,0.75 --write assets/models/convae.pt",
         "python -m controllers.evaluate all --quick && python -m controllers.convae.card",
         "```",
         "Each command is resumable (`--resume` for training; the same arguments for data generation). To train "
