@@ -59,8 +59,8 @@ def lloyd(img: np.ndarray, centers_rc: np.ndarray, cfg: ExtractConfig = ExtractC
     wp = w[mask]  # (P,)
     c = centers_rc.astype(float)
     for _ in range(cfg.lloyd_iters):
-        d2 = ((pix[:, None, :] - c[None]) ** 2).sum(-1)  # (P, K)
-        owner = d2.argmin(1)
+        # nearest centre by |c|² - 2 p·c (|p|² is the same for every centre): one (P, 2) @ (2, K)
+        owner = ((c * c).sum(1)[None] - 2.0 * (pix @ c.T)).argmin(1)  # (P,)
         mass = np.bincount(owner, wp, len(c))  # (K,)
         moments = np.stack([np.bincount(owner, wp * pix[:, j], len(c)) for j in range(2)], 1)
         moved = mass > 0
