@@ -145,13 +145,25 @@ class ConvAEPlanner:
         # With refine: "always" climbs λ2 from every proposal; "repair" only from proposals that
         # needed relays added (a connected CNN proposal is only pruned), for planning at 2 Hz.
         self.ascent = ascent
-        # Plan as if the radio were `margin_db` weaker: the team is drawn larger, so relays land
-        # closer together than the range needs and sub-metre placement errors still connect.
-        # Default: the margin stored with the weights (chosen on a validation set), else 0.
-        self.margin_db = float(self.meta.get("margin_db", 0.0) if margin_db is None else margin_db)
+        self._margin_db = None if margin_db is None else float(margin_db)
         self.extract = extract
         self.refine_config = ExpertConfig(max_iters=refine_iters, polish_iters=refine_iters // 2)
         self.min_size = min_image_size(self.meta)
+
+    @property
+    def margin_db(self) -> float:
+        """Plan as if the radio were this many dB weaker (the team is drawn larger, so relays land
+        closer together than the range needs and sub-metre placement errors still connect).
+
+        Default: the margin stored with the weights (chosen on a validation set) for the raw CNN,
+        0 with `refine`, whose repair step supplies connectivity: on 300 validation teams the
+        refined plans then use +0.44 relays vs the expert instead of +0.81 (both 100 % connected,
+        median λ2 ratio 1.000 vs 0.9995), and the Fig. 8 patrol's min λ2 is 0.025 instead of 0.019.
+        Read at plan time, so toggling `refine` on a planner switches the default with it.
+        """
+        if self._margin_db is not None:
+            return self._margin_db
+        return 0.0 if self.refine else float(self.meta.get("margin_db", 0.0))
 
     @classmethod
     def load(cls, path: Path | str | None = None, refine: bool = False, **kwargs) -> "ConvAEPlanner":

@@ -294,7 +294,7 @@ def test_refine_ascent_repair_only_prunes_connected_proposals(tmp_path):
 
     ch = ChannelModel(0.0)
     task = np.array([[-25.0, 0.0], [25.0, 5.0], [0.0, 40.0]])
-    raw = ConvAEPlanner.load().plan(task)
+    raw = ConvAEPlanner.load(margin_db=0.0).plan(task)  # refine plans without the raw CNN's margin
     assert connected(np.vstack([task, raw]), ch)  # the shipped CNN connects this easy team by itself
     repair = ConvAEPlanner.load(refine=True, ascent="repair").plan(task)
     always = ConvAEPlanner.load(refine=True, ascent="always").plan(task)
@@ -308,3 +308,12 @@ def test_refine_ascent_repair_only_prunes_connected_proposals(tmp_path):
     assert connected(np.vstack([wide, tiny.plan(wide)]), ch)
     with pytest.raises(ValueError, match="ascent"):
         ConvAEPlanner.load(refine=True, ascent="sometimes")
+
+
+def test_refine_plans_without_the_raw_cnns_margin(tmp_path):
+    save_model(tmp_path / "m.pt", ConvAE(ConvAEConfig(width=8)), {"margin_db": 0.5, "train_config": {"image_size": 128}})
+    planner = ConvAEPlanner.load(tmp_path / "m.pt")
+    assert planner.margin_db == 0.5
+    planner.refine = True  # read at plan time: the evaluation toggles one planner
+    assert planner.margin_db == 0.0
+    assert ConvAEPlanner.load(tmp_path / "m.pt", refine=True, margin_db=0.25).margin_db == 0.25

@@ -137,6 +137,7 @@ def score_planner(planner, ds, rows: np.ndarray) -> dict:
 
     a: dict[str, list] = {f"{k}_{q}": [] for k in ("expert", "cnn") for q in ("relays", "lambda2", "power")}
     refine, planner.refine = planner.refine, False
+    margin_db = planner.margin_db  # the raw CNN's
     try:
         plans = [(task_xy, expert_xy, planner.plan_detailed(task_xy, 0.0).relay_xy)
                  for task_xy, expert_xy in (team(ds, int(r)) for r in rows)]
@@ -157,7 +158,7 @@ def score_planner(planner, ds, rows: np.ndarray) -> dict:
             "relays_mean": st["relays_mean"], "expert_relays_mean": float(arrays["expert_relays"].mean()),
             "exact_count": float(exact.mean()), "missing_relay_failures": int((~conn & (
                 arrays["cnn_relays"] < arrays["expert_relays"])).sum()),
-            "lambda2_ratio_median": st["lambda2_ratio_median"], "margin_db": planner.margin_db,
+            "lambda2_ratio_median": st["lambda2_ratio_median"], "margin_db": margin_db,
             "by_expert_relays": by_relay_count(arrays["expert_relays"], conn)}
 
 
