@@ -58,9 +58,10 @@ class PatrolConfig:
     # 600 s (benchmarks/bench_patrol.py): 30 keep every tick connected; 20 and 15 plan ~15% faster
     # but leave pruned, marginal networks that the lagging relays lose at 4% of ticks.
     refine_iters: int = 30
-    # ConvAEPlanner.ascent. Fig. 8 patrol, 600 s, shipped weights, refine still at the 0.5 dB margin, one machine state: "always"
-    # 24.4 ms of planning per tick, min λ2 0.041; "repair" (climb λ2 only from CNN proposals that
-    # needed relays added; connected ones are only pruned) 14.7 ms, min λ2 0.019; both 100% connected.
+    # ConvAEPlanner.ascent. Fig. 8 patrol, 600 s, shipped weights (refine then still at the 0.5 dB
+    # margin), one machine state: "always" 24.4 ms of planning per tick, min λ2 0.041; "repair"
+    # (climb λ2 only from CNN proposals that needed relays added; connected ones are only pruned)
+    # 14.7 ms, min λ2 0.019; both 100% connected.
     refine_ascent: str = "repair"
     weights: Path | None = None  # ConvAE weights; None: the shipped model
     out_dir: Path = Path("recordings")
