@@ -223,9 +223,11 @@ class ConvAEPlanner:
             return relays
         if algebraic_connectivity(np.vstack([q, relays]), REFERENCE) < 1e-9:
             return relays
-        relays = prune(q, relays, REFERENCE)
+        if repaired or not self.extract.prune:  # the extraction already pruned a connected proposal
+            relays = prune(q, relays, REFERENCE)
         if not len(relays) or (self.ascent == "repair" and not repaired):
             return relays
         return optimize(q, relays, REFERENCE, self.refine_config, "gradient").relay_xy
+
 
 __all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]

@@ -274,8 +274,7 @@ def load(path: Path) -> TeamDataset:
     kr = max(p["relay_xy"].shape[1] for p in parts)
 
     def cat(key: str, k: int) -> np.ndarray:
-        return np.concatenate([np.pad(p[key], ((0, 0), (0, k - p[key].shape[1]), (0, 0)), constant_values=np.nan)
-                               for p in parts])
+        return np.concatenate([_pad_to(p[key], k) for p in parts])
 
     ds = TeamDataset(cat("task_xy", kt), cat("relay_xy", kr), np.concatenate([p["n_task"] for p in parts]),
                      np.concatenate([p["n_relay"] for p in parts]), np.concatenate([p["lambda2"] for p in parts]),
