@@ -131,7 +131,7 @@ class ConvAEPlanner:
     """The ConvAE pipeline: render, infer, extract (paper §III), optionally refine."""
 
     def __init__(self, model: ConvAE, meta: dict | None = None, refine: bool = False,
-                 extract: ExtractConfig = ExtractConfig(), refine_iters: int = 30,
+                 extract: ExtractConfig | None = None, refine_iters: int = 30,
                  margin_db: float | None = None, precision: str = "auto", ascent: str = "always") -> None:
         if precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
@@ -146,7 +146,7 @@ class ConvAEPlanner:
         # needed relays added (a connected CNN proposal is only pruned), for planning at 2 Hz.
         self.ascent = ascent
         self._margin_db = None if margin_db is None else float(margin_db)
-        self.extract = extract
+        self._extract = extract
         self.refine_config = ExpertConfig(max_iters=refine_iters, polish_iters=refine_iters // 2)
         self.min_size = min_image_size(self.meta)
 
@@ -164,6 +164,22 @@ class ConvAEPlanner:
         if self._margin_db is not None:
             return self._margin_db
         return 0.0 if self.refine else float(self.meta.get("margin_db", 0.0))
+
+    @property
+    def extract(self) -> ExtractConfig:
+        """How relays are read off the output image (`controllers.convae.extract`).
+
+        Default: the adaptive count (admit dimmer peaks and more Lloyd centres until the team
+        connects) for the raw CNN; the paper's peak count with `refine`, whose repair supplies
+        connectivity. On the Fig. 8 patrol (120 s, refined, shipped weights) the adaptive count's
+        lean, just-connected proposals left the team connected at 92.9 % of ticks (93.4 % with
+        `ascent="always"`), the peak count at 100 %. Read at plan time, like `margin_db`.
+        """
+        return self._extract if self._extract is not None else ExtractConfig(connect=not self.refine)
+
+    @extract.setter
+    def extract(self, cfg: ExtractConfig | None) -> None:
+        self._extract = cfg
 
     @classmethod
     def load(cls, path: Path | str | None = None, refine: bool = False, **kwargs) -> "ConvAEPlanner":

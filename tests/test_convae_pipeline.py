@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from controllers.convae import dataset as dsmod
-from controllers.convae.extract import extract_relays, find_peaks
+from controllers.convae.extract import ExtractConfig, extract_relays, find_peaks
 from controllers.convae.images import METERS_PER_PX, SIGMA_M, pixel_to_world, render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, load_model, save_model
 from controllers.convae.train import DIHEDRAL, TrainConfig, batch_images, train
@@ -66,6 +66,52 @@ def test_extraction_recovers_expert_relays():
         ok += connected(np.vstack([s["task"], rel]), CH)
     assert ok >= 11
     assert len(find_peaks(np.zeros((128, 128)))[0]) == 0
+
+
+OFF = np.array([0.3, 0.2])
+
+
+def _ridge() -> np.ndarray:
+    """A ridge along the x axis, brightest in the middle, fading out 50 m either side: (128, 128)."""
+    x, y = np.moveaxis(pixel_to_world(*np.indices((128, 128)), 128) - OFF, -1, 0)
+    return np.exp(-y**2 / (2 * SIGMA_M**2)) * np.clip(1.0 - (x / 50.0) ** 2, 0.0, None)
+
+
+def _chain_team() -> np.ndarray:
+    """Two task agents 4 hops of 21 m apart: three relays on the segment connect them, two cannot.
+    (Off the pixel grid's symmetry axes, so that no peak is a tie of several pixels.)"""
+    return np.array([[-42.0, 0.0], [42.0, 0.0]]) + OFF
+
+
+def test_adaptive_count_admits_a_dim_peak_the_paper_count_drops():
+    task = _chain_team()
+    relays = np.array([[-21.0, 0.0], [0.0, 0.0], [21.0, 0.0]]) + OFF
+    img = np.maximum.reduce([w * render(r[None], 128) for w, r in zip((1.0, 0.2, 1.0), relays)])
+    paper = extract_relays(img, task, CH, ExtractConfig(connect=False))
+    adaptive = extract_relays(img, task, CH)
+    assert len(paper) == 2 and not connected(np.vstack([task, paper]), CH)
+    assert len(adaptive) == 3 and connected(np.vstack([task, adaptive]), CH)
+    np.testing.assert_allclose(np.sort(adaptive[:, 0]), relays[:, 0], atol=METERS_PER_PX)
+
+
+def test_adaptive_count_spreads_lloyd_centres_along_a_ridge():
+    """One bright peak on a ridge between the agents: more centres on the ridge connect the team,
+    and every relay sits where the image is bright (nothing placed in the dark)."""
+    task, img = _chain_team(), _ridge()
+    assert len(find_peaks(img)[0]) == 1
+    rel = extract_relays(img, task, CH)
+    assert connected(np.vstack([task, rel]), CH) and 3 <= len(rel) <= 4
+    rows, cols = np.round(63.5 - rel[:, 1] / METERS_PER_PX).astype(int), np.round(rel[:, 0] / METERS_PER_PX + 63.5).astype(int)
+    assert (img[rows, cols] >= ExtractConfig().support * img.max()).all()
+    # a team the image cannot connect (the ridge ends far short of the second agent) is left as the peaks give it
+    far = np.array([[-42.0, 0.0], [150.0, 0.0]]) + OFF
+    assert len(extract_relays(img, far, CH)) == len(extract_relays(img, far, CH, ExtractConfig(connect=False)))
+
+
+def test_adaptive_count_is_invariant_to_agent_order():
+    task, img = _chain_team(), _ridge()
+    a, b = extract_relays(img, task, CH), extract_relays(img, task[::-1], CH)
+    np.testing.assert_allclose(a[np.lexsort(a.T)], b[np.lexsort(b.T)], atol=1e-9)
 
 
 def test_dataset_resume_equals_uninterrupted(tmp_path):
@@ -289,12 +335,22 @@ def test_training_on_two_data_sets_reads_both(tiny_data, tmp_path):
     assert meta["samples_in_data"] == 60 and meta["data"] == f"{tiny_data},{other}"
 
 
+def test_extraction_default_follows_refine_and_an_explicit_one_wins():
+    planner = ConvAEPlanner.load()
+    assert planner.extract.connect  # raw: the adaptive count
+    planner.refine = True
+    assert not planner.extract.connect  # refine repairs: the paper's peak count
+    planner.extract = ExtractConfig(connect=True, grow=2)
+    assert planner.extract.connect and planner.extract.grow == 2
+
+
 def test_refine_ascent_repair_only_prunes_connected_proposals(tmp_path):
     from sim.radio import ChannelModel, algebraic_connectivity, connected
 
     ch = ChannelModel(0.0)
     task = np.array([[-25.0, 0.0], [25.0, 5.0], [0.0, 40.0]])
-    raw = ConvAEPlanner.load(margin_db=0.0).plan(task)  # refine plans without the raw CNN's margin
+    # refine reads the peak count without the raw CNN's margin: the same proposal as this raw planner
+    raw = ConvAEPlanner.load(margin_db=0.0, extract=ExtractConfig(connect=False)).plan(task)
     assert connected(np.vstack([task, raw]), ch)  # the shipped CNN connects this easy team by itself
     repair = ConvAEPlanner.load(refine=True, ascent="repair").plan(task)
     always = ConvAEPlanner.load(refine=True, ascent="always").plan(task)
