@@ -71,15 +71,19 @@ def test_equal_budget_runs_score_and_report(tmp_path, tiny_data):
         assert len(rec["curve"]) == 2
         assert rec["curve"][0]["cpu_minutes"] < rec["curve"][1]["cpu_minutes"]
         assert 0.0 <= rec["final"]["connected"] <= 1.0 and rec["final"]["cases"] == 6
+        assert rec["final_adaptive"]["cases"] == 6
     assert load_model(tmp_path / "runs" / "0.04cpumin" / "skip-peak" / "model.pt")[1]["train_config"]["loss"] == "peak"
     # a second run skips finished variants
     mtime = (tmp_path / "res" / "skip--0.04cpumin.json").stat().st_mtime
     study.run_study(["skip"], cfg)
     assert (tmp_path / "res" / "skip--0.04cpumin.json").stat().st_mtime == mtime
+    assert study.rescore_adaptive(cfg, log=lambda _: None) == 0  # every record has it already
+    assert study.rescore_adaptive(cfg, log=lambda _: None, force=True) == 2
     longer = study.score_run(DEFAULT_WEIGHTS, "shipped", "the shipped weights", replace(cfg, teams=4))
     assert json.loads(longer.read_text())["final"]["cases"] == 4
     out = write_report(tmp_path / "res", tmp_path / "docs" / "MODEL_STUDY.md")
     text = out.read_text()
+    assert "adaptive count" in text
     assert "`skip-peak`" in text and "| `skip` |" in text and "| `shipped` |" in text and (tmp_path / "docs" / "figures" /
                                                                  "model_study_curves_0.04cpumin.png").stat().st_size > 5000
 
@@ -87,13 +91,16 @@ def test_equal_budget_runs_score_and_report(tmp_path, tiny_data):
 def test_study_scoring_agrees_with_the_evaluation(tiny_data):
     ds = dsmod.load(tiny_data)
     rows = np.arange(8)
-    ours = study.score_model(DEFAULT_WEIGHTS, ds, rows)
     planner = EvalPlanner.load(DEFAULT_WEIGHTS, margin_db=0.0)
     a = evaluate_chunk(planner, ds.subset(rows))
-    st = variant_stats(a, "cnn", (-3, 3))
-    assert ours["connected"] == st["fraction_connected"]
-    assert ours["relays_mean"] == st["relays_mean"]
-    assert ours["power_mean_dbm"] == pytest.approx(st["power_mean_dbm"])
+    for adaptive, variant in ((False, "cnn_peaks"), (True, "cnn")):
+        ours = study.score_model(DEFAULT_WEIGHTS, ds, rows, adaptive=adaptive)
+        st = variant_stats(a, variant, (-3, 3))
+        assert ours["connected"] == st["fraction_connected"]
+        assert ours["relays_mean"] == st["relays_mean"]
+        assert ours["power_mean_dbm"] == pytest.approx(st["power_mean_dbm"])
+    # the adaptive count never connects fewer teams than the peaks alone
+    assert (a["cnn_power"] == 0.0).sum() >= (a["cnn_peaks_power"] == 0.0).sum()
 
 
 def test_coord_channels_are_physical_and_model_stays_fully_convolutional(tmp_path):

@@ -6,7 +6,8 @@ what it gets), on one thread, so that two variants can share the 2 cores ("lanes
 Each run writes model snapshots at equal fractions of its budget; every snapshot is
 scored the same way, on the same held-out validation teams, with the planner's own
 pipeline and the evaluation's own scoring (`controllers.evaluation`): raw CNN, 0 dBm,
-no refine, no margin. Results are JSON files under `docs/results/study/`; the report
+no refine, no margin, relays extracted as the paper describes (the count is the peaks'); the
+planner's adaptive count (`controllers.convae.extract`) is scored beside it. Results are JSON files under `docs/results/study/`; the report
 `docs/MODEL_STUDY.md` and its figure are generated from them, never typed.
 
     python -m controllers.convae.study list
@@ -116,14 +117,21 @@ def train_command(v: Variant, cfg: StudyConfig) -> list[str]:
             "--eval-every", "1000", *cfg.extra_flags]
 
 
-def score_model(path: Path, ds, rows: np.ndarray, margin_db: float = 0.0) -> dict:
-    """Raw-CNN statistics of a model file on data set rows (see `score_planner`)."""
+def score_model(path: Path, ds, rows: np.ndarray, margin_db: float = 0.0, adaptive: bool = False) -> dict:
+    """Raw-CNN statistics of a model file on data set rows (see `score_planner`).
+
+    `adaptive=False` extracts relays as the paper describes (the count is the peaks'), the
+    study's yardstick for comparing models; `adaptive=True` with the planner's default
+    extraction, whose count adapts until the team connects (`controllers.convae.extract`).
+    """
     import torch
 
+    from controllers.convae.extract import ExtractConfig
     from controllers.planner import ConvAEPlanner
 
     torch.set_num_threads(1)
-    return score_planner(ConvAEPlanner.load(path, margin_db=margin_db), ds, rows)
+    return score_planner(ConvAEPlanner.load(path, margin_db=margin_db, extract=ExtractConfig(connect=adaptive)),
+                         ds, rows)
 
 
 def score_planner(planner, ds, rows: np.ndarray) -> dict:
@@ -249,6 +257,7 @@ def run_variant(v: Variant, cfg: StudyConfig, log) -> dict:
         "train": {k: model_meta.get(k) for k in ("steps", "samples_seen", "samples_in_data", "minutes",
                                                  "cpu_minutes", "bf16", "fresh", "torch")},
         "final": final, "final_margin_0p5": score_model(run / "model.pt", ds, rows, margin_db=0.5),
+        "final_adaptive": score_model(run / "model.pt", ds, rows, adaptive=True),
         "val_expert": expert_slack(ds, rows),
         "curve": curve, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": {"cpus": os.cpu_count()},
@@ -285,11 +294,36 @@ def score_run(model: Path, label: str, summary: str, cfg: StudyConfig) -> Path:
               "train": {"minutes": sum(st.get("minutes") or 0 for st in chain),
                         "samples_seen": sum(st.get("samples_seen") or 0 for st in chain)},
               "final": score_model(model, ds, rows), "final_margin_0p5": score_model(model, ds, rows, margin_db=0.5),
+              "final_adaptive": score_model(model, ds, rows, adaptive=True),
               "val_expert": expert_slack(ds, rows)}
     out = cfg.results / "longer" / f"{label}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(record, indent=1))
     return out
+
+
+def rescore_adaptive(cfg: StudyConfig, log=print, force: bool = False) -> int:
+    """Add the adaptive-count score (`final_adaptive`) to every result record that lacks it (every
+    record with `force`, after the extraction changed) and whose model file is still on disk;
+    returns how many were updated."""
+    ds, rows = _load_val(cfg)
+    done = 0
+    for path in sorted(cfg.results.glob("*.json")) + sorted((cfg.results / "longer").glob("*.json")):
+        rec = json.loads(path.read_text())
+        if "final_adaptive" in rec and not force:
+            continue
+        model = (ROOT / rec["model"] if "model" in rec
+                 else cfg.runs / f"{rec['budget_cpu_minutes']:g}cpumin" / rec["variant"]["name"] / "model.pt")
+        if not model.is_file() or rec.get("val") != _rel(cfg.val) or rec.get("teams") != len(rows):
+            log(f"{path.name}: skipped (model {_rel(model)} missing, or scored on other teams)")
+            continue
+        rec["final_adaptive"] = score_model(model, ds, rows, adaptive=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(rec, indent=1))
+        tmp.replace(path)
+        log(f"{path.name}: adaptive count {100 * rec['final_adaptive']['connected']:.1f} % connected")
+        done += 1
+    return done
 
 
 def run_study(names: list[str], cfg: StudyConfig) -> list[dict]:
@@ -347,6 +381,12 @@ def main(argv: list[str] | None = None) -> int:
     sc.add_argument("--val", type=Path, default=d.val)
     sc.add_argument("--teams", type=int, default=d.teams)
     sc.add_argument("--results", type=Path, default=d.results)
+    rs = sub.add_parser("rescore", help="add the adaptive-count extraction's score to result files lacking it")
+    rs.add_argument("--val", type=Path, default=d.val)
+    rs.add_argument("--teams", type=int, default=d.teams)
+    rs.add_argument("--runs", type=Path, default=d.runs)
+    rs.add_argument("--results", type=Path, default=d.results)
+    rs.add_argument("--force", action="store_true", help="rescore records that already have the score")
     rep = sub.add_parser("report", help="write docs/MODEL_STUDY.md and its figure from the result files")
     rep.add_argument("--results", type=Path, default=d.results)
     rep.add_argument("--out", type=Path, default=ROOT / "docs" / "MODEL_STUDY.md")
@@ -368,6 +408,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "score":
             cfg = StudyConfig(val=args.val, teams=args.teams, results=args.results)
             print(f"wrote {_rel(score_run(args.model, args.label, args.summary, cfg))}")
+            return 0
+        if args.cmd == "rescore":
+            cfg = StudyConfig(val=args.val, teams=args.teams, runs=args.runs, results=args.results)
+            print(f"updated {rescore_adaptive(cfg, force=args.force)} result file(s) in {_rel(cfg.results)}")
             return 0
         from controllers.convae.study_report import write_report
 

@@ -73,8 +73,9 @@ def _budget_section(recs: list[dict], budget: float, out: Path) -> list[str]:
     lines = [f"## Budget: {budget:g} CPU minutes per variant", "",
              "| variant | lever | what changes | samples seen | steps | connected at 0 dBm | vs baseline (points) |"
              " mean power to connect | relays vs expert (connected teams) | exact relay count |"
-             " failures with a missing relay | connected with a 0.5 dB margin (relays vs expert) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             " failures with a missing relay | connected with a 0.5 dB margin (relays vs expert) |"
+             " connected with the adaptive count (relays vs expert) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in recs:
         f, t, v, m = r["final"], r["train"], r["variant"], r["final_margin_0p5"]
         delta = ("—" if base is None or v["name"] == BASELINE
@@ -84,7 +85,8 @@ def _budget_section(recs: list[dict], budget: float, out: Path) -> list[str]:
             f"| `{v['name']}` | {v['lever']} | {v['summary']} | {t.get('samples_seen') or 0:,} | {t.get('steps') or 0:,} |"
             f" **{_pct(f['connected'])}** | {delta} | {_num(f['power_mean_dbm'], '.2f')} dBm |"
             f" {_num(f['relay_diff_mean'], '+.2f')} | {_pct(f['exact_count'])} |"
-            f" {f['missing_relay_failures']} of {fails} | {_pct(m['connected'])} ({_num(m['relay_diff_mean'], '+.2f')}) |")
+            f" {f['missing_relay_failures']} of {fails} | {_pct(m['connected'])} ({_num(m['relay_diff_mean'], '+.2f')}) |"
+            f" {_adaptive(r)} |")
     lines += ["", f"![learning curves, {budget:g} CPU minutes]({fig.relative_to(out.parent).as_posix()})", ""]
     if base is not None and len(recs) > 1:
         lines += ["What each lever bought, in points of \"connected at 0 dBm\" against the baseline at this budget"
@@ -98,6 +100,14 @@ def _budget_section(recs: list[dict], budget: float, out: Path) -> list[str]:
                      for r in rs]
             lines.append(f"- **{lever}**: " + ", ".join(parts))
         lines.append("")
+        if base.get("final_adaptive") and all(r.get("final_adaptive") for r in recs):
+            ba = base["final_adaptive"]["connected"]
+            lines += ["The same with the planner's adaptive count (the levers that place relays better, rather than"
+                      " more of them, show here):", ""]
+            for lever, rs in sorted(by_lever.items()):
+                parts = [f"`{r['variant']['name']}` {100 * (r['final_adaptive']['connected'] - ba):+.1f}" for r in rs]
+                lines.append(f"- **{lever}**: " + ", ".join(parts))
+            lines.append("")
     lines += ["| variant | command | CPU min | wall min | notes |", "|---|---|---|---|---|"]
     for r in recs:
         t = r["train"]
@@ -111,6 +121,12 @@ def _budget_section(recs: list[dict], budget: float, out: Path) -> list[str]:
     return lines + [""]
 
 
+def _adaptive(rec: dict) -> str:
+    """`connected (relays vs expert)` with the planner's adaptive count, or n/a for records scored before it."""
+    a = rec.get("final_adaptive")
+    return "n/a" if not a else f"{_pct(a['connected'])} ({_num(a['relay_diff_mean'], '+.2f')})"
+
+
 def _failure_section(rec: dict) -> list[str]:
     """Connected share by the expert's relay count for one scored run (if its record has it)."""
     f, m = rec["final"].get("by_expert_relays"), rec["final_margin_0p5"].get("by_expert_relays")
@@ -120,9 +136,12 @@ def _failure_section(rec: dict) -> list[str]:
              f"Teams the expert serves with {f[0]['relays']} relay(s) connect {_pct(f[0]['connected'])} of the time,"
              f" those with {f[-1]['relays']} {_pct(f[-1]['connected'])}: in a relay chain every hop must land within"
              " about a metre of the expert's, and one bad hop disconnects it.", "",
-             "| relays the expert uses | teams | connected at 0 dBm | with a 0.5 dB margin |", "|---|---|---|---|"]
-    for a, b in zip(f, m):
-        lines.append(f"| {a['relays']} | {a['cases']} | {_pct(a['connected'])} | {_pct(b['connected'])} |")
+             "| relays the expert uses | teams | connected at 0 dBm | with a 0.5 dB margin | with the adaptive count |",
+             "|---|---|---|---|---|"]
+    ad = (rec.get("final_adaptive") or {}).get("by_expert_relays") or [{} for _ in f]
+    for a, b, c in zip(f, m, ad):
+        lines.append(f"| {a['relays']} | {a['cases']} | {_pct(a['connected'])} | {_pct(b['connected'])} |"
+                     f" {_pct(c.get('connected'))} |")
     return lines + [""]
 
 
@@ -148,7 +167,11 @@ def write_report(results: Path, out: Path) -> Path:
         f" augmentation. All are scored on the same **{n} held-out validation teams** (2-6 task agents drawn as"
         f" the paper's test set in the 256-px / 320 m image, `{recs[0]['val']}`) with the planner's own pipeline"
         " and the evaluation's scoring (`controllers.evaluation`): raw CNN, no refinement, no inference margin,"
-        f" connected = λ2 > 5e-4 at 0 dBm. One seed per variant: a connected fraction near 60 % carries a"
+        " relays extracted as the paper describes (their count is the peaks'),"
+        f" connected = λ2 > 5e-4 at 0 dBm. The column *adaptive count* scores the planner's default extraction"
+        " instead: if the peaks leave the team disconnected, dimmer peaks and more Lloyd centres on the CNN's"
+        " intensity are admitted until a count connects it (`controllers/convae/extract.py`); no optimization"
+        " runs and no relay goes where the image is dark. One seed per variant: a connected fraction near 60 % carries a"
         f" standard error of ±{stderr_points(0.6, n):.1f} points.",
         "",
         "## Summary (generated)",
@@ -170,21 +193,27 @@ def write_report(results: Path, out: Path) -> Path:
         lines.append(f"- Best longer run: `{lb['variant']['name']}` ({lb['train']['minutes']:.0f} wall minutes in all),"
                      f" **{_pct(lb['final']['connected'])}** connected at 0 dBm, relays"
                      f" {_num(lb['final']['relay_diff_mean'], '+.2f')} vs the expert;"
-                     f" {_pct(lb['final_margin_0p5']['connected'])} with a 0.5 dB margin.")
+                     f" {_pct(lb['final_margin_0p5']['connected'])} with a 0.5 dB margin"
+                     + (f"; with the adaptive count **{_pct(lb['final_adaptive']['connected'])}**, mean power"
+                        f" {_num(lb['final_adaptive']['power_mean_dbm'], '.3f')} dBm, relays"
+                        f" {_num(lb['final_adaptive']['relay_diff_mean'], '+.2f')}." if lb.get("final_adaptive") else "."))
     lines.append("")
     for b in budgets:
         lines += _budget_section([r for r in recs if r["budget_cpu_minutes"] == b], b, out)
     if longer:
         lines += ["## Longer runs (multi-stage, not equal-budget), scored the same way", "",
                   "| run | how it was trained | wall minutes in all | samples seen | connected at 0 dBm |"
-                  " mean power to connect | relays vs expert | exact relay count | with a 0.5 dB margin (relays) |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  " mean power to connect | relays vs expert | exact relay count | with a 0.5 dB margin (relays) |"
+                  " adaptive count: connected (relays) | adaptive count: mean power |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in sorted(longer, key=lambda r: r["train"]["minutes"]):
             f, m = r["final"], r["final_margin_0p5"]
             lines.append(f"| `{r['variant']['name']}` | {r['variant']['summary']} | {r['train']['minutes']:.0f} |"
                          f" {r['train']['samples_seen']:,} | **{_pct(f['connected'])}** |"
                          f" {_num(f['power_mean_dbm'], '.2f')} dBm | {_num(f['relay_diff_mean'], '+.2f')} |"
-                         f" {_pct(f['exact_count'])} | {_pct(m['connected'])} ({_num(m['relay_diff_mean'], '+.2f')}) |")
+                         f" {_pct(f['exact_count'])} | {_pct(m['connected'])} ({_num(m['relay_diff_mean'], '+.2f')}) |"
+                         f" {_adaptive(r)} |"
+                         f" {_num((r.get('final_adaptive') or {}).get('power_mean_dbm'), '.2f')} dBm |")
         lines.append("")
         lines += _failure_section(lb)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,7 @@ import platform
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -111,18 +111,23 @@ class EvalPlanner(ConvAEPlanner):
         """Drop the remembered inference (timings must include the net every call)."""
         self._last = None
 
-    def plan_both(self, task_xy: np.ndarray) -> tuple[Plan, Plan, float]:
-        """(raw plan, refined plan, seconds of the raw pipeline) at 0 dBm."""
+    def plan_variants(self, task_xy: np.ndarray) -> tuple[dict[str, Plan], float]:
+        """Plans at 0 dBm of every evaluated variant from one inference: `cnn` (the planner's
+        extraction, adaptive count), `cnn_peaks` (the paper's count: the peaks alone) and `refine`;
+        and the seconds of the raw pipeline (net included)."""
+        extract, refine = self._extract, self.refine  # the explicit setting (None: the defaults)
         self.refine = False
-        t0 = time.perf_counter()
-        raw = self.plan_detailed(task_xy, 0.0)
-        seconds = time.perf_counter() - t0
-        self.refine = True
         try:
-            refined = self.plan_detailed(task_xy, 0.0)
+            t0 = time.perf_counter()
+            plans = {"cnn": self.plan_detailed(task_xy, 0.0)}
+            seconds = time.perf_counter() - t0
+            self.extract = replace(self.extract, connect=False)
+            plans["cnn_peaks"] = self.plan_detailed(task_xy, 0.0)
+            self.extract, self.refine = extract, True
+            plans["refine"] = self.plan_detailed(task_xy, 0.0)
         finally:
-            self.refine = False
-        return raw, refined, seconds
+            self.extract, self.refine = extract, refine
+        return plans, seconds
 
 
 def load_planner(path: Path | None) -> LoadedModel:

@@ -18,6 +18,10 @@ from controllers.evaluation.paper import CIRCLE_CASES, GENERALIZATION_CASES, LIN
 
 SUITES = ("line", "circle", "testset", "generalization", "timing")
 
+# the raw ConvAE pipeline (adaptive count), the same with the paper's peak count, and with refinement
+VARIANTS = ("cnn", "cnn_peaks", "refine")
+VARIANT_LABEL = {"cnn": "CNN", "cnn_peaks": "CNN, peak count", "refine": "CNN + refine"}
+
 
 @dataclass(frozen=True)
 class DatasetSpec:

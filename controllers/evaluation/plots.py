@@ -97,7 +97,7 @@ def sweep_plot(x_label: str, series: dict[str, dict[str, np.ndarray]], paper: di
     `series[method]` holds arrays "x", "lambda2", "relays", "power" (same length);
     `paper[method]` holds (x, λ2) points printed in the paper.
     """
-    colours = {"opt.": GREEN, "CNN": BLUE, "CNN + refine": PURPLE}
+    colours = {"opt.": GREEN, "CNN": BLUE, "CNN + refine": PURPLE, "CNN, peak count": RED}
     fig, axes = plt.subplots(3, 1, figsize=(8.0, 7.0), sharex=True, layout="constrained")
     for name, s in series.items():
         order = np.argsort(s["x"])

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from controllers.evaluation import paper
 from controllers.evaluation.common import as_float, read_results
-from controllers.evaluation.config import SUITES
+from controllers.evaluation.config import SUITES, VARIANT_LABEL, VARIANTS
 from controllers.evaluation.plots import fmt_lambda2, fmt_power
 
 TITLES = {
@@ -87,10 +87,12 @@ def section_snapshots(rec: dict) -> list[str]:
             continue
         p = r.get("paper")
         rows.append([r["name"], f"{what}{r['size']:g} m", _paper_cfg(p, "opt") if p else DASH, _cfg(r["expert"]),
-                     _paper_cfg(p, "cnn") if p else DASH, _cfg(r["cnn"]), _cfg(r["refine"])])
+                     _paper_cfg(p, "cnn") if p else DASH, *(_cfg(r[v]) if v in r else DASH for v in VARIANTS)])
     out = ["Entries are (λ2 at 0 dBm, power to connect in dBm) [relays]. opt. = SDP of Eq. 4 from the MST seed; "
-           "CNN = ConvAE pipeline (render, infer, extract); refine = the planner's `refine=True`.", ""]
-    out += _table(["snapshot", "team", "paper opt.", "ours opt.", "paper CNN", "ours CNN", "ours CNN + refine"], rows)
+           "CNN = ConvAE pipeline (render, infer, extract with the adaptive count); peak count = the same with the "
+           "paper's count (the peaks alone); refine = the planner's `refine=True`.", ""]
+    out += _table(["snapshot", "team", "paper opt.", "ours opt.", "paper CNN",
+                   *(f"ours {VARIANT_LABEL[v]}" for v in VARIANTS)], rows)
     n_sweep = sum(1 for r in rec["rows"] if not r.get("panel"))
     if n_sweep:
         out += ["", f"The sweep figure adds {n_sweep} more team sizes (numbers in the JSON record)."]
@@ -98,7 +100,7 @@ def section_snapshots(rec: dict) -> list[str]:
 
 
 def _stat_row(label: str, paper_val: str, st: dict, fn) -> list[str]:
-    return [label, paper_val] + [fn(st[v]) for v in ("cnn", "refine")]
+    return [label, paper_val] + [fn(st[v]) for v in _present(st)]
 
 
 def section_testset(rec: dict) -> list[str]:
@@ -119,7 +121,7 @@ def section_testset(rec: dict) -> list[str]:
         _stat_row("λ2 ≥ opt.'s (fraction)", DASH, st, lambda s: _num(s["fraction_lambda2_at_least_expert"])),
     ]
     e = st["expert"]
-    out = _table(["metric", "paper", "ours: CNN", "ours: CNN + refine"], rows)
+    out = _table(["metric", "paper", *(f"ours: {VARIANT_LABEL[v]}" for v in VARIANTS if v in st)], rows)
     out += ["", f"Expert (reference, from the data set): connected at 0 dBm in {_pct(e['connected_at_0dBm'], e['cases'])}"
             f" cases, {_num(e['relays_mean'], '.2f')} relays on average. CNN pipeline: "
             f"{_num(st.get('cnn_seconds_median'), '.3f')} s per team (median, timed when each case was evaluated; "
@@ -130,17 +132,23 @@ def section_testset(rec: dict) -> list[str]:
     return out
 
 
+def _present(st: dict) -> list[str]:
+    """The variants a record has (records written before a variant existed lack it)."""
+    return [v for v in VARIANTS if v in st]
+
+
 def _by_size_table(by_size: dict) -> list[str]:
     rows = []
+    present = _present(next(iter(by_size.values()), {}))
     for n, s in sorted(by_size.items(), key=lambda kv: int(kv[0])):
         row = [str(n), f"{s['expert']['cases']:,}", _num(s["expert"]["relays_mean"], ".2f")]
-        for v in ("cnn", "refine"):
+        for v in present:
             x = s[v]
             row += [_pct(x["connected_at_0dBm"], x["cases"]).split(" (")[0], _num(x["power_mean_dbm"]),
                     f"{_num(x['relay_diff_mean'])} ± {_num(x['relay_diff_std'])}", _num(x["lambda2_ratio_median"])]
         rows.append(row)
     head = ["task agents", "cases", "opt. relays"]
-    for v in ("CNN", "refine"):
+    for v in (VARIANT_LABEL[v] for v in present):
         head += [f"{v}: connected", f"{v}: power mean", f"{v}: Δ relays", f"{v}: λ2 ratio"]
     return _table(head, rows)
 
@@ -149,7 +157,7 @@ def _power_hist_table(st: dict) -> list[str]:
     edges = st["cnn"]["power_hist"]["edges"]
     head = ["variant"] + [f"[{edges[i]:g}, {edges[i + 1]:g})" for i in range(len(edges) - 1)] + ["above / never"]
     rows = [[label] + [str(c) for c in st[v]["power_hist"]["counts"]] + [str(st[v]["power_hist"]["above_or_never"])]
-            for v, label in (("cnn", "CNN"), ("refine", "CNN + refine"))]
+            for v, label in VARIANT_LABEL.items() if v in st]
     return _table(head, rows)
 
 
@@ -157,8 +165,8 @@ def section_generalization(rec: dict) -> list[str]:
     rows = []
     for name, s in rec["stats"].items():
         cases = f"{s['expert']['cases']:,}" + (f" (paper {s['paper_cases']:,})" if s.get("paper_cases") else "")
-        for v, label in (("cnn", "CNN"), ("refine", "CNN + refine")):
-            x = s[v]
+        for v in _present(s):
+            x, label = s[v], VARIANT_LABEL[v]
             rows.append([name, cases, label, _pct(x["connected_at_0dBm"], x["cases"]),
                          f"{_num(x['power_mean_dbm'])} ± {_num(x['power_std_dbm'])}",
                          f"{_num(x['relay_diff_mean'])} ± {_num(x['relay_diff_std'])}",

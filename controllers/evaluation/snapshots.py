@@ -53,16 +53,16 @@ def plan_background(plan: Plan, task_xy: np.ndarray) -> tuple[np.ndarray | None,
 
 
 def evaluate_snapshot(model: LoadedModel, task_xy: np.ndarray) -> tuple[dict, np.ndarray, Plan, Plan]:
-    """Scores of expert, CNN and CNN + refine on one team; also the relays and plans to draw."""
+    """Scores of the expert and every variant on one team; also the relays and the plans to draw."""
     expert_xy, expert_s, iters = expert_sdp(task_xy)
-    raw, refined, cnn_s = model.planner.plan_both(task_xy)
+    plans, cnn_s = model.planner.plan_variants(task_xy)
     row = {
         "expert": {**score(task_xy, expert_xy).as_dict(), "seconds": expert_s, "iterations": iters,
                    "relay_xy": expert_xy},
-        "cnn": {**score(task_xy, raw.relay_xy).as_dict(), "seconds": cnn_s, "relay_xy": raw.relay_xy},
-        "refine": {**score(task_xy, refined.relay_xy).as_dict(), "relay_xy": refined.relay_xy},
+        **{v: {**score(task_xy, p.relay_xy).as_dict(), "relay_xy": p.relay_xy} for v, p in plans.items()},
     }
-    return row, expert_xy, raw, refined
+    row["cnn"]["seconds"] = cnn_s
+    return row, expert_xy, plans["cnn"], plans["refine"]
 
 
 def run_snapshots(suite: str, cfg: EvalConfig, model: LoadedModel) -> dict:
@@ -101,7 +101,8 @@ def run_snapshots(suite: str, cfg: EvalConfig, model: LoadedModel) -> dict:
     x = np.array([r["size"] for r in rows])
     series = {label: {"x": x, **{k: np.array([float(r[key][kk]) for r in rows])
                                  for k, kk in (("lambda2", "lambda2"), ("relays", "relays"), ("power", "power_dbm"))}}
-              for label, key in (("opt.", "expert"), ("CNN", "cnn"), ("CNN + refine", "refine"))}
+              for label, key in (("opt.", "expert"), ("CNN", "cnn"), ("CNN, peak count", "cnn_peaks"),
+                                 ("CNN + refine", "refine"))}
     printed = [r for r in rows if r["paper"]]
     paper_pts = {"opt.": (np.array([r["size"] for r in printed]), np.array([r["paper"]["opt_lambda2"] for r in printed])),
                  "CNN": (np.array([r["size"] for r in printed]), np.array([r["paper"]["cnn_lambda2"] for r in printed]))}

@@ -24,15 +24,13 @@ from controllers.convae.dataset import TeamDataset, generate, load, write_atomic
 from controllers.evaluation import paper
 from controllers.evaluation.common import (REFERENCE, EvalError, EvalPlanner, LoadedModel, ensure_dir, figure_path, load_planner, score,
                                            source_fingerprint)
-from controllers.evaluation.config import DatasetSpec, EvalConfig, TeamSetConfig
+from controllers.evaluation.config import VARIANT_LABEL, VARIANTS, DatasetSpec, EvalConfig, TeamSetConfig
 from controllers.evaluation.plots import (SnapshotPanel, diff_hist_counts, histograms, power_hist_counts,
                                           snapshot_grid, snapshot_title)
 from controllers.evaluation.snapshots import plan_background
 from controllers.expert import optimize
 from sim.radio import CONNECTED_TOL
 
-VARIANTS = ("cnn", "refine")  # raw ConvAE pipeline, and with the planner's expert refinement
-VARIANT_LABEL = {"cnn": "CNN", "refine": "CNN + refine"}
 
 
 def ensure_dataset(spec: DatasetSpec, cfg: EvalConfig) -> tuple[Path, TeamDataset]:
@@ -51,13 +49,13 @@ def team(ds: TeamDataset, row: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def evaluate_chunk(planner: EvalPlanner, part: TeamDataset) -> dict[str, np.ndarray]:
-    """Per-case arrays `(C,)` for the rows of `part`: expert, CNN and CNN + refine scores."""
+    """Per-case arrays `(C,)` for the rows of `part`: the expert's and every variant's scores."""
     out: dict[str, list] = {f"{k}_{q}": [] for k in ("expert", *VARIANTS) for q in ("relays", "lambda2", "power")}
     out["cnn_seconds"] = []
     for r in range(len(part)):
         task_xy, expert_xy = team(part, r)
-        raw, refined, seconds = planner.plan_both(task_xy)
-        for key, relays in (("expert", expert_xy), ("cnn", raw.relay_xy), ("refine", refined.relay_xy)):
+        plans, seconds = planner.plan_variants(task_xy)
+        for key, relays in (("expert", expert_xy), *((v, plans[v].relay_xy) for v in VARIANTS)):
             s = score(task_xy, relays)
             out[f"{key}_relays"].append(s.n_relay)
             out[f"{key}_lambda2"].append(s.lambda2)
