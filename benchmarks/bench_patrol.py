@@ -49,6 +49,8 @@ def main() -> int:
     p.add_argument("--refine-iters", type=int, default=PatrolConfig.refine_iters,
                    help="L-BFGS iterations of the ConvAE refinement per tick")
     p.add_argument("--refine-ascent", choices=("repair", "always"), default=PatrolConfig.refine_ascent)
+    p.add_argument("--pipelined", action=argparse.BooleanOptionalAction, default=PatrolConfig.pipelined,
+                   help="plan in the background one tick behind (default on, as the patrol)")
     p.add_argument("--weights", type=Path, default=None, help="ConvAE weights (default: the shipped model)")
     p.add_argument("--duration", type=float, default=600.0)
     p.add_argument("--sim-dt", type=float, default=PatrolConfig.sim_dt)
@@ -59,7 +61,7 @@ def main() -> int:
         out = a.out or Path(tmp)
         planner = _SeedPlanner() if a.planner == "seed" else None
         cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, weights=a.weights,
-                      refine_iters=a.refine_iters, refine_ascent=a.refine_ascent, sim_dt=a.sim_dt,
+                      refine_iters=a.refine_iters, refine_ascent=a.refine_ascent, pipelined=a.pipelined, sim_dt=a.sim_dt,
                       ctrl_dt=a.ctrl_dt, out_dir=out, name="bench", progress=False)
         t0 = time.perf_counter()
         try:
@@ -72,12 +74,14 @@ def main() -> int:
     tm = res.timing
     n_plan = len(res.lambda2)
     print(f"patrol benchmark: {cfg.n_task} task + {cfg.n_relay} relay, {cfg.duration:g} s simulated, "
-          f"planner {cfg.planner}{' raw' if cfg.raw else f' (refine {cfg.refine_iters} its, ascent {cfg.refine_ascent})'}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
+          f"planner {cfg.planner}{' raw' if cfg.raw else f' (refine {cfg.refine_iters} its, ascent {cfg.refine_ascent})'}{', pipelined' if cfg.pipelined else ''}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
           f"plan_dt {cfg.plan_dt:g} s, record_dt {cfg.record_dt:g} s; cpus {os.cpu_count()}, "
           f"load {os.getloadavg()[0]:.1f}")
     print(f"  physics   {tm.physics:7.2f} s  ({cfg.duration / cfg.sim_dt / max(tm.physics, 1e-9):,.0f} mj_step/s)")
     print(f"  control   {tm.control:7.2f} s  ({1e6 * tm.control / (cfg.duration / cfg.ctrl_dt):.0f} µs per tick)")
-    print(f"  planning  {tm.planning:7.2f} s  ({1e3 * tm.planning / max(n_plan, 1):.1f} ms per tick, {n_plan} ticks)")
+    print(f"  planning  {tm.planning:7.2f} s  ({1e3 * tm.planning / max(n_plan, 1):.1f} ms per tick, {n_plan} ticks"
+          + (f"; waiting for the background planner, whose own time was {tm.planner_compute:.2f} s)"
+             if cfg.pipelined else ")"))
     print(f"  recording {tm.recording:7.2f} s  ({', '.join(f'{k} {v / 1e6:.1f} MB' for k, v in sizes.items())})")
     print(f"  loop      {res.wall:7.2f} s  -> real-time factor {res.real_time_factor:.1f}x "
           f"(target >= 20x: {'met' if res.real_time_factor >= 20 else 'NOT met'})")

@@ -33,6 +33,13 @@ the plans flip between near-mirror configurations often enough that the Hungaria
 assignment kept sending relays across the map: 91.7% of 1,201 ticks connected over 600 s
 without hysteresis, 98.75% at 0.9, 100% (min λ2 0.026) at 0.95 (`benchmarks/bench_patrol.py`).
 
+Pipelined planning (`pipelined`, the patrol's default): the planner runs in a background
+thread, and each tick acts on the plan started at the tick before (from the task positions
+0.5 s ago) while it starts the next one, so the CNN's inference overlaps the physics on the
+second core, as a robot runs its planner beside its motion. A tick waits for its plan, so a
+run is as deterministic as one planning in line; a relay that fails while a plan is in
+flight is capped out of it.
+
 Targets are clipped into the drivable box (the district inside the buildings, from the
 world), so that a relay driving straight to a target never meets a building.
 """
@@ -40,6 +47,7 @@ world), so that a relay driving straight to a target never meets a building.
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -77,6 +85,12 @@ class HighLevelConfig:
     # Hysteresis: keep the previous tick's targets while, at the task robots' current positions,
     # they still give this fraction of the new plan's λ2 (0 disables it; see the module docstring).
     keep_ratio: float = 0.95
+    # Plan in a background thread, one tick behind: a tick acts on the plan started at the tick
+    # before (from the task positions 0.5 s ago) and starts the next one, so the planner's work
+    # overlaps the physics instead of stalling it. Deterministic: a tick waits for its plan.
+    # (A worker process instead of a thread was slower on the Fig. 8 patrol: 16.1-17.9x vs
+    # 20.1x over 300 s, the IPC of each plan and its images outweighing the GIL it avoids.)
+    pipelined: bool = False
 
 
 @dataclass(frozen=True)
@@ -94,6 +108,13 @@ class TickResult:
     events: list[str] = field(default_factory=list)
 
 
+def _timed_plan(planner: Planner, task_xy: np.ndarray, power_dbm: float, n_avail: int) -> tuple[PlanLike, float]:
+    """(plan capped at `n_avail` relays, the planner's wall time in ms)."""
+    t0 = time.perf_counter()
+    plan = planner.plan_detailed(task_xy, power_dbm=power_dbm, max_relays=n_avail)
+    return plan, 1e3 * (time.perf_counter() - t0)
+
+
 class HighLevelController:
     """Keeps the relay team's state (failed, active, waypoints) between planning ticks."""
 
@@ -109,6 +130,8 @@ class HighLevelController:
         self._short = 0  # shortfall last reported, to log changes only
         self._prev: tuple[np.ndarray, np.ndarray] | None = None  # last (targets (K, 2), target_relay (K,))
         self._channel = ChannelModel(cfg.power_dbm)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="planner") if cfg.pipelined else None
+        self._next: Future | None = None  # the plan in flight (pipelined)
 
     @property
     def available(self) -> np.ndarray:
@@ -124,17 +147,38 @@ class HighLevelController:
         self.holding[relay] = False
         return f"relay {relay} failed"
 
+    def close(self) -> None:
+        """Stop the planning thread (pipelined); the controller cannot tick afterwards."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def _plan_ahead(self, task_xy: np.ndarray) -> None:
+        """Start planning for `task_xy` `(N, 2)` in the background; the next tick uses it."""
+        self._next = self._pool.submit(_timed_plan, self.planner, np.array(task_xy, dtype=float),
+                                       self.cfg.power_dbm, int(self.available.sum()))
+
+    def _planned(self, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
+        """This tick's (plan, targets, ms): computed now, or (pipelined) the one started last tick,
+        capped at the relays available now (one may have failed since)."""
+        if self._pool is None:
+            return self._plan(task_xy)
+        plan, ms = self._next.result()
+        self._plan_ahead(task_xy)
+        return plan, self._targets(plan, int(self.available.sum())), ms
+
     def _plan(self, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
         """Call the planner capped at the available count; return plan, targets (K, 2), ms."""
         n_avail = int(self.available.sum())
-        t0 = time.perf_counter()
-        plan = self.planner.plan_detailed(task_xy, power_dbm=self.cfg.power_dbm, max_relays=n_avail)
-        ms = 1e3 * (time.perf_counter() - t0)
+        plan, ms = _timed_plan(self.planner, task_xy, self.cfg.power_dbm, n_avail)
+        return plan, self._targets(plan, n_avail), ms
+
+    def _targets(self, plan: PlanLike, n_avail: int) -> np.ndarray:
+        """The plan's relay positions `(K, 2)`, at most `n_avail`, clipped into the target box."""
         targets = check_positions(plan.relay_xy, "planner relay_xy")[:n_avail]  # cap, in case
         if self.cfg.target_box is not None:
             x0, x1, y0, y1 = self.cfg.target_box
             targets = np.stack([np.clip(targets[:, 0], x0, x1), np.clip(targets[:, 1], y0, y1)], axis=1)
-        return plan, targets, ms
+        return targets
 
     def _new_network_up(self, task_xy: np.ndarray, relay_xy: np.ndarray, targets: np.ndarray,
                         target_relay: np.ndarray) -> bool:
@@ -198,12 +242,14 @@ class HighLevelController:
         target_relay = avail[: len(targets)]
         start = np.asarray(park_xy, dtype=float).reshape(self.n_relay, 2).copy()
         start[target_relay] = targets
+        if self._pool is not None:
+            self._plan_ahead(task_xy)
         return self._finish(plan, targets, target_relay, ms, []), start
 
     def tick(self, t: float, task_xy: np.ndarray, relay_xy: np.ndarray) -> TickResult:
         """A planning tick at time t (s) from measured task `(N, 2)` and relay `(M, 2)` positions."""
         task_xy = check_positions(task_xy, "task_xy")
-        plan, targets, ms = self._plan(task_xy)
+        plan, targets, ms = self._planned(task_xy)
         relay_xy = check_positions(relay_xy, "relay_xy")
         kept = self._keep_previous(task_xy, targets)
         if kept is not None:

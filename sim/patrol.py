@@ -63,6 +63,10 @@ class PatrolConfig:
     # (climb λ2 only from CNN proposals that needed relays added; connected ones are only pruned)
     # 14.7 ms, min λ2 0.019; both 100% connected.
     refine_ascent: str = "repair"
+    # Plan in a background thread one tick (0.5 s) behind (HighLevelConfig.pipelined), as a robot
+    # runs its planner beside its motion: the CNN's inference overlaps the physics on the second
+    # core. Fig. 8 patrol, 120 s: 26.2x real time vs 16.3x planning in line, both 100 % connected.
+    pipelined: bool = True
     weights: Path | None = None  # ConvAE weights; None: the shipped model
     out_dir: Path = Path("recordings")
     name: str | None = None  # recording base name; default from the settings
@@ -95,7 +99,8 @@ class Timing:
 
     physics: float = 0.0  # mj_step
     control: float = 0.0  # routes + drive controllers + reading state
-    planning: float = 0.0  # planner + assignment + λ2 and links
+    planning: float = 0.0  # planner + assignment + λ2 and links (pipelined: only the wait for the plan)
+    planner_compute: float = 0.0  # the planner's own time, wherever it ran (pipelined: a background thread)
     recording: float = 0.0  # recorder calls
     setup: float = 0.0  # building the world, loading the planner, opening recorders
 
@@ -255,6 +260,7 @@ class _PatrolLoop:
         links = np.flatnonzero(mask)[links]  # (E, 2) indices into [task; all relays]
         result = self.first if self.first is not None else self.hl.tick(t, task_xy, relay_xy)
         self.first = None
+        self.timing.planner_compute += result.planner_ms / 1e3
         self.timing.planning += time.perf_counter() - tp
         self.events += [(t, e) for e in result.events]
         self.ticks.append(t)
@@ -321,9 +327,8 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     """Simulate one patrol and record it; raises InputError on bad settings."""
     t_setup = time.perf_counter()
     _ratio(cfg.ctrl_dt, cfg.sim_dt, "ctrl_dt")
-    per_plan = _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
-    per_record = _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
-    n_ctrl = int(math.ceil(cfg.duration / cfg.ctrl_dt - 1e-9))
+    _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
+    _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
     try:
         world = build_world(cfg.n_task, cfg.n_relay,
                             SceneConfig(city_xml=cfg.city_xml, robot_xml=cfg.robot_xml, sim_dt=cfg.sim_dt))
@@ -331,7 +336,19 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
         raise InputError(str(exc)) from None
     planner = planner if planner is not None else make_planner(cfg)
     hl = HighLevelController(planner, cfg.n_relay,
-                             HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX))
+                             HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
+                                             pipelined=cfg.pipelined))
+    try:
+        return _run(cfg, world, hl, t_setup)
+    finally:
+        hl.close()
+
+
+def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, t_setup: float) -> PatrolResult:
+    """The simulation loop of `run_patrol`: one control tick at a time, planning and recording at their rates."""
+    per_plan = _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
+    per_record = _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
+    n_ctrl = int(math.ceil(cfg.duration / cfg.ctrl_dt - 1e-9))
     loop = _PatrolLoop(cfg, world, hl, routes_for(cfg.n_task, cfg.seed, cfg.task_speed))
     loop.start()
     failures = sorted((round(t / cfg.ctrl_dt), r) for r, t in cfg.failures)  # (control tick, relay)
@@ -434,6 +451,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-ascent", choices=("repair", "always"), default=PatrolConfig.refine_ascent,
                    help="climb λ2 after the CNN only where its proposal needed relays added (repair, default: "
                         "faster) or from every proposal (always: higher λ2)")
+    p.add_argument("--pipelined", action=argparse.BooleanOptionalAction, default=PatrolConfig.pipelined,
+                   help="plan in a background thread, each tick acting on the plan started at the tick before "
+                        "(0.5 s old), so planning overlaps the physics: faster on 2+ cores, still deterministic "
+                        "(default on; --no-pipelined plans in line)")
     p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: assets/models/convae.pt)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
     p.add_argument("--name", default=None, help="recording base name (default from the settings)")
@@ -471,7 +492,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
     _check_writable(a.out)
     return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
                         planner=a.planner, raw=a.raw, refine_iters=a.refine_iters,
-                        refine_ascent=a.refine_ascent, weights=a.weights, out_dir=a.out, name=a.name,
+                        refine_ascent=a.refine_ascent, pipelined=a.pipelined, weights=a.weights, out_dir=a.out,
+                        name=a.name,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
                         progress=not a.no_progress)
 

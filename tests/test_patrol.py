@@ -141,6 +141,40 @@ def test_released_relay_holds_until_the_new_network_is_up() -> None:
     assert not res.relay_holding.any() and res.relay_active.tolist() == [True, False, True]
 
 
+class _Centroid:
+    """Planner stand-in whose one relay sits at the task team's centroid: shows which positions it saw."""
+
+    def __init__(self) -> None:
+        self.threads: set[str] = set()
+
+    def plan_detailed(self, task_xy, power_dbm=21.0, max_relays=None):
+        import threading
+
+        self.threads.add(threading.current_thread().name)
+        xy = np.asarray(task_xy, float).mean(0, keepdims=True)[:max_relays]
+        return SimpleNamespace(relay_xy=xy, relays_needed=1, input_image=None, output_image=None)
+
+
+def test_pipelined_ticks_act_on_the_plan_from_the_tick_before() -> None:
+    """Pipelined: tick k uses the plan started at tick k-1 (from its task positions), planned in
+    another thread; a relay failing while a plan is in flight is capped out of it."""
+    planner = _Centroid()
+    hl = HighLevelController(planner, 1, HighLevelConfig(keep_ratio=0.0, pipelined=True))
+    try:
+        walk = [np.array([[0.0, 0.0], [100.0, 0.0]]) + [10.0 * k, 0.0] for k in range(4)]
+        first, _ = hl.start(walk[0], np.zeros((1, 2)))
+        np.testing.assert_allclose(first.target_xy, [[50.0, 0.0]])  # the first plan is made at once
+        for k in range(1, 4):
+            res = hl.tick(0.5 * k, walk[k], first.target_xy)
+            np.testing.assert_allclose(res.target_xy, walk[k - 1].mean(0, keepdims=True))
+        assert any(name.startswith("planner") for name in planner.threads)
+        hl.fail(0)
+        res = hl.tick(2.0, walk[3], first.target_xy)
+        assert len(res.target_xy) == 0 and not res.relay_active.any()
+    finally:
+        hl.close()
+
+
 def test_targets_are_clipped_into_the_drivable_box() -> None:
     """A planned post inside a building block is moved to the nearest point of the free district."""
     plan = np.array([[0.0, 0.0], [260.0, -300.0]])
@@ -171,10 +205,13 @@ def test_team_links_match_the_radio_model() -> None:
 
 # ---- the command --------------------------------------------------------------------------
 
-def test_default_planner_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """The user's command as shipped (ConvAE + refinement, shipped weights), 120 s, --assert-connected."""
+@pytest.mark.parametrize("mode", [[], ["--no-pipelined"]])
+def test_default_planner_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                mode: list[str]) -> None:
+    """The user's command as shipped (ConvAE + refinement, shipped weights, pipelined planning; and
+    planning in line), 120 s, --assert-connected."""
     code = patrol.main(["--agents", "5", "--power", "21", "--duration", "120", "--assert-connected",
-                        "--out", str(tmp_path), "--no-progress"])
+                        "--out", str(tmp_path), "--no-progress", *mode])
     out = capsys.readouterr().out
     assert code == 0, out
     assert "connected at 100.0%" in out and "MuJoCo warnings 0" in out
@@ -193,9 +230,10 @@ def test_expert_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFix
             assert Path(line.split(": ", 1)[1]).is_file()
 
 
-def test_same_seed_same_trajectory(tmp_path: Path) -> None:
+@pytest.mark.parametrize("pipelined", [False, True])
+def test_same_seed_same_trajectory(tmp_path: Path, pipelined: bool) -> None:
     cfg = patrol.PatrolConfig(n_task=4, n_relay=4, duration=8.0, seed=5, planner="expert", progress=False,
-                              out_dir=tmp_path)
+                              out_dir=tmp_path, pipelined=pipelined)
     a = patrol.run_patrol(cfg)
     b = patrol.run_patrol(replace(cfg, name="again"))
     np.testing.assert_array_equal(a.task_xy, b.task_xy)
