@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from controllers.convae import dataset as dsmod
-from controllers.convae.extract import ExtractConfig, extract_relays, find_peaks
+from controllers.convae.extract import ExtractConfig, extract_relays, find_peaks, prune, prune_best_first
 from controllers.convae.images import METERS_PER_PX, SIGMA_M, pixel_to_world, render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, load_model, save_model
 from controllers.convae.train import DIHEDRAL, TrainConfig, batch_images, train
@@ -106,6 +106,18 @@ def test_adaptive_count_spreads_lloyd_centres_along_a_ridge():
     # a team the image cannot connect (the ridge ends far short of the second agent) is left as the peaks give it
     far = np.array([[-42.0, 0.0], [150.0, 0.0]]) + OFF
     assert len(extract_relays(img, far, CH)) == len(extract_relays(img, far, CH, ExtractConfig(connect=False)))
+
+
+def test_best_first_pruning_keeps_the_relay_that_carries_the_network():
+    """One relay in the middle connects the pair alone; two off-axis relays connect it too. Greedy
+    pruning that tries the middle one first keeps the two; best-first keeps the one."""
+    task = np.array([[0.0, 0.0], [50.0, 0.0]])
+    relays = np.array([[12.0, 5.0], [38.0, 5.0], [25.0, 0.0]])
+    assert len(prune(task, relays, CH)) == 2
+    kept = relays[prune_best_first(task, relays, CH)]
+    np.testing.assert_allclose(kept, [[25.0, 0.0]])
+    far = np.array([[0.0, 0.0], [200.0, 0.0]])  # not connected at all: nothing is removed
+    assert prune_best_first(far, relays, CH).all()
 
 
 def test_adaptive_count_is_invariant_to_agent_order():

@@ -16,13 +16,17 @@
    intensity is dropped and Lloyd re-run, so the survivors spread over its share of the
    image (the fewest centres that cover the distribution well enough to connect).
    With `connect=False` the count is the peaks' alone, as the paper describes it.
-4. Pruning: drop relays, dimmest first, while the task team stays connected, leaving a
-   minimal set (a greedy stand-in for the reference's Steiner-tree approximation).
+4. Pruning: drop relays while the task team stays connected, leaving a minimal set (a
+   stand-in for the reference's Steiner-tree approximation): best first (the removal that
+   leaves the highest λ2) with the adaptive count and up to `best_first_max` relays, else
+   dimmest first.
 
 On 500 validation teams (the shipped weights, `python -m controllers.convae.study score`):
 the adaptive count connects 98.8 % at 0 dBm where the peaks alone connect 84.2 %; the
-shrinking step takes the relays over the expert's from +0.32 to +0.18 at the same
-connectivity.
+shrinking step takes the relays over the expert's from +0.32 to +0.12 at the same
+connectivity (+0.16 with 2 tries per step instead of 6; the budget of 8 re-runs bounds the
+cost for large teams), best-first pruning to +0.10. Median plan at ~20 agents in all: 38 ms
+(`benchmarks/bench_planner.py`, 30 teams).
 """
 
 from __future__ import annotations
@@ -51,7 +55,9 @@ class ExtractConfig:
     connect: bool = True  # adapt the count until the team connects (step 3); False: peaks only
     fallback_thresholds: tuple[float, ...] = (0.15, 0.05)  # tried after rel_threshold, in order
     grow: int = 6  # at most this many Lloyd centres added to the dimmest threshold's set
-    shrink_tries: int = 2  # centres (least intensity first) tried for removal per step; 0: no shrinking
+    shrink_tries: int = 6  # centres (least intensity first) tried for removal per step; 0: no shrinking
+    shrink_budget: int = 8  # Lloyd re-runs the shrinking may spend in all (bounds the latency of large teams)
+    best_first_max: int = 40  # adaptive count: prune best-first up to this many relays (M² / 2 eigensolves), greedily above
 
 
 def local_maxima(img: np.ndarray, cfg: ExtractConfig = ExtractConfig()) -> tuple[np.ndarray, np.ndarray, float]:
@@ -158,6 +164,35 @@ def prune_mask(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel,
     return keep
 
 
+def prune_best_first(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel) -> np.ndarray:
+    """Which relays `(M,)` bool survive removing, one at a time, the relay whose removal leaves the
+    highest λ2, while the team stays connected; all of them if it is not connected to begin with.
+
+    Each step tries every remaining relay (M² / 2 eigenvalue problems of the team's size in
+    all), so it keeps the relays that carry the network rather than those that happen to be
+    tried last: on 500 validation teams the shipped weights' relays over the expert's fall
+    from +0.12 (greedy, dimmest first) to +0.10 at the same connectivity.
+    """
+    keep = np.ones(len(relay_xy), bool)
+    if len(relay_xy) == 0 or not connected(np.vstack([task_xy, relay_xy]), channel):
+        return keep
+    a = adjacency(np.vstack([task_xy, relay_xy]), channel)  # (N + M, N + M)
+    n = len(task_xy)
+    while keep.any():
+        best, best_lam = -1, CONNECTED_TOL
+        for k in np.flatnonzero(keep):
+            idx = np.concatenate([np.arange(n), n + np.flatnonzero(keep & (np.arange(len(keep)) != k))])
+            if len(idx) < 2:
+                continue
+            lam = np.linalg.eigvalsh(laplacian(a[np.ix_(idx, idx)]))[1]
+            if lam > best_lam:
+                best, best_lam = k, lam
+        if best < 0:
+            break
+        keep[best] = False
+    return keep
+
+
 def prune(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel, order: np.ndarray | None = None
           ) -> np.ndarray:
     """Greedily remove relays (in `order`, default last first) while the team stays connected.
@@ -196,11 +231,13 @@ def _connects(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel) 
 def _shrink(sup: _Support, centers_rc: np.ndarray, task_xy: np.ndarray, size: int, channel: ChannelModel,
             cfg: ExtractConfig) -> np.ndarray:
     """Fewer Lloyd centres `(K', 2)` from a connecting set `(K, 2)`: while some removal still connects,
-    drop a centre (the `cfg.shrink_tries` holding the least intensity are tried) and re-run Lloyd."""
-    c = centers_rc
-    while len(c):
+    drop a centre (the `cfg.shrink_tries` holding the least intensity are tried) and re-run Lloyd,
+    within `cfg.shrink_budget` re-runs in all."""
+    c, budget = centers_rc, cfg.shrink_budget
+    while len(c) and budget > 0:
         mass = np.bincount(sup.owner_and_sq_dist(c)[0], sup.w, len(c))  # (K,) intensity each centre covers
-        for k in np.argsort(mass, kind="stable")[: cfg.shrink_tries]:
+        for k in np.argsort(mass, kind="stable")[: min(cfg.shrink_tries, budget)]:
+            budget -= 1
             trial = _lloyd(sup, np.delete(c, k, axis=0), cfg.lloyd_iters // 2)
             if _connects(task_xy, _to_world(trial, size), channel):
                 c = trial
@@ -241,7 +278,9 @@ def extract_relays(img: np.ndarray, task_xy: np.ndarray, channel: ChannelModel =
             centres = centres[prune_mask(task_xy, _to_world(centres, size), channel)]
             centres = _shrink(sup, centres, task_xy, size, channel, cfg)
     relays = _to_world(centres, size)
-    if cfg.prune and len(relays):
+    if cfg.prune and cfg.connect and 0 < len(relays) <= cfg.best_first_max:
+        relays = relays[prune_best_first(task_xy, relays, channel)]
+    elif cfg.prune and len(relays):
         # peaks come brightest first, added centres last: try removing the least confident first
         relays = prune(task_xy, relays, channel, order=np.arange(len(relays))[::-1])
     return relays
