@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from controllers.convae import dataset as dsmod
-from controllers.convae.extract import ExtractConfig, extract_relays, find_peaks, prune, prune_best_first
+from controllers.convae.extract import ExtractConfig, extract_relays, find_peaks, lloyd, prune, prune_best_first
 from controllers.convae.images import METERS_PER_PX, SIGMA_M, pixel_to_world, render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, load_model, save_model
 from controllers.convae.train import DIHEDRAL, TrainConfig, batch_images, train
@@ -106,6 +106,16 @@ def test_adaptive_count_spreads_lloyd_centres_along_a_ridge():
     # a team the image cannot connect (the ridge ends far short of the second agent) is left as the peaks give it
     far = np.array([[-42.0, 0.0], [150.0, 0.0]]) + OFF
     assert len(extract_relays(img, far, CH)) == len(extract_relays(img, far, CH, ExtractConfig(connect=False)))
+
+
+def test_lloyd_centres_two_blobs_at_their_centroids_from_a_poor_start():
+    """Coverage (Cortés et al. 2004): two centres started between two blobs end on the blobs."""
+    blobs = np.array([[-20.3, 5.2], [18.7, -9.6]])
+    img = render(blobs, 128)
+    start = np.array([[60.0, 62.0], [66.0, 64.0]])  # (row, col), both near the image centre
+    got = pixel_to_world(*lloyd(img, start, ExtractConfig(lloyd_iters=30)).T, 128)
+    got = got[np.argsort(got[:, 0])]
+    np.testing.assert_allclose(got, blobs, atol=0.3)  # metres: a quarter pixel
 
 
 def test_best_first_pruning_keeps_the_relay_that_carries_the_network():

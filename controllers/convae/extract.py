@@ -210,7 +210,8 @@ def _to_world(centers_rc: np.ndarray, size: int) -> np.ndarray:
 def _grow(sup: _Support, centers_rc: np.ndarray, task_xy: np.ndarray, size: int, channel: ChannelModel,
           cfg: ExtractConfig) -> np.ndarray | None:
     """From Lloyd centres `centers_rc` that do not connect the team, add one centre at a time (at
-    most `cfg.grow`, Lloyd after each) until they do: the centres `(K, 2)` (row, col), or None.
+    most `cfg.grow`, a warm-started Lloyd of half the iterations after each) until they do: the
+    centres `(K, 2)` (row, col), or None.
 
     A new centre goes to the support pixel with the most intensity times squared distance to
     the nearest centre: the brightest part of the image the current relays leave uncovered.
@@ -273,8 +274,8 @@ def extract_relays(img: np.ndarray, task_xy: np.ndarray, channel: ChannelModel =
                 centres, connects = grown, True
         if connects and cfg.shrink_tries > 0:
             # plain removal first (connectivity checks only), so the Lloyd re-runs start from a small set;
-            # the final pruning below is a second pass, not a repeat: "connected" is λ2 > 5e-4, which is not
-            # monotone in the relay set (a weakly linked relay drags λ2 down), so one removal can enable another
+            # the pruning below is still needed after it: "connected" is λ2 > 5e-4, which is not monotone in
+            # the relay set (a weakly linked relay drags λ2 down), so one removal can enable another
             centres = centres[prune_mask(task_xy, _to_world(centres, size), channel)]
             centres = _shrink(sup, centres, task_xy, size, channel, cfg)
     relays = _to_world(centres, size)
