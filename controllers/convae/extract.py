@@ -146,6 +146,12 @@ def lloyd(img: np.ndarray, centers_rc: np.ndarray, cfg: ExtractConfig = ExtractC
     return _lloyd(_support(img, cfg), centers_rc, cfg.lloyd_iters)
 
 
+def _subset_lambda2(a: np.ndarray, idx: np.ndarray) -> float:
+    """λ2 of the agents `idx` `(K,)` from the whole team's adjacency `a` `(N, N)`: pruning tries many
+    subsets of one team, so the distances and rates are computed once."""
+    return float(np.linalg.eigvalsh(laplacian(a[np.ix_(idx, idx)]))[1])
+
+
 def prune_mask(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel, order: np.ndarray | None = None
                ) -> np.ndarray:
     """Which relays `(M,)` bool survive greedy removal (in `order`, default last first) while the
@@ -159,7 +165,7 @@ def prune_mask(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel,
     for k in (order if order is not None else np.arange(len(relay_xy))[::-1]):
         keep[k] = False
         idx = np.concatenate([np.arange(n), n + np.flatnonzero(keep)])
-        if len(idx) < 2 or np.linalg.eigvalsh(laplacian(a[np.ix_(idx, idx)]))[1] <= CONNECTED_TOL:
+        if len(idx) < 2 or _subset_lambda2(a, idx) <= CONNECTED_TOL:
             keep[k] = True
     return keep
 
@@ -184,7 +190,7 @@ def prune_best_first(task_xy: np.ndarray, relay_xy: np.ndarray, channel: Channel
             idx = np.concatenate([np.arange(n), n + np.flatnonzero(keep & (np.arange(len(keep)) != k))])
             if len(idx) < 2:
                 continue
-            lam = np.linalg.eigvalsh(laplacian(a[np.ix_(idx, idx)]))[1]
+            lam = _subset_lambda2(a, idx)
             if lam > best_lam:
                 best, best_lam = k, lam
         if best < 0:
