@@ -112,6 +112,19 @@ def _finish(task_xy: np.ndarray, relay_xy: np.ndarray, needed: int, channel: Cha
     return Plan(relay_xy, needed, inp, out, lam, len(team) >= 2 and connected(team, channel))
 
 
+def _bf16_copy(model: ConvAE) -> ConvAE:
+    """The net with bf16, channels-last weights, for inference.
+
+    Autocast computes the same thing (the outputs agree bit for bit) but casts every weight
+    again on each call, because its cast cache lives only as long as one autocast block:
+    casting once here takes 128-px inference from 9.5 to 7.5 ms on one core (shipped weights).
+    """
+    import copy
+
+    net = copy.deepcopy(model).to(dtype=torch.bfloat16, memory_format=torch.channels_last)
+    return net.requires_grad_(False).eval()
+
+
 def min_image_size(meta: dict) -> int:
     """Smallest image the planner renders a team in, for weights with training metadata `meta`.
 
@@ -139,7 +152,8 @@ class ConvAEPlanner:
             raise ValueError(f"ascent must be 'always' or 'repair', got {ascent!r}")
         # bf16 with channels_last runs ~3x faster where the CPU has bf16 units (AMX / AVX512-BF16)
         self.bf16 = precision == "bf16" or (precision == "auto" and cpu_has_bf16())
-        self.model = model.eval().to(memory_format=torch.channels_last) if self.bf16 else model.eval()
+        self.model = model.eval()
+        self._net = _bf16_copy(model) if self.bf16 else self.model
         self.meta = meta or {}
         self.refine = refine
         # With refine: "always" climbs λ2 from every proposal; "repair" only from proposals that
@@ -192,9 +206,8 @@ class ConvAEPlanner:
         """Batch of task images `(B, S, S)` -> relay images `(B, S, S)`."""
         x = torch.from_numpy(np.ascontiguousarray(images, np.float32))[:, None]
         if not self.bf16:
-            return self.model(x)[:, 0].clamp_(0.0, 1.0).numpy()
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            y = self.model(x.contiguous(memory_format=torch.channels_last))
+            return self._net(x)[:, 0].clamp_(0.0, 1.0).numpy()
+        y = self._net(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last))
         return y[:, 0].float().clamp_(0.0, 1.0).numpy()
 
     def plan(self, task_xy: np.ndarray, power_dbm: float = 0.0) -> np.ndarray:
