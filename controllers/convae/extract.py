@@ -15,11 +15,25 @@
    A count that connects is then lowered while it still does: the centre holding the least
    intensity is dropped and Lloyd re-run, so the survivors spread over its share of the
    image (the fewest centres that cover the distribution well enough to connect).
+   Optional last resort, when no count connects (`ExtractConfig.bridge`, off by default): the gaps are bridged. The
+   shortest gap between two pieces of the team gets a relay on the brightest lit pixel
+   within range of both pieces, or, if none is, on the lit pixel within range of one piece
+   nearest the other, until the pieces join. Bridging relays sit on pixels the CNN lit
+   (above `support`), not at Lloyd centroids: Lloyd would pull them back into the blobs
+   they bridge between. They start from the peaks' own centres, not the grown set's.
    With `connect=False` the count is the peaks' alone, as the paper describes it.
 4. Pruning: drop relays while the task team stays connected, leaving a minimal set (a
    stand-in for the reference's Steiner-tree approximation): best first (the removal that
    leaves the highest λ2) with the adaptive count and up to `best_first_max` relays, else
    dimmest first.
+
+Bridging, measured on the 2,000 quick test teams: with the stage-5 weights the counts left 47
+teams disconnected, mostly 10+-relay chains needing 3-12 dBm; bridging connects 42 of them
+(the rest have a dark gap: no lit pixel brings the pieces closer) with 1.4 relays more than
+the expert each (starting from the dimmest threshold's centres instead of the peaks' connected
+23). With the stage-6 weights: 98.5 % connected, 0.043 dBm, relays +0.092 without it; 99.9 %,
+0.009 dBm, relays +0.104 with it. It is off by default because the relay count is one of the
+model study's bars (within ±0.1 of the expert).
 
 On 500 validation teams (the shipped weights, `python -m controllers.convae.study score`):
 the adaptive count connects 98.8 % at 0 dBm where the peaks alone connect 84.2 %; the
@@ -35,9 +49,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import gaussian_filter, maximum_filter
+from scipy.sparse.csgraph import connected_components
 
 from controllers.convae.images import pixel_to_world
-from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, connected, laplacian
+from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, connected, laplacian, pairwise_distances
 
 
 @dataclass(frozen=True)
@@ -58,6 +73,8 @@ class ExtractConfig:
     shrink_tries: int = 6  # centres (least intensity first) tried for removal per step; 0: no shrinking
     shrink_budget: int = 8  # Lloyd re-runs the shrinking may spend in all (bounds the latency of large teams)
     best_first_max: int = 40  # adaptive count: prune best-first up to this many relays (M² / 2 eigensolves), greedily above
+    bridge: int = 0  # adaptive count, last resort: at most this many relays on lit pixels across gaps (12 is a good value)
+    bridge_reach: float = 0.95  # ... each within this fraction of d_c of the pieces it joins
 
 
 def local_maxima(img: np.ndarray, cfg: ExtractConfig = ExtractConfig()) -> tuple[np.ndarray, np.ndarray, float]:
@@ -122,8 +139,10 @@ def _support(img: np.ndarray, cfg: ExtractConfig) -> _Support:
     return _Support(pix, w[mask], w[mask][:, None] * pix, pix_t, (pix_t * pix_t).sum(0))
 
 
-def _lloyd(sup: _Support, centers_rc: np.ndarray, iters: int, tol_px: float = 0.05) -> np.ndarray:
-    """At most `iters` Lloyd steps, stopping once no centre moves more than `tol_px` (6 cm)."""
+def _lloyd(sup: _Support, centers_rc: np.ndarray, iters: int, tol_px: float = 0.05,
+           fixed: np.ndarray | None = None) -> np.ndarray:
+    """At most `iters` Lloyd steps, stopping once no centre moves more than `tol_px` (6 cm); centres
+    flagged `fixed` `(K,)` keep their cells but do not move."""
     c = centers_rc.astype(float)
     if len(c) == 0 or len(sup.w) == 0:
         return c
@@ -131,7 +150,7 @@ def _lloyd(sup: _Support, centers_rc: np.ndarray, iters: int, tol_px: float = 0.
         owner, _ = sup.owner_and_sq_dist(c)  # (P,)
         mass = np.bincount(owner, sup.w, len(c))  # (K,)
         moments = np.stack([np.bincount(owner, sup.wx[:, j], len(c)) for j in range(2)], 1)  # (K, 2)
-        moved = mass > 0
+        moved = mass > 0 if fixed is None else (mass > 0) & ~fixed
         new = c.copy()
         new[moved] = moments[moved] / mass[moved, None]
         step = np.abs(new - c).max()
@@ -231,23 +250,65 @@ def _grow(sup: _Support, centers_rc: np.ndarray, task_xy: np.ndarray, size: int,
     return None
 
 
+def _bridge_pixel(sup_xy: np.ndarray, sup_w: np.ndarray, team_xy: np.ndarray, reach: float) -> int | None:
+    """Index into the support `(P,)` of the next bridging relay for the team `(T, 2)`, or None when
+    its pieces (links shorter than `reach` m) already form one or no lit pixel brings two closer.
+
+    The pieces A, B with the shortest gap between them: the brightest lit pixel within `reach`
+    of both, else the one within `reach` of either that is nearest the other.
+    """
+    _, d = pairwise_distances(team_xy)  # (T, T)
+    n, label = connected_components(d < reach, directed=False)
+    if n == 1:
+        return None
+    gap = np.where(label[:, None] != label[None, :], d, np.inf)
+    a, b = np.unravel_index(np.argmin(gap), gap.shape)
+    dp = np.sqrt(((sup_xy[:, None, :] - team_xy[None]) ** 2).sum(-1))  # (P, T)
+    d_a = dp[:, label == label[a]].min(1)  # (P,)
+    d_b = dp[:, label == label[b]].min(1)
+    both = (d_a < reach) & (d_b < reach)
+    if both.any():
+        return int(np.flatnonzero(both)[np.argmax(sup_w[both])])
+    near = np.flatnonzero((d_a < reach) | (d_b < reach))
+    left = np.where(d_a[near] < reach, d_b[near], d_a[near])  # (Q,) what the gap would still be
+    if not len(near) or left.min() >= gap[a, b] - 1.0:  # a dark gap: no lit pixel gets a metre closer
+        return None
+    return int(near[np.argmin(left)])
+
+
+def _bridge(sup: _Support, centers_rc: np.ndarray, task_xy: np.ndarray, size: int, channel: ChannelModel,
+            cfg: ExtractConfig) -> np.ndarray | None:
+    """Centres `(K + B, 2)` (row, col): `centers_rc` plus at most `cfg.bridge` bridging relays that
+    connect the team, or None (a dark gap)."""
+    c = centers_rc.astype(float)
+    sup_xy = _to_world(sup.pix, size)  # (P, 2)
+    for _ in range(cfg.bridge if len(sup.w) else 0):
+        team = np.vstack([task_xy, _to_world(c, size)])
+        k = _bridge_pixel(sup_xy, sup.w, team, cfg.bridge_reach * channel.cutoff_distance)
+        if k is None:
+            break
+        c = np.vstack([c, sup.pix[k]])
+    return c if _connects(task_xy, _to_world(c, size), channel) else None
+
+
 def _connects(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel) -> bool:
     return len(task_xy) + len(relay_xy) >= 2 and connected(np.vstack([task_xy, relay_xy]), channel)
 
 
 def _shrink(sup: _Support, centers_rc: np.ndarray, task_xy: np.ndarray, size: int, channel: ChannelModel,
-            cfg: ExtractConfig) -> np.ndarray:
+            cfg: ExtractConfig, fixed: np.ndarray | None = None) -> np.ndarray:
     """Fewer Lloyd centres `(K', 2)` from a connecting set `(K, 2)`: while some removal still connects,
     drop a centre (the `cfg.shrink_tries` holding the least intensity are tried) and re-run Lloyd,
     within `cfg.shrink_budget` re-runs in all."""
     c, budget = centers_rc, cfg.shrink_budget
+    fixed = np.zeros(len(c), bool) if fixed is None else fixed
     while len(c) and budget > 0:
         mass = np.bincount(sup.owner_and_sq_dist(c)[0], sup.w, len(c))  # (K,) intensity each centre covers
         for k in np.argsort(mass, kind="stable")[: min(cfg.shrink_tries, budget)]:
             budget -= 1
-            trial = _lloyd(sup, np.delete(c, k, axis=0), cfg.lloyd_iters // 2)
+            trial = _lloyd(sup, np.delete(c, k, axis=0), cfg.lloyd_iters // 2, fixed=np.delete(fixed, k))
             if _connects(task_xy, _to_world(trial, size), channel):
-                c = trial
+                c, fixed = trial, np.delete(fixed, k)
                 break
         else:
             return c
@@ -261,7 +322,7 @@ def extract_relays(img: np.ndarray, task_xy: np.ndarray, channel: ChannelModel =
     sup = _support(img, cfg)
     maxima = local_maxima(img, cfg)
     rc, _ = _select(maxima, cfg.rel_threshold, cfg)
-    centres = _lloyd(sup, rc, cfg.lloyd_iters)
+    centres = first = _lloyd(sup, rc, cfg.lloyd_iters)
     if cfg.connect and len(rc):
         connects = _connects(task_xy, _to_world(centres, size), channel)
         dimmest, n_peaks = centres, len(rc)
@@ -278,12 +339,18 @@ def extract_relays(img: np.ndarray, task_xy: np.ndarray, channel: ChannelModel =
             grown = _grow(sup, dimmest, task_xy, size, channel, cfg)
             if grown is not None:
                 centres, connects = grown, True
+        fixed = np.zeros(len(centres), bool)  # bridging relays: the shrinking's Lloyd re-runs leave them be
+        if not connects and cfg.bridge > 0:
+            bridged = _bridge(sup, first, task_xy, size, channel, cfg)
+            if bridged is not None:
+                centres, connects = bridged, True
+                fixed = np.arange(len(centres)) >= len(first)
         if connects and cfg.shrink_tries > 0:
             # plain removal first (connectivity checks only), so the Lloyd re-runs start from a small set;
             # the pruning below is still needed after it: "connected" is λ2 > 5e-4, which is not monotone in
             # the relay set (a weakly linked relay drags λ2 down), so one removal can enable another
-            centres = centres[prune_mask(task_xy, _to_world(centres, size), channel)]
-            centres = _shrink(sup, centres, task_xy, size, channel, cfg)
+            keep = prune_mask(task_xy, _to_world(centres, size), channel)
+            centres = _shrink(sup, centres[keep], task_xy, size, channel, cfg, fixed[keep])
     relays = _to_world(centres, size)
     if cfg.prune and cfg.connect and 0 < len(relays) <= cfg.best_first_max:
         relays = relays[prune_best_first(task_xy, relays, channel)]
