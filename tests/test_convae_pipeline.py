@@ -16,7 +16,7 @@ from controllers.convae import dataset as dsmod
 from controllers.convae.extract import ExtractConfig, extract_relays, find_peaks, lloyd, prune, prune_best_first
 from controllers.convae.images import METERS_PER_PX, SIGMA_M, pixel_to_world, render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, load_model, save_model
-from controllers.convae.train import DIHEDRAL, TrainConfig, batch_images, train
+from controllers.convae.train import DIHEDRAL, TrainConfig, batch_images, draw_rows, row_sampler, train
 from controllers.planner import ConvAEPlanner, ExpertPlanner, allocate_relays
 from sim.radio import ChannelModel, connected
 
@@ -106,6 +106,28 @@ def test_adaptive_count_spreads_lloyd_centres_along_a_ridge():
     # a team the image cannot connect (the ridge ends far short of the second agent) is left as the peaks give it
     far = np.array([[-42.0, 0.0], [150.0, 0.0]]) + OFF
     assert len(extract_relays(img, far, CH)) == len(extract_relays(img, far, CH, ExtractConfig(connect=False)))
+
+
+def _on_lit_pixels(img: np.ndarray, rel: np.ndarray) -> bool:
+    rows, cols = np.round(63.5 - rel[:, 1] / METERS_PER_PX).astype(int), np.round(rel[:, 0] / METERS_PER_PX + 63.5).astype(int)
+    return bool((img[rows, cols] >= ExtractConfig().support * img.max()).all())
+
+
+def test_bridging_connects_across_a_lit_gap_and_never_in_the_dark():
+    """Without dimmer peaks or grown centres, the one peak on the ridge leaves both agents 42 m
+    away; bridging puts relays on the ridge's lit pixels until the team connects."""
+    task, img = _chain_team(), _ridge()
+    counts_only = ExtractConfig(fallback_thresholds=(), grow=0, bridge=0)
+    assert not connected(np.vstack([task, extract_relays(img, task, CH, counts_only)]), CH)
+    assert ExtractConfig().bridge == 0  # opt-in
+    rel = extract_relays(img, task, CH, ExtractConfig(fallback_thresholds=(), grow=0, bridge=12))
+    assert connected(np.vstack([task, rel]), CH) and 2 <= len(rel) <= 4
+    assert _on_lit_pixels(img, rel)
+    # a dark gap (the ridge ends at 50 m, the agent is at 150 m) is not bridged
+    far = np.array([[-42.0, 0.0], [150.0, 0.0]]) + OFF
+    rel = extract_relays(img, far, CH, ExtractConfig(fallback_thresholds=(), grow=0, bridge=12))
+    assert _on_lit_pixels(img, rel)
+    assert len(rel) == len(extract_relays(img, far, CH, counts_only))
 
 
 def test_lloyd_centres_two_blobs_at_their_centroids_from_a_poor_start():
@@ -251,6 +273,22 @@ def test_batch_images_augmentation_preserves_pairs(tiny_data):
     np.testing.assert_allclose(x.sum((1, 2, 3)), x0.sum((1, 2, 3)), rtol=1e-3)
 
 
+def test_long_chain_oversampling_draws_long_chains_by_the_factor(tiny_data):
+    ds = dsmod.load(tiny_data)
+    n_relay = (~np.isnan(ds.relay_xy[..., 0])).sum(axis=1)
+    k = int(np.median(n_relay)) + 1
+    rows = np.arange(len(ds))
+    p = float((n_relay >= k).mean())
+    assert 0 < p < 1
+    assert row_sampler(ds, {128: rows}, TrainConfig()) is None  # uniform by default
+    cdf = row_sampler(ds, {128: rows}, TrainConfig(long_chain_relays=k, long_chain_factor=3.0))[128]
+    drawn = draw_rows(rows, cdf, 200_000, np.random.default_rng(0))
+    share = float((n_relay[drawn] >= k).mean())
+    assert share == pytest.approx(3 * p / (3 * p + 1 - p), abs=0.01)
+    with pytest.raises(ValueError, match="long-chain-factor"):
+        row_sampler(ds, {128: rows}, TrainConfig(long_chain_relays=k, long_chain_factor=-1.0))
+
+
 @pytest.mark.slow
 def test_torchrun_ddp_tiny(tiny_data, tmp_path):
     r = subprocess.run(["torchrun", "--nproc_per_node", "2", "-m", "controllers.convae.train", "--data",
@@ -332,6 +370,12 @@ def test_precision_options(tmp_path):
     assert np.abs(a - b).max() < 0.1 * max(np.abs(a).max(), 1e-3)  # bf16 keeps ~3 digits per layer
     with pytest.raises(ValueError, match="precision"):
         ConvAEPlanner.load(tmp_path / "m.pt", precision="fp16")
+    # the planner's bf16 weights, cast once, compute what autocast computes
+    model, _ = load_model(tmp_path / "m.pt")
+    x = torch.from_numpy(img)[:, None]
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        ref = model(x).float()[:, 0].clamp(0, 1).numpy()
+    np.testing.assert_array_equal(b, ref)
 
 
 def test_planner_draws_teams_in_the_smallest_frame_training_used(tmp_path):

@@ -63,6 +63,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in [
     Variant("skip-w128", "width", "width 128 (the paper's)", ("--width", "128")),
     Variant("skip-256", "resolution", "trained on 256-px teams (60k), each at the smallest image that holds it",
             ("--image-size", "256", "--size-buckets"), data="train256"),
+    Variant("skip-256-long", "long chains", "skip-256, teams the expert serves with 8+ relays drawn 3x as often",
+            ("--image-size", "256", "--size-buckets", "--long-chain-relays", "8", "--long-chain-factor", "3"),
+            data="train256"),
     Variant("skip-const", "LR schedule", "constant learning rate after the warm-up (no cosine decay)",
             ("--schedule", "constant")),
 ]}

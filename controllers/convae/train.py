@@ -74,6 +74,10 @@ class TrainConfig:
     fresh_workers: int = 0  # expert processes feeding new samples into a rolling pool while training
     fresh_pool: int = 4096  # size of that pool (it starts as a random part of the fixed set)
     snapshots: int = 0  # also write model files at 1/k, 2/k, ... of the run (learning curves)
+    # Oversampling: teams the expert serves with at least `long_chain_relays` relays are drawn
+    # `long_chain_factor` times as often (0 / 1: uniform). The raw CNN's failures are long chains.
+    long_chain_relays: int = 0
+    long_chain_factor: float = 1.0
 
 
 def team_frames(ds: TeamDataset, max_size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -105,6 +109,29 @@ def batch_images(ds: TeamDataset, rows: np.ndarray, size: int, rng: np.random.Ge
     x = torch.from_numpy(render(task, size))[:, None]
     y = torch.from_numpy(render(relay, size))[:, None]
     return x, y
+
+
+def row_sampler(ds: TeamDataset, buckets: dict[int, np.ndarray], cfg: TrainConfig
+                ) -> dict[int, np.ndarray] | None:
+    """Per image-size bucket, the cumulative draw probabilities `(R,)` of its rows under
+    `cfg.long_chain_*` oversampling, or None for uniform draws."""
+    if cfg.long_chain_relays <= 0 or cfg.long_chain_factor == 1.0:
+        return None
+    if cfg.long_chain_factor <= 0:
+        raise ValueError(f"--long-chain-factor must be positive, got {cfg.long_chain_factor:g}")
+    n_relay = (~np.isnan(ds.relay_xy[..., 0])).sum(axis=1)  # (S,)
+    cdfs = {}
+    for size, rows in buckets.items():
+        w = np.where(n_relay[rows] >= cfg.long_chain_relays, cfg.long_chain_factor, 1.0)
+        cdfs[size] = np.cumsum(w) / w.sum()
+    return cdfs
+
+
+def draw_rows(pool: np.ndarray, cdf: np.ndarray | None, n: int, rng: np.random.Generator) -> np.ndarray:
+    """`n` rows of `pool` `(R,)`, uniformly or by the cumulative probabilities `cdf` `(R,)`."""
+    if cdf is None:
+        return pool[rng.integers(0, len(pool), n)]
+    return pool[np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(pool) - 1)]
 
 
 def lr_at(step: int, progress: float, cfg: TrainConfig) -> float:
@@ -218,7 +245,8 @@ def parent_record(path: Path, meta: dict) -> dict:
     tc = meta.get("train_config", {})
     return {"path": str(path), "samples_seen": meta.get("samples_seen"), "minutes": meta.get("minutes"),
             "cpu_minutes": meta.get("cpu_minutes"), "data": meta.get("data"), "image_size": tc.get("image_size"),
-            "size_buckets": tc.get("size_buckets"), "lr": tc.get("lr"), "init_from": meta.get("init_from")}
+            "size_buckets": tc.get("size_buckets"), "lr": tc.get("lr"), "loss": tc.get("loss"),
+            "peak_weight": tc.get("peak_weight"), "init_from": meta.get("init_from")}
 
 
 def _raise_interrupt(signum: int, frame: object) -> None:
@@ -285,6 +313,9 @@ def train(data: Path | Sequence[Path], run: Path, cfg: TrainConfig, resume: bool
     bucket_sizes = np.array(sorted(buckets))
     bucket_p = np.array([len(buckets[b]) for b in bucket_sizes], float)
     bucket_p /= bucket_p.sum()
+    if feed is not None and cfg.long_chain_relays > 0 and cfg.long_chain_factor != 1.0:
+        raise ValueError("--long-chain-* oversampling draws from a fixed data set: drop --fresh-workers")
+    cdfs = row_sampler(train_ds, buckets, cfg) or {}
     model = ConvAE(ConvAEConfig(cfg.width, cfg.skip, cfg.coord)).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, history, elapsed, cpu_elapsed = 0, [], 0.0, 0.0
@@ -356,7 +387,7 @@ def train(data: Path | Sequence[Path], run: Path, cfg: TrainConfig, resume: bool
                 feed.drain()
             size = int(bucket_sizes[rng.choice(len(bucket_sizes), p=bucket_p)])
             pool = buckets[size]
-            rows = pool[rng.integers(0, len(pool), cfg.batch)]
+            rows = draw_rows(pool, cdfs.get(size), cfg.batch, rng)
             x, y = batch_images(train_ds, rows, size, rng if cfg.augment else None, offset)
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, done_fraction(), cfg)
@@ -457,6 +488,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fresh-pool", type=int, default=d.fresh_pool, help="rolling pool size with --fresh-workers")
     ap.add_argument("--snapshots", type=int, default=d.snapshots,
                     help="also write snap_XX.pt model files at 1/k ... k/k of the run")
+    ap.add_argument("--long-chain-relays", type=int, default=d.long_chain_relays,
+                    help="oversample teams the expert serves with at least this many relays (0: off)")
+    ap.add_argument("--long-chain-factor", type=float, default=d.long_chain_factor,
+                    help="how many times as often those teams are drawn")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--size-buckets", action="store_true",
                     help="centre teams and render each batch at the smallest image size that fits (as the planner)")
@@ -478,7 +513,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                       peak_weight=args.peak_weight, schedule=args.schedule, max_samples=args.max_samples,
                       fresh_workers=args.fresh_workers, fresh_pool=args.fresh_pool, snapshots=args.snapshots,
                       size_buckets=args.size_buckets, augment=not args.no_augment, seed=args.seed, bf16=args.bf16,
-                      checkpoint_minutes=args.checkpoint_minutes, eval_every=args.eval_every)
+                      checkpoint_minutes=args.checkpoint_minutes, eval_every=args.eval_every,
+                      long_chain_relays=args.long_chain_relays, long_chain_factor=args.long_chain_factor)
 
 
 def main(argv: list[str] | None = None) -> int:
