@@ -31,13 +31,16 @@ def _learning_curve(history: list[dict], init_history: list[dict], out: Path) ->
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.2), dpi=120)
-    for hist, label in ((init_history, "128-px phase"), (history, "this run")):
+    # (the training loss is what the stage optimized: with the peak-weighted loss it sits above the MSE)
+    for hist, label in ((init_history, "previous stage"), (history, "last stage")):
         pts = [h for h in hist if "val_mse" in h]
         if pts:
-            ax.plot([h["minutes"] for h in pts], [h["val_mse"] for h in pts], marker=".", label=f"{label}: validation")
-            ax.plot([h["minutes"] for h in pts], [h["train_mse"] for h in pts], ls="--", label=f"{label}: train")
-    ax.set_xlabel("training wall time in the run (min)")
-    ax.set_ylabel("MSE per pixel")
+            ax.plot([h["minutes"] for h in pts], [h["val_mse"] for h in pts], marker=".",
+                    label=f"{label}: validation MSE")
+            ax.plot([h["minutes"] for h in pts], [h["train_mse"] for h in pts], ls="--",
+                    label=f"{label}: training loss")
+    ax.set_xlabel("training wall time in the stage (min)")
+    ax.set_ylabel("loss per pixel")
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
@@ -85,11 +88,13 @@ def _margin_rows(meta: dict) -> list[str]:
     return lines + [""]
 
 
-def stages(meta: dict) -> list[dict]:
-    """The training stages behind a model file, oldest first, from its nested `init_from` records."""
+def stages(meta: dict, self_path: Path | None = None) -> list[dict]:
+    """The training stages behind a model file, oldest first, from its nested `init_from` records
+    (a parent recorded as `self_path`, the file being described, has since been overwritten)."""
     def stage(m: dict) -> dict:
         tc = m.get("train_config", {})
-        return {"data": m.get("data"), "minutes": m.get("minutes"), "samples_seen": m.get("samples_seen"),
+        return {"data": m.get("data"), "minutes": m.get("minutes"), "cpu_minutes": m.get("cpu_minutes"),
+                "samples_seen": m.get("samples_seen"),
                 "image_size": tc.get("image_size"), "size_buckets": tc.get("size_buckets"), "lr": tc.get("lr"),
                 "loss": tc.get("loss"), "peak_weight": tc.get("peak_weight")}
 
@@ -97,11 +102,14 @@ def stages(meta: dict) -> list[dict]:
     parent = meta.get("init_from")
     while parent:
         rec = dict(parent)
-        if rec.get("image_size") is None and rec.get("path") and Path(rec["path"]).exists():
-            pm = load_model(Path(rec["path"]))[1]
+        # records written before the loss was stored in them: read it from the parent's file
+        path = Path(rec["path"]) if rec.get("path") else None
+        readable = path is not None and path.exists() and (self_path is None or path.resolve() != self_path.resolve())
+        if (rec.get("image_size") is None or rec.get("loss") is None) and readable:
+            pm = load_model(path)[1]
             rec = {**stage(pm), "init_from": pm.get("init_from"), **{k: v for k, v in rec.items() if v is not None}}
-        chain.append({k: rec.get(k) for k in ("data", "minutes", "samples_seen", "image_size", "size_buckets", "lr",
-                                              "loss", "peak_weight")})
+        chain.append({k: rec.get(k) for k in ("data", "minutes", "cpu_minutes", "samples_seen", "image_size",
+                                              "size_buckets", "lr", "loss", "peak_weight")})
         parent = rec.get("init_from")
     return chain[::-1]
 
@@ -109,7 +117,7 @@ def stages(meta: dict) -> list[dict]:
 def write_card(model_path: Path, results: Path, out: Path) -> Path:
     _, meta = load_model(model_path)
     cfg = meta.get("train_config", {})
-    chain = stages(meta)
+    chain = stages(meta, model_path)
     init = meta.get("init_from") or {}
     init_meta: dict = {}
     # (a stage fine-tuned from the shipped file and written back over it must not read itself as its parent)
@@ -147,7 +155,9 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
     ]
     for k, st in enumerate(chain, 1):
         frame = "each team in the smallest frame that holds it" if st.get("size_buckets") else "fixed frame"
-        lines.append(f"{k}. {st.get('minutes') or 0:.0f} min on `{st.get('data')}` ({st.get('image_size')}-px teams, "
+        cpu = f" ({st['cpu_minutes']:.0f} CPU min: it shared the cores)" if st.get("cpu_minutes") and (
+            st["cpu_minutes"] < 0.9 * (st.get("minutes") or 0)) else ""
+        lines.append(f"{k}. {st.get('minutes') or 0:.0f} min{cpu} on `{st.get('data')}` ({st.get('image_size')}-px teams, "
                      f"{frame}, peak learning rate {st.get('lr')}, "
                      + (f"squared error weighted 1 + {st.get('peak_weight'):g} x target" if st.get("loss") == "peak"
                         else "MSE") + f"), {st.get('samples_seen') or 0:,} samples seen"
@@ -167,7 +177,7 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
         "",
         "| suite | teams | planner | cases | connected at 0 dBm | mean power to connect (dBm) | relays vs expert |",
         "|---|---|---|---|---|---|---|",
-        *(rows or ["| – | – | – | – | run `python -m controllers.evaluate testset generalization --quick` | – | – |"]),
+        *(rows or ["| – | – | – | – | run `python -m controllers.evaluate all --quick` | – | – |"]),
         "",
         f"The paper: {PAPER['testset'][0]} % connected at 0 dBm on 2-6 task agents, mean power "
         f"{PAPER['testset'][1]} dBm, relays {PAPER['testset'][2]} vs the expert. Full tables: `docs/RESULTS.md`.",
@@ -199,8 +209,11 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
         "python -m controllers.convae.train --data data/train256b data/train256c --run runs/convae-s5-peak "
         "--init runs/convae-256b-lr1e4/model.pt --image-size 256 --size-buckets --lr 1e-4 --loss peak "
         "--peak-weight 15 --budget-cpu-minutes 35 --epochs 100 --bf16 on --threads 1",
-        "python -m controllers.convae.margin --model runs/convae-s5-peak/model.pt --val data/val256 "
-        "--margins 0,0.25,0.5 --write assets/models/convae.pt",
+        "python -m controllers.convae.train --data data/train256b data/train256c --run runs/convae-s6-peak-lr2e-4 "
+        "--init runs/convae-s5-peak/model.pt --image-size 256 --size-buckets --lr 2e-4 --loss peak "
+        "--peak-weight 15 --budget-cpu-minutes 45 --epochs 100 --bf16 on --threads 1 --snapshots 3",
+        "python -m controllers.convae.margin --model runs/convae-s6-peak-lr2e-4/model.pt --val data/val256 "
+        "--margins 0,0.25 --write assets/models/convae.pt",
         "python -m controllers.evaluate all --quick && python -m controllers.convae.card",
         "```",
         "Each command is resumable (`--resume` for training; the same arguments for data generation). To train "
