@@ -118,6 +118,8 @@ class World:
         self._act = np.array([[model.actuator(n + "left_wheel").id, model.actuator(n + "right_wheel").id]
                               for n in names], dtype=int).reshape(-1, 2)  # (R, 2)
         self._base = np.array([model.body(n + "base").id for n in names], dtype=int)  # (R,)
+        self._is_robot_body = np.zeros(model.nbody, dtype=bool)  # (B,) a robot's root body
+        self._is_robot_body[self._base] = True
         self._z0 = float(model.body(names[0] + "base").pos[2]) if names else 0.15
         self._building_mask = np.array([model.geom(g).name.startswith(BUILDING_PREFIX)
                                         for g in range(model.ngeom)], dtype=bool)  # (G,)
@@ -193,10 +195,10 @@ class World:
         """
         if self.data.ncon == 0:
             return 0, 0
-        root = self.model.body_rootid[self.model.geom_bodyid[self.data.contact.geom]]  # (C, 2)
-        is_robot = np.isin(root, self._base)
+        geom = self.data.contact.geom  # (C, 2)
+        root = self.model.body_rootid[self.model.geom_bodyid[geom]]  # (C, 2)
+        is_robot = self._is_robot_body[root]
         robot_robot = int(np.sum(is_robot.all(axis=1) & (root[:, 0] != root[:, 1])))
-        geom = self.data.contact.geom
         building = self._building_mask[geom]
         robot_building = int(np.sum(is_robot.any(axis=1) & building.any(axis=1)))
         return robot_robot, robot_building
