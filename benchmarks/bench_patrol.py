@@ -9,7 +9,10 @@ building the world, loading the planner, opening the recorders).
     .venv/bin/python benchmarks/bench_patrol.py --planner expert --duration 120
     .venv/bin/python benchmarks/bench_patrol.py --planner seed  # MST seed only: the loop without planner cost
 
-Not a test: timings depend on the machine and on whatever else runs on it.
+Not a test: timings depend on the machine and on whatever else runs on it. The header line
+shows the share of CPU time the hypervisor took from this VM during the run (/proc/stat
+"steal"): on this project's VM it ranged from ~3 % to over 40 %, which is most of the
+2-3x spread in mj_step/s between runs.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -39,6 +44,23 @@ class _SeedPlanner:
         need = len(mst_seed(task_xy, ch))
         relays = allocate_relays(task_xy, ch, need if max_relays is None else min(need, max_relays))
         return Plan(relays, need)
+
+
+def cpu_times() -> np.ndarray | None:
+    """Aggregate CPU jiffies from /proc/stat (user, nice, system, idle, iowait, irq, softirq, steal), or None."""
+    try:
+        with open("/proc/stat") as f:
+            return np.array(f.readline().split()[1:9], dtype=float)
+    except (OSError, ValueError):
+        return None
+
+
+def steal_share(before: np.ndarray | None, after: np.ndarray | None) -> str:
+    """Share of CPU time the hypervisor took from this VM between two `cpu_times()` readings."""
+    if before is None or after is None or (after - before).sum() <= 0:
+        return "n/a"
+    d = after - before
+    return f"{100 * d[7] / d.sum():.0f}%"
 
 
 def main() -> int:
@@ -63,20 +85,20 @@ def main() -> int:
         cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, weights=a.weights,
                       refine_iters=a.refine_iters, refine_ascent=a.refine_ascent, pipelined=a.pipelined, sim_dt=a.sim_dt,
                       ctrl_dt=a.ctrl_dt, out_dir=out, name="bench", progress=False)
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), cpu_times()
         try:
             res = run_patrol(cfg, planner=planner)
         except InputError as exc:
             print(f"bench_patrol: {exc}", file=sys.stderr)
             return 2
-        total = time.perf_counter() - t0
+        total, cpu1 = time.perf_counter() - t0, cpu_times()
         sizes = {k: os.path.getsize(v) for k, v in res.paths.items() if Path(v).exists()}
     tm = res.timing
     n_plan = len(res.lambda2)
     print(f"patrol benchmark: {cfg.n_task} task + {cfg.n_relay} relay, {cfg.duration:g} s simulated, "
           f"planner {cfg.planner}{' raw' if cfg.raw else f' (refine {cfg.refine_iters} its, ascent {cfg.refine_ascent})'}{', pipelined' if cfg.pipelined else ''}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
           f"plan_dt {cfg.plan_dt:g} s, record_dt {cfg.record_dt:g} s; cpus {os.cpu_count()}, "
-          f"load {os.getloadavg()[0]:.1f}")
+          f"load {os.getloadavg()[0]:.1f}, CPU time stolen by the hypervisor {steal_share(cpu0, cpu1)}")
     print(f"  physics   {tm.physics:7.2f} s  ({cfg.duration / cfg.sim_dt / max(tm.physics, 1e-9):,.0f} mj_step/s)")
     print(f"  control   {tm.control:7.2f} s  ({1e6 * tm.control / (cfg.duration / cfg.ctrl_dt):.0f} µs per tick)")
     print(f"  planning  {tm.planning:7.2f} s  ({1e3 * tm.planning / max(n_plan, 1):.1f} ms per tick, {n_plan} ticks"
