@@ -15,10 +15,10 @@
    A count that connects is then lowered while it still does: the centre holding the least
    intensity is dropped and Lloyd re-run, so the survivors spread over its share of the
    image (the fewest centres that cover the distribution well enough to connect).
-   Optional last resort, when no count connects (`ExtractConfig.bridge`, off by default): the gaps are bridged. The
-   shortest gap between two pieces of the team gets a relay on the brightest lit pixel
-   within range of both pieces, or, if none is, on the lit pixel within range of one piece
-   nearest the other, until the pieces join. Bridging relays sit on pixels the CNN lit
+   Optional last resort when no count connects (`ExtractConfig.bridge`, off by default):
+   bridging. The shortest gap between two pieces of the team gets a relay on the brightest
+   lit pixel within range of both pieces, or, if none is, on the lit pixel within range of
+   one piece nearest the other, until the pieces join. Bridging relays sit on pixels the CNN lit
    (above `support`), not at Lloyd centroids: Lloyd would pull them back into the blobs
    they bridge between. They start from the peaks' own centres, not the grown set's.
    With `connect=False` the count is the peaks' alone, as the paper describes it.
