@@ -209,6 +209,9 @@ def test_dataset_cli_errors(tmp_path):
     r = subprocess.run([PY, "-m", "controllers.convae.dataset", "generate", "--samples", "2", "--image-size", "100",
                         "--out", str(tmp_path / "y")], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.strip().startswith("error:") and "Traceback" not in r.stderr
+    missing = tmp_path / "missing"
+    with pytest.raises(ValueError, match=f"generate --out {missing}"):  # the fix names the folder
+        dsmod.load(missing)
 
 
 def test_dataset_on_local_ray(tmp_path):

@@ -264,7 +264,7 @@ def load(path: Path) -> TeamDataset:
     files = [f for f in files if ".tmp" not in f.name]
     if not files:
         raise ValueError(f"no data set shards in {path}; generate one with "
-                         "`python -m controllers.convae.dataset generate --out {path}`")
+                         f"`python -m controllers.convae.dataset generate --out {path}`")
     manifest = path / "manifest.json"
     if manifest.exists():  # a data set may have been declared shorter than what lies on disk
         cfg = json.loads(manifest.read_text())
