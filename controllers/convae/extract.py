@@ -31,8 +31,8 @@ Bridging, measured on the 2,000 quick test teams: with the stage-5 weights the c
 teams disconnected, mostly 10+-relay chains needing 3-12 dBm; bridging connects 42 of them
 (the rest have a dark gap: no lit pixel brings the pieces closer) with 1.4 relays more than
 the expert each (starting from the dimmest threshold's centres instead of the peaks' connected
-23). With the stage-6 weights: 98.5 % connected, 0.043 dBm, relays +0.092 without it; 99.9 %,
-0.009 dBm, relays +0.104 with it. It is off by default because the relay count is one of the
+23). With the stage-6 weights (`benchmarks/bench_bridging.py --data data/test256`): 98.5 %
+connected, 0.043 dBm, relays +0.092 without it; 99.9 %, 0.009 dBm, relays +0.104 with it. It is off by default because the relay count is one of the
 model study's bars (within ±0.1 of the expert).
 
 On 500 validation teams (the shipped weights, `python -m controllers.convae.study score`):
