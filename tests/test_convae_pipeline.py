@@ -278,7 +278,7 @@ def test_batch_images_augmentation_preserves_pairs(tiny_data):
 
 def test_long_chain_oversampling_draws_long_chains_by_the_factor(tiny_data):
     ds = dsmod.load(tiny_data)
-    n_relay = (~np.isnan(ds.relay_xy[..., 0])).sum(axis=1)
+    n_relay = ds.n_relay
     k = int(np.median(n_relay)) + 1
     rows = np.arange(len(ds))
     p = float((n_relay >= k).mean())

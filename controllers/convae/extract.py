@@ -10,37 +10,39 @@
    thresholding scheme"; here the count adapts to the team. If the relays from step 2 leave
    the task team disconnected, dimmer peaks are admitted (lower thresholds) and then, from
    the dimmest threshold's set, up to `grow` more Lloyd centres are seeded one at a time
-   where the intensity is least covered, until a count connects the team. Every relay still sits at a centroid of the
-   CNN's intensity: nothing is placed where the image is dark, and no optimization runs.
-   A count that connects is then lowered while it still does: the centre holding the least
-   intensity is dropped and Lloyd re-run, so the survivors spread over its share of the
-   image (the fewest centres that cover the distribution well enough to connect).
+   where the intensity is least covered, until a count connects the team. Every relay still
+   sits at a centroid of the CNN's intensity: nothing is placed where the image is dark, and
+   no optimization runs. A count that connects is then lowered while it still does: the
+   centre holding the least intensity is dropped and Lloyd re-run, so the survivors spread
+   over its share of the image (the fewest centres that cover the distribution well enough
+   to connect). With `connect=False` the count is the peaks' alone, as the paper describes it.
    Optional last resort when no count connects (`ExtractConfig.bridge`, off by default):
    bridging. The shortest gap between two pieces of the team gets a relay on the brightest
    lit pixel within range of both pieces, or, if none is, on the lit pixel within range of
-   one piece nearest the other, until the pieces join. Bridging relays sit on pixels the CNN lit
-   (above `support`), not at Lloyd centroids: Lloyd would pull them back into the blobs
-   they bridge between. They start from the peaks' own centres, not the grown set's.
-   With `connect=False` the count is the peaks' alone, as the paper describes it.
+   one piece nearest the other, until the pieces join. Bridging relays sit on pixels the
+   CNN lit (above `support`), not at Lloyd centroids: Lloyd would pull them back into the
+   blobs they bridge between. They start from the peaks' own centres, not the grown set's.
 4. Pruning: drop relays while the task team stays connected, leaving a minimal set (a
    stand-in for the reference's Steiner-tree approximation): best first (the removal that
    leaves the highest λ2) with the adaptive count and up to `best_first_max` relays, else
    dimmest first.
 
-Bridging, measured on the 2,000 quick test teams: with the stage-5 weights the counts left 47
-teams disconnected, mostly 10+-relay chains needing 3-12 dBm; bridging connects 42 of them
-(the rest have a dark gap: no lit pixel brings the pieces closer) with 1.4 relays more than
-the expert each (starting from the dimmest threshold's centres instead of the peaks' connected
-23). With the stage-6 weights (`benchmarks/bench_bridging.py --data data/test256`): 98.5 %
-connected, 0.043 dBm, relays +0.092 without it; 99.9 %, 0.009 dBm, relays +0.104 with it. It is off by default because the relay count is one of the
-model study's bars (within ±0.1 of the expert).
-
-On 500 validation teams (the shipped weights, `python -m controllers.convae.study score`):
-the adaptive count connects 98.8 % at 0 dBm where the peaks alone connect 84.2 %; the
-shrinking step takes the relays over the expert's from +0.32 to +0.12 at the same
-connectivity (+0.16 with 2 tries per step instead of 6; the budget of 8 re-runs bounds the
-cost for large teams), best-first pruning to +0.10. Median plan at ~20 agents in all: 38 ms
+On 500 validation teams (stage-5 weights, `python -m controllers.convae.study score`): the
+adaptive count connects 98.8 % at 0 dBm where the peaks alone connect 84.2 %; the shrinking
+step takes the relays over the expert's from +0.32 to +0.12 at the same connectivity (+0.16
+with 2 tries per step instead of 6; the budget of 8 re-runs bounds the cost for large
+teams), best-first pruning to +0.10. With the shipped stage-6 weights: 87.4 % peaks alone,
+99.0 % adaptive, relays +0.085. Median raw plan at ~20 agents in all: 27 ms
 (`benchmarks/bench_planner.py`, 30 teams).
+
+Bridging, on the 2,000 quick test teams: with the stage-5 weights the counts left 47 teams
+disconnected, mostly 10+-relay chains needing 3-12 dBm; bridging connects 42 of them (the
+rest have a dark gap: no lit pixel brings the pieces closer) with 1.4 relays more than the
+expert each (starting from the dimmest threshold's centres instead of the peaks' connected
+23). With the stage-6 weights (`benchmarks/bench_bridging.py --data data/test256`): 98.5 %
+connected, 0.043 dBm, relays +0.092 without it; 99.9 %, 0.009 dBm, relays +0.104 with it.
+It is off by default because the relay count is one of the model study's bars (within ±0.1
+of the expert).
 """
 
 from __future__ import annotations

@@ -79,6 +79,11 @@ class TrainConfig:
     long_chain_relays: int = 0
     long_chain_factor: float = 1.0
 
+    @property
+    def oversampled(self) -> bool:
+        """True when long chains are drawn more (or less) often than other teams."""
+        return self.long_chain_relays > 0 and self.long_chain_factor != 1.0
+
 
 def team_frames(ds: TeamDataset, max_size: int) -> tuple[np.ndarray, np.ndarray]:
     """Per sample, the planner's frame: (task bounding-box centre (S, 2), smallest image size (S,)).
@@ -115,14 +120,13 @@ def row_sampler(ds: TeamDataset, buckets: dict[int, np.ndarray], cfg: TrainConfi
                 ) -> dict[int, np.ndarray] | None:
     """Per image-size bucket, the cumulative draw probabilities `(R,)` of its rows under
     `cfg.long_chain_*` oversampling, or None for uniform draws."""
-    if cfg.long_chain_relays <= 0 or cfg.long_chain_factor == 1.0:
+    if not cfg.oversampled:
         return None
     if cfg.long_chain_factor <= 0:
         raise ValueError(f"--long-chain-factor must be positive, got {cfg.long_chain_factor:g}")
-    n_relay = (~np.isnan(ds.relay_xy[..., 0])).sum(axis=1)  # (S,)
     cdfs = {}
     for size, rows in buckets.items():
-        w = np.where(n_relay[rows] >= cfg.long_chain_relays, cfg.long_chain_factor, 1.0)
+        w = np.where(ds.n_relay[rows] >= cfg.long_chain_relays, cfg.long_chain_factor, 1.0)
         cdfs[size] = np.cumsum(w) / w.sum()
     return cdfs
 
@@ -304,6 +308,8 @@ def train(data: Path | Sequence[Path], run: Path, cfg: TrainConfig, resume: bool
     if cfg.fresh_workers:
         if cfg.size_buckets:
             raise ValueError("fresh samples (--fresh-workers) train at one image size: drop --size-buckets")
+        if cfg.oversampled:
+            raise ValueError("--long-chain-* oversampling draws from a fixed data set: drop --fresh-workers")
         feed = FreshFeed(ds, train_rows, paths[0], cfg)
         train_ds = feed.pool
         buckets = {cfg.image_size: np.arange(len(train_ds))}
@@ -313,8 +319,6 @@ def train(data: Path | Sequence[Path], run: Path, cfg: TrainConfig, resume: bool
     bucket_sizes = np.array(sorted(buckets))
     bucket_p = np.array([len(buckets[b]) for b in bucket_sizes], float)
     bucket_p /= bucket_p.sum()
-    if feed is not None and cfg.long_chain_relays > 0 and cfg.long_chain_factor != 1.0:
-        raise ValueError("--long-chain-* oversampling draws from a fixed data set: drop --fresh-workers")
     cdfs = row_sampler(train_ds, buckets, cfg) or {}
     model = ConvAE(ConvAEConfig(cfg.width, cfg.skip, cfg.coord)).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)

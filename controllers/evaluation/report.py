@@ -121,7 +121,7 @@ def section_testset(rec: dict) -> list[str]:
         _stat_row("λ2 ≥ opt.'s (fraction)", DASH, st, lambda s: _num(s["fraction_lambda2_at_least_expert"])),
     ]
     e = st["expert"]
-    out = _table(["metric", "paper", *(f"ours: {VARIANT_LABEL[v]}" for v in VARIANTS if v in st)], rows)
+    out = _table(["metric", "paper", *(f"ours: {VARIANT_LABEL[v]}" for v in _present(st))], rows)
     out += ["", f"Expert (reference, from the data set): connected at 0 dBm in {_pct(e['connected_at_0dBm'], e['cases'])}"
             f" cases, {_num(e['relays_mean'], '.2f')} relays on average. CNN pipeline: "
             f"{_num(st.get('cnn_seconds_median'), '.3f')} s per team (median, timed when each case was evaluated; "
@@ -156,8 +156,8 @@ def _by_size_table(by_size: dict) -> list[str]:
 def _power_hist_table(st: dict) -> list[str]:
     edges = st["cnn"]["power_hist"]["edges"]
     head = ["variant"] + [f"[{edges[i]:g}, {edges[i + 1]:g})" for i in range(len(edges) - 1)] + ["above / never"]
-    rows = [[label] + [str(c) for c in st[v]["power_hist"]["counts"]] + [str(st[v]["power_hist"]["above_or_never"])]
-            for v, label in VARIANT_LABEL.items() if v in st]
+    rows = [[VARIANT_LABEL[v]] + [str(c) for c in st[v]["power_hist"]["counts"]]
+            + [str(st[v]["power_hist"]["above_or_never"])] for v in _present(st)]
     return _table(head, rows)
 
 

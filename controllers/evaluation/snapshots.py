@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from controllers.evaluation import paper
 from controllers.evaluation.common import LoadedModel, REFERENCE, figure_path, score
-from controllers.evaluation.config import EvalConfig, SnapshotConfig
+from controllers.evaluation.config import VARIANT_LABEL, VARIANTS, EvalConfig, SnapshotConfig
 from controllers.evaluation.plots import SnapshotPanel, image_extent, snapshot_grid, snapshot_title, sweep_plot
 from controllers.expert import ExpertConfig, optimize
 from controllers.planner import Plan
@@ -101,8 +101,7 @@ def run_snapshots(suite: str, cfg: EvalConfig, model: LoadedModel) -> dict:
     x = np.array([r["size"] for r in rows])
     series = {label: {"x": x, **{k: np.array([float(r[key][kk]) for r in rows])
                                  for k, kk in (("lambda2", "lambda2"), ("relays", "relays"), ("power", "power_dbm"))}}
-              for label, key in (("opt.", "expert"), ("CNN", "cnn"), ("CNN, peak count", "cnn_peaks"),
-                                 ("CNN + refine", "refine"))}
+              for label, key in (("opt.", "expert"), *((VARIANT_LABEL[v], v) for v in VARIANTS))}
     printed = [r for r in rows if r["paper"]]
     paper_pts = {"opt.": (np.array([r["size"] for r in printed]), np.array([r["paper"]["opt_lambda2"] for r in printed])),
                  "CNN": (np.array([r["size"] for r in printed]), np.array([r["paper"]["cnn_lambda2"] for r in printed]))}
