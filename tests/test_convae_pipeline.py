@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from controllers.convae import dataset as dsmod
-from controllers.convae.extract import ExtractConfig, extract_relays, find_peaks, lloyd, prune, prune_best_first
+from controllers.convae.extract import (ExtractConfig, _support, blur, extract_relays, find_peaks, lloyd, prune,
+                                        prune_best_first, window_max)
 from controllers.convae.images import METERS_PER_PX, SIGMA_M, pixel_to_world, render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, load_model, save_model
 from controllers.convae.train import DIHEDRAL, TrainConfig, batch_images, draw_rows, row_sampler, train
@@ -138,6 +139,35 @@ def test_lloyd_centres_two_blobs_at_their_centroids_from_a_poor_start():
     got = pixel_to_world(*lloyd(img, start, ExtractConfig(lloyd_iters=30)).T, 128)
     got = got[np.argsort(got[:, 0])]
     np.testing.assert_allclose(got, blobs, atol=0.3)  # metres: a quarter pixel
+
+
+def test_fast_filters_equal_scipys_bit_for_bit():
+    """The extraction's blur and window maximum are scipy's gaussian_filter / maximum_filter
+    (mode constant) without their per-call overhead: same arrays exactly, plateaus and edges
+    included, so the peaks (and every number measured with scipy's) are unchanged."""
+    from scipy.ndimage import gaussian_filter, maximum_filter
+
+    rng = np.random.default_rng(3)
+    imgs = [render(rng.uniform(-60, 60, (6, 2)), 128), rng.random((64, 128)).astype(np.float32),
+            np.round(rng.random((128, 128)), 1).astype(np.float32), np.zeros((64, 64), np.float32)]
+    for img in imgs:
+        for sigma in (0.7, 1.0, 2.0):
+            assert np.array_equal(blur(img, sigma), gaussian_filter(img.astype(np.float32), sigma))
+        for size in (3, 4, 5):
+            assert np.array_equal(window_max(img, size), maximum_filter(img, size=size, mode="constant"))
+
+
+def test_lloyd_owner_is_the_nearest_centre_first_on_ties():
+    rng = np.random.default_rng(4)
+    img = render(rng.uniform(-60, 60, (8, 2)), 128)
+    sup = _support(img, ExtractConfig())
+    for c in (rng.uniform(0, 128, (7, 2)), np.array([[10.0, 10.0], [10.0, 10.0], [90.0, 40.0]]),
+              rng.integers(0, 128, (5, 2)).astype(float)):
+        owner = sup.owner(c)
+        assert np.array_equal(owner, sup.owner_and_sq_dist(c)[0])
+        d2 = ((sup.pix[:, None, :] - c[None]) ** 2).sum(-1)  # (P, K) float64
+        assert np.all(d2[np.arange(len(owner)), owner] <= d2.min(1) + 1e-2)  # float32 scores: ~0.01 px²
+    assert np.all(sup.owner(np.array([[10.0, 10.0], [10.0, 10.0]])) == 0)  # a duplicate centre owns nothing
 
 
 def test_best_first_pruning_keeps_the_relay_that_carries_the_network():

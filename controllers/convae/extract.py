@@ -49,8 +49,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import functools
+
 import numpy as np
-from scipy.ndimage import gaussian_filter, maximum_filter
+from scipy.ndimage import correlate1d
 from scipy.sparse.csgraph import connected_components
 
 from controllers.convae.images import pixel_to_world
@@ -79,12 +81,56 @@ class ExtractConfig:
     bridge_reach: float = 0.95  # ... each within this fraction of d_c of the pieces it joins
 
 
+@functools.lru_cache(maxsize=8)
+def _gaussian_weights(sigma: float, truncate: float = 4.0) -> np.ndarray:
+    """The 1-D kernel `scipy.ndimage.gaussian_filter` correlates with (its radius and normalization;
+    tests/test_extract.py holds `blur` to scipy bit for bit)."""
+    x = np.arange(-int(truncate * sigma + 0.5), int(truncate * sigma + 0.5) + 1)
+    phi = np.exp(-0.5 / (sigma * sigma) * x**2)
+    return (phi / phi.sum())[::-1].copy()
+
+
+def blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    """`scipy.ndimage.gaussian_filter(img.astype(np.float32), sigma)` bit for bit (same kernel, same
+    C pass per axis, in place on the second), without its per-call setup: 160 -> 140 µs at 128 px."""
+    out = np.empty(img.shape, np.float32)
+    if sigma <= 1e-15:
+        out[...] = img
+        return out
+    w = _gaussian_weights(float(sigma))
+    correlate1d(img.astype(np.float32, copy=False), w, 0, out, "reflect", 0.0, 0)
+    correlate1d(out, w, 1, out, "reflect", 0.0, 0)
+    return out
+
+
+def window_max(img: np.ndarray, size: int) -> np.ndarray:
+    """`scipy.ndimage.maximum_filter(img, size, mode="constant")` (zero outside), exactly: a max is
+    order-free, so `size - 1` shifted `np.maximum`s per axis give the same array, 5x faster
+    (45 vs 240 µs at 128 px, where it was a sixth of the patrol's extraction)."""
+    lo = size // 2
+    hi = size - 1 - lo
+    out = img
+    for axis in (0, 1):
+        n = img.shape[axis]
+        pad = [(0, 0), (0, 0)]
+        pad[axis] = (lo, hi)
+        padded = np.pad(out, pad)
+        take = [slice(None), slice(None)]
+        take[axis] = slice(0, n)
+        acc = padded[tuple(take)].copy()
+        for k in range(1, size):
+            take[axis] = slice(k, k + n)
+            np.maximum(acc, padded[tuple(take)], out=acc)
+        out = acc
+    return out
+
+
 def local_maxima(img: np.ndarray, cfg: ExtractConfig = ExtractConfig()) -> tuple[np.ndarray, np.ndarray, float]:
     """Every local maximum of the blurred image: (rows_cols (P, 2) int, values (P,) brightest first,
     the brightest value). Thresholds select from these, so several thresholds cost one blur."""
-    smooth = gaussian_filter(img.astype(np.float32), cfg.blur_px)
+    smooth = blur(img, cfg.blur_px)
     top = float(smooth.max(initial=0.0))
-    is_peak = (smooth == maximum_filter(smooth, size=cfg.peak_window_px, mode="constant")) & (smooth > 0.0)
+    is_peak = (smooth == window_max(smooth, cfg.peak_window_px)) & (smooth > 0.0)
     rc = np.argwhere(is_peak)
     vals = smooth[is_peak]
     order = np.argsort(-vals, kind="stable")
@@ -126,11 +172,30 @@ class _Support:
         faster than float64 (P, K) with argmin along rows; the float32 error (~0.01 px²) only
         matters for pixels a hair from a Voronoi boundary.
         """
+        m = self._scores(c)
+        best = m.min(0)
+        return (m == best).argmax(0), np.maximum(best + self.pp, 0.0)
+
+    def owner(self, c: np.ndarray) -> np.ndarray:
+        """Nearest centre `(P,)` of every pixel (the first on ties, as `owner_and_sq_dist`), for Lloyd.
+
+        A running minimum over the K rows: numpy's argmin along the short, strided axis of a
+        (K, P) array costs 34 µs at K = 7, P = 2,400, the K passes here ~20.
+        """
+        m = self._scores(c)
+        best = m[0].copy()
+        idx = np.zeros(m.shape[1], np.intp)
+        for k in range(1, len(m)):
+            idx[m[k] < best] = k
+            np.minimum(best, m[k], out=best)
+        return idx
+
+    def _scores(self, c: np.ndarray) -> np.ndarray:
+        """`(K, P)` float32 |c|² - 2 c·p: the squared distances less |p|², which ranks the same."""
         c32 = c.astype(np.float32)
         m = (-2.0 * c32) @ self.pix_t
         m += (c32 * c32).sum(1)[:, None]
-        best = m.min(0)
-        return (m == best).argmax(0), np.maximum(best + self.pp, 0.0)
+        return m
 
 
 def _support(img: np.ndarray, cfg: ExtractConfig) -> _Support:
@@ -149,7 +214,7 @@ def _lloyd(sup: _Support, centers_rc: np.ndarray, iters: int, tol_px: float = 0.
     if len(c) == 0 or len(sup.w) == 0:
         return c
     for _ in range(iters):
-        owner, _ = sup.owner_and_sq_dist(c)  # (P,)
+        owner = sup.owner(c)  # (P,)
         mass = np.bincount(owner, sup.w, len(c))  # (K,)
         moments = np.stack([np.bincount(owner, sup.wx[:, j], len(c)) for j in range(2)], 1)  # (K, 2)
         moved = mass > 0 if fixed is None else (mass > 0) & ~fixed
@@ -305,7 +370,7 @@ def _shrink(sup: _Support, centers_rc: np.ndarray, task_xy: np.ndarray, size: in
     c, budget = centers_rc, cfg.shrink_budget
     fixed = np.zeros(len(c), bool) if fixed is None else fixed
     while len(c) and budget > 0:
-        mass = np.bincount(sup.owner_and_sq_dist(c)[0], sup.w, len(c))  # (K,) intensity each centre covers
+        mass = np.bincount(sup.owner(c), sup.w, len(c))  # (K,) intensity each centre covers
         for k in np.argsort(mass, kind="stable")[: min(cfg.shrink_tries, budget)]:
             budget -= 1
             trial = _lloyd(sup, np.delete(c, k, axis=0), cfg.lloyd_iters // 2, fixed=np.delete(fixed, k))
