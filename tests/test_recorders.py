@@ -195,6 +195,52 @@ def test_rerun_reads_the_mcap(recorded: dict, tmp_path: Path) -> None:
     assert {"Points3D:positions", "Points3D:colors", "Image:buffer", "TextLog:text"} <= columns
 
 
+def _record_rrd(path: Path, compact: bool) -> None:
+    with RerunRecorder(path, buildings=PATROL.buildings, compact=compact) as rec:
+        for f in PATROL.frames():
+            (rec.log_plan if isinstance(f, PlanFrame) else rec.log_poses)(f)
+
+
+def _rrd_rows(path: Path) -> dict[str, int]:
+    """Temporal rows per entity."""
+    import rerun.chunk as rrc
+
+    rows: dict[str, int] = {}
+    for ch in rrc.RrdReader(path).stream():
+        if not ch.is_static:
+            rows[ch.entity_path] = rows.get(ch.entity_path, 0) + ch.to_record_batch().num_rows
+    return rows
+
+
+def test_closing_compacts_the_rrd_and_keeps_every_row(tmp_path: Path) -> None:
+    """close() rewrites the streamed file with fewer, larger chunks; nothing is lost."""
+    import rerun.chunk as rrc
+
+    _record_rrd(tmp_path / "streamed.rrd", compact=False)
+    _record_rrd(tmp_path / "compacted.rrd", compact=True)
+    n_chunks = [sum(1 for _ in rrc.RrdReader(tmp_path / f).stream()) for f in ("streamed.rrd", "compacted.rrd")]
+    assert n_chunks[1] < n_chunks[0] / 3, n_chunks
+    assert _rrd_rows(tmp_path / "compacted.rrd") == _rrd_rows(tmp_path / "streamed.rrd")
+    for ent in ("metrics/lambda2", "metrics/relays_needed"):
+        a, b = (readback.rrd_scalars(tmp_path / f, ent) for f in ("streamed.rrd", "compacted.rrd"))
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+    assert readback.verify_rrd(tmp_path / "compacted.rrd")
+    assert not list(tmp_path.glob(".*.tmp")), "the compaction left its temporary file behind"
+
+
+def test_failed_compaction_keeps_the_streamed_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from sim.recorders import rerun_recorder
+
+    path = tmp_path / "p.rrd"
+    _record_rrd(path, compact=False)
+    before = path.read_bytes()
+    monkeypatch.setattr(readback, "rerun_cli", lambda: str(tmp_path / "no-such-rerun"))
+    assert rerun_recorder.compact_rrd(path) is False
+    assert path.read_bytes() == before
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
 def test_planner_images_are_block_averaged_to_128_px() -> None:
     img = np.zeros((256, 256))
     img[100:104, 40:44] = 1.0  # a 4x4 spot -> a 2x2 spot

@@ -54,6 +54,16 @@ def test_robots_and_buildings_are_drawn(screenshot: np.ndarray) -> None:
     assert _count_near(city, pal.BUILDING_RGBA, tol=40) > 0.05 * city.shape[0] * city.shape[1], "no buildings"
 
 
+@needs_viewer
+def test_links_and_targets_are_drawn_at_the_last_frame(screenshot: np.ndarray) -> None:
+    """The viewer opens at the recording's last frame: its links (red -> green by rate) and
+    the planner's targets must be there, not only the robots."""
+    city = _map_view(screenshot)
+    link_px = sum(_count_near(city, tuple(c), tol=12) for c in pal.rate_rgba(np.linspace(0.0, 1.0, 9)))
+    assert link_px > 500, f"only {link_px} link-coloured pixels in the map view"
+    assert _count_near(city, pal.TARGET_RGBA, tol=25) > 30, "no planner targets in the map view"
+
+
 def test_figure_in_docs_exists() -> None:
     """docs/figures/rerun_viewer.png is regenerated with `python -m sim.recorders.viewer_shot`."""
     fig = Path(__file__).resolve().parents[1] / "docs" / "figures" / "rerun_viewer.png"

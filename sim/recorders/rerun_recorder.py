@@ -19,10 +19,18 @@ Why it is shaped this way:
   frames carry the tick of the latest plan logged before them).
 - The blueprint assumes planner images; if none came by `close()`, a second blueprint
   without the image panes replaces it.
+- `close()` then compacts the file (`rerun rrd optimize`: the ~600 small chunks of a 180 s
+  patrol become ~35, the file ~17 % smaller). Besides loading faster, the viewer (0.41)
+  drew the uncompacted `make run` recording's last frame without its links and targets
+  (its last plan sat alone in a one-row chunk behind an event flush), the compacted one
+  with them. Streaming stays as it was, so a crash still leaves the uncompacted file; if
+  compaction fails the uncompacted file is kept.
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -183,8 +191,10 @@ class RerunRecorder:
         flush_wall_s: float = 1.0,
         recording_id: str | None = None,
         image_max_px: int | None = pal.IMAGE_MAX_PX,
+        compact: bool = True,
     ) -> None:
         self.path = Path(path)
+        self._compact = compact
         self._image_max_px = image_max_px
         self._flush_sim_s = float(flush_sim_s)
         self._flush_wall_s = float(flush_wall_s)
@@ -214,7 +224,7 @@ class RerunRecorder:
         targets = rr.Points3D.from_fields(colors=pal.TARGET_RGBA, radii=pal.UI_TARGET_RADIUS)
         self._rec.log(E_TARGETS, targets, static=True)
         self._rec.log(E_ASSIGN, rr.LineStrips3D.from_fields(colors=pal.TARGET_RGBA, radii=-0.8), static=True)
-        lifecycle.register(self.close)
+        lifecycle.register(self._close_at_exit)
         if buildings is not None:
             self.log_buildings(buildings)
 
@@ -476,8 +486,15 @@ class RerunRecorder:
     def closed(self) -> bool:
         return self._closed
 
-    def close(self) -> None:
-        """Send the buffer, wait for rerun to write it, close the file (writes the footer). Idempotent."""
+    def _close_at_exit(self) -> None:
+        """The interpreter is exiting with the file open (uncaught exception, Ctrl-C, sys.exit):
+        finish it, uncompacted; a subprocess in an atexit hook also turned Python's exit by
+        SIGINT after an uncaught Ctrl-C into exit status 1."""
+        self.close(compact=False)
+
+    def close(self, compact: bool | None = None) -> None:
+        """Send the buffer, wait for rerun to write it, close the file (writes the footer), then
+        compact it (`compact`, default: as constructed). Idempotent."""
         if self._closed:
             return
         self._closed = True
@@ -488,10 +505,35 @@ class RerunRecorder:
             self._rec.flush(timeout_sec=30.0)
         finally:
             self._rec.disconnect()
-            lifecycle.unregister(self.close)
+            lifecycle.unregister(self._close_at_exit)
+        if self._compact if compact is None else compact:
+            compact_rrd(self.path)
 
     def __enter__(self) -> RerunRecorder:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def compact_rrd(path: str | Path, timeout_s: float = 120.0) -> bool:
+    """Rewrite a closed `.rrd` with its chunks compacted (`rerun rrd optimize`), atomically.
+
+    True if the file was replaced; False (file untouched) if the CLI is missing, fails, times
+    out or is interrupted: the streamed file is complete without it.
+    """
+    from sim.recorders.readback import rerun_cli
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.compact.tmp")
+    try:
+        res = subprocess.run([rerun_cli(), "rrd", "optimize", str(path), "-o", str(tmp)],
+                             capture_output=True, timeout=timeout_s, check=False)
+        if res.returncode != 0 or not tmp.is_file() or tmp.stat().st_size == 0:
+            return False
+        os.replace(tmp, path)
+        return True
+    except (OSError, subprocess.SubprocessError, KeyboardInterrupt):
+        return False
+    finally:
+        tmp.unlink(missing_ok=True)
