@@ -68,43 +68,117 @@
     <geom name="ring_n" class="surface" pos="0.00 195.00 0.006" size="302.50 10.00 0.006" material="asphalt"/>
     <geom name="edge_e" class="surface" pos="292.50 0.00 0.006" size="10.00 302.50 0.006" material="asphalt"/>
     <geom name="edge_n" class="surface" pos="0.00 292.50 0.006" size="302.50 10.00 0.006" material="asphalt"/>
-    <geom name="building_00" class="building" pos="-243.75 -243.75 29.695" size="34.75 34.75 29.695" material="facade0"/>
-    <geom name="building_01" class="building" pos="-243.75 -164.88 26.878" size="34.75 16.12 26.878" material="facade2"/>
-    <geom name="building_02" class="building" pos="-243.75 -127.62 15.386" size="34.75 16.12 15.386" material="facade1"/>
-    <geom name="building_03" class="building" pos="-243.75 -67.38 8.567" size="34.75 16.12 8.567" material="facade1"/>
-    <geom name="building_04" class="building" pos="-243.75 -30.12 17.495" size="34.75 16.12 17.495" material="facade2"/>
-    <geom name="building_05" class="building" pos="-243.75 24.33 10.434" size="34.75 10.33 10.434" material="facade0"/>
-    <geom name="building_06" class="building" pos="-243.75 48.75 10.653" size="34.75 9.08 10.653" material="facade2"/>
-    <geom name="building_07" class="building" pos="-243.75 73.17 16.152" size="34.75 10.33 16.152" material="facade2"/>
-    <geom name="building_08" class="building" pos="-243.75 146.25 20.182" size="34.75 34.75 20.182" material="facade1"/>
-    <geom name="building_09" class="building" pos="-262.38 243.75 27.873" size="16.12 34.75 27.873" material="facade1"/>
-    <geom name="building_10" class="building" pos="-225.12 243.75 9.605" size="16.12 34.75 9.605" material="facade2"/>
-    <geom name="building_11" class="building" pos="-146.25 -268.17 6.403" size="34.75 10.33 6.403" material="facade0"/>
-    <geom name="building_12" class="building" pos="-146.25 -243.75 10.357" size="34.75 9.08 10.357" material="facade1"/>
-    <geom name="building_13" class="building" pos="-146.25 -219.33 15.439" size="34.75 10.33 15.439" material="facade1"/>
-    <geom name="building_14" class="building" pos="-164.88 243.75 16.854" size="16.12 34.75 16.854" material="facade0"/>
-    <geom name="building_15" class="building" pos="-127.62 243.75 11.353" size="16.12 34.75 11.353" material="facade1"/>
-    <geom name="building_16" class="building" pos="-48.75 -243.75 13.903" size="34.75 34.75 13.903" material="facade2"/>
-    <geom name="building_17" class="building" pos="-48.75 243.75 17.044" size="34.75 34.75 17.044" material="facade1"/>
-    <geom name="building_18" class="building" pos="24.33 -243.75 26.809" size="10.33 34.75 26.809" material="facade0"/>
-    <geom name="building_19" class="building" pos="48.75 -243.75 28.946" size="9.08 34.75 28.946" material="facade0"/>
-    <geom name="building_20" class="building" pos="73.17 -243.75 23.282" size="10.33 34.75 23.282" material="facade1"/>
-    <geom name="building_21" class="building" pos="24.33 243.75 15.001" size="10.33 34.75 15.001" material="facade0"/>
-    <geom name="building_22" class="building" pos="48.75 243.75 18.054" size="9.08 34.75 18.054" material="facade0"/>
-    <geom name="building_23" class="building" pos="73.17 243.75 13.465" size="10.33 34.75 13.465" material="facade2"/>
-    <geom name="building_24" class="building" pos="146.25 -262.38 12.628" size="34.75 16.12 12.628" material="facade0"/>
-    <geom name="building_25" class="building" pos="146.25 -225.12 18.239" size="34.75 16.12 18.239" material="facade1"/>
-    <geom name="building_26" class="building" pos="127.62 243.75 22.901" size="16.12 34.75 22.901" material="facade2"/>
-    <geom name="building_27" class="building" pos="164.88 243.75 21.132" size="16.12 34.75 21.132" material="facade0"/>
-    <geom name="building_28" class="building" pos="243.75 -243.75 20.665" size="34.75 34.75 20.665" material="facade1"/>
-    <geom name="building_29" class="building" pos="243.75 -164.88 12.161" size="34.75 16.12 12.161" material="facade0"/>
-    <geom name="building_30" class="building" pos="243.75 -127.62 7.557" size="34.75 16.12 7.557" material="facade2"/>
-    <geom name="building_31" class="building" pos="243.75 -48.75 17.731" size="34.75 34.75 17.731" material="facade1"/>
-    <geom name="building_32" class="building" pos="243.75 48.75 23.176" size="34.75 34.75 23.176" material="facade0"/>
-    <geom name="building_33" class="building" pos="243.75 121.83 27.393" size="34.75 10.33 27.393" material="facade0"/>
-    <geom name="building_34" class="building" pos="243.75 146.25 20.427" size="34.75 9.08 20.427" material="facade2"/>
-    <geom name="building_35" class="building" pos="243.75 170.67 18.754" size="34.75 10.33 18.754" material="facade1"/>
-    <geom name="building_36" class="building" pos="243.75 243.75 9.621" size="34.75 34.75 9.621" material="facade2"/>
+    <body name="building_00">
+      <geom name="building_00" class="building" pos="-243.75 -243.75 29.695" size="34.75 34.75 29.695" material="facade0"/>
+    </body>
+    <body name="building_01">
+      <geom name="building_01" class="building" pos="-243.75 -164.88 26.878" size="34.75 16.12 26.878" material="facade2"/>
+    </body>
+    <body name="building_02">
+      <geom name="building_02" class="building" pos="-243.75 -127.62 15.386" size="34.75 16.12 15.386" material="facade1"/>
+    </body>
+    <body name="building_03">
+      <geom name="building_03" class="building" pos="-243.75 -67.38 8.567" size="34.75 16.12 8.567" material="facade1"/>
+    </body>
+    <body name="building_04">
+      <geom name="building_04" class="building" pos="-243.75 -30.12 17.495" size="34.75 16.12 17.495" material="facade2"/>
+    </body>
+    <body name="building_05">
+      <geom name="building_05" class="building" pos="-243.75 24.33 10.434" size="34.75 10.33 10.434" material="facade0"/>
+    </body>
+    <body name="building_06">
+      <geom name="building_06" class="building" pos="-243.75 48.75 10.653" size="34.75 9.08 10.653" material="facade2"/>
+    </body>
+    <body name="building_07">
+      <geom name="building_07" class="building" pos="-243.75 73.17 16.152" size="34.75 10.33 16.152" material="facade2"/>
+    </body>
+    <body name="building_08">
+      <geom name="building_08" class="building" pos="-243.75 146.25 20.182" size="34.75 34.75 20.182" material="facade1"/>
+    </body>
+    <body name="building_09">
+      <geom name="building_09" class="building" pos="-262.38 243.75 27.873" size="16.12 34.75 27.873" material="facade1"/>
+    </body>
+    <body name="building_10">
+      <geom name="building_10" class="building" pos="-225.12 243.75 9.605" size="16.12 34.75 9.605" material="facade2"/>
+    </body>
+    <body name="building_11">
+      <geom name="building_11" class="building" pos="-146.25 -268.17 6.403" size="34.75 10.33 6.403" material="facade0"/>
+    </body>
+    <body name="building_12">
+      <geom name="building_12" class="building" pos="-146.25 -243.75 10.357" size="34.75 9.08 10.357" material="facade1"/>
+    </body>
+    <body name="building_13">
+      <geom name="building_13" class="building" pos="-146.25 -219.33 15.439" size="34.75 10.33 15.439" material="facade1"/>
+    </body>
+    <body name="building_14">
+      <geom name="building_14" class="building" pos="-164.88 243.75 16.854" size="16.12 34.75 16.854" material="facade0"/>
+    </body>
+    <body name="building_15">
+      <geom name="building_15" class="building" pos="-127.62 243.75 11.353" size="16.12 34.75 11.353" material="facade1"/>
+    </body>
+    <body name="building_16">
+      <geom name="building_16" class="building" pos="-48.75 -243.75 13.903" size="34.75 34.75 13.903" material="facade2"/>
+    </body>
+    <body name="building_17">
+      <geom name="building_17" class="building" pos="-48.75 243.75 17.044" size="34.75 34.75 17.044" material="facade1"/>
+    </body>
+    <body name="building_18">
+      <geom name="building_18" class="building" pos="24.33 -243.75 26.809" size="10.33 34.75 26.809" material="facade0"/>
+    </body>
+    <body name="building_19">
+      <geom name="building_19" class="building" pos="48.75 -243.75 28.946" size="9.08 34.75 28.946" material="facade0"/>
+    </body>
+    <body name="building_20">
+      <geom name="building_20" class="building" pos="73.17 -243.75 23.282" size="10.33 34.75 23.282" material="facade1"/>
+    </body>
+    <body name="building_21">
+      <geom name="building_21" class="building" pos="24.33 243.75 15.001" size="10.33 34.75 15.001" material="facade0"/>
+    </body>
+    <body name="building_22">
+      <geom name="building_22" class="building" pos="48.75 243.75 18.054" size="9.08 34.75 18.054" material="facade0"/>
+    </body>
+    <body name="building_23">
+      <geom name="building_23" class="building" pos="73.17 243.75 13.465" size="10.33 34.75 13.465" material="facade2"/>
+    </body>
+    <body name="building_24">
+      <geom name="building_24" class="building" pos="146.25 -262.38 12.628" size="34.75 16.12 12.628" material="facade0"/>
+    </body>
+    <body name="building_25">
+      <geom name="building_25" class="building" pos="146.25 -225.12 18.239" size="34.75 16.12 18.239" material="facade1"/>
+    </body>
+    <body name="building_26">
+      <geom name="building_26" class="building" pos="127.62 243.75 22.901" size="16.12 34.75 22.901" material="facade2"/>
+    </body>
+    <body name="building_27">
+      <geom name="building_27" class="building" pos="164.88 243.75 21.132" size="16.12 34.75 21.132" material="facade0"/>
+    </body>
+    <body name="building_28">
+      <geom name="building_28" class="building" pos="243.75 -243.75 20.665" size="34.75 34.75 20.665" material="facade1"/>
+    </body>
+    <body name="building_29">
+      <geom name="building_29" class="building" pos="243.75 -164.88 12.161" size="34.75 16.12 12.161" material="facade0"/>
+    </body>
+    <body name="building_30">
+      <geom name="building_30" class="building" pos="243.75 -127.62 7.557" size="34.75 16.12 7.557" material="facade2"/>
+    </body>
+    <body name="building_31">
+      <geom name="building_31" class="building" pos="243.75 -48.75 17.731" size="34.75 34.75 17.731" material="facade1"/>
+    </body>
+    <body name="building_32">
+      <geom name="building_32" class="building" pos="243.75 48.75 23.176" size="34.75 34.75 23.176" material="facade0"/>
+    </body>
+    <body name="building_33">
+      <geom name="building_33" class="building" pos="243.75 121.83 27.393" size="34.75 10.33 27.393" material="facade0"/>
+    </body>
+    <body name="building_34">
+      <geom name="building_34" class="building" pos="243.75 146.25 20.427" size="34.75 9.08 20.427" material="facade2"/>
+    </body>
+    <body name="building_35">
+      <geom name="building_35" class="building" pos="243.75 170.67 18.754" size="34.75 10.33 18.754" material="facade1"/>
+    </body>
+    <body name="building_36">
+      <geom name="building_36" class="building" pos="243.75 243.75 9.621" size="34.75 34.75 9.621" material="facade2"/>
+    </body>
     </body>
   </worldbody>
 </mujoco>
