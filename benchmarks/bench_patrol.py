@@ -73,6 +73,9 @@ def main() -> int:
     p.add_argument("--refine-ascent", choices=("repair", "always"), default=PatrolConfig.refine_ascent)
     p.add_argument("--pipelined", action=argparse.BooleanOptionalAction, default=PatrolConfig.pipelined,
                    help="plan in the background one tick behind (default on, as the patrol)")
+    p.add_argument("--plan-margin", type=float, default=PatrolConfig.plan_margin_db, metavar="DB",
+                   help="plan for a radio this many dB weaker (as the patrol's --plan-margin)")
+    p.add_argument("--seed", type=int, default=None, help="seeded street loops instead of the Fig. 8 ring")
     p.add_argument("--weights", type=Path, default=None, help="ConvAE weights (default: the shipped model)")
     p.add_argument("--duration", type=float, default=600.0)
     p.add_argument("--sim-dt", type=float, default=PatrolConfig.sim_dt)
@@ -84,6 +87,7 @@ def main() -> int:
         planner = _SeedPlanner() if a.planner == "seed" else None
         cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, weights=a.weights,
                       refine_iters=a.refine_iters, refine_ascent=a.refine_ascent, pipelined=a.pipelined, sim_dt=a.sim_dt,
+                      plan_margin_db=a.plan_margin, seed=a.seed,
                       ctrl_dt=a.ctrl_dt, out_dir=out, name="bench", progress=False)
         t0, cpu0 = time.perf_counter(), cpu_times()
         try:
@@ -96,7 +100,8 @@ def main() -> int:
     tm = res.timing
     n_plan = len(res.lambda2)
     print(f"patrol benchmark: {cfg.n_task} task + {cfg.n_relay} relay, {cfg.duration:g} s simulated, "
-          f"planner {cfg.planner}{' raw' if cfg.raw else f' (refine {cfg.refine_iters} its, ascent {cfg.refine_ascent})'}{', pipelined' if cfg.pipelined else ''}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
+          f"planner {cfg.planner}{' raw' if cfg.raw else f' (refine {cfg.refine_iters} its, ascent {cfg.refine_ascent})'}{', pipelined' if cfg.pipelined else ''}, "
+          f"margin {cfg.plan_margin_db:g} dB{'' if cfg.seed is None else f', seed {cfg.seed}'}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
           f"plan_dt {cfg.plan_dt:g} s, record_dt {cfg.record_dt:g} s; cpus {os.cpu_count()}, "
           f"load {os.getloadavg()[0]:.1f}, CPU time stolen by the hypervisor {steal_share(cpu0, cpu1)}")
     print(f"  physics   {tm.physics:7.2f} s  ({cfg.duration / cfg.sim_dt / max(tm.physics, 1e-9):,.0f} mj_step/s)")
@@ -108,7 +113,8 @@ def main() -> int:
     print(f"  loop      {res.wall:7.2f} s  -> real-time factor {res.real_time_factor:.1f}x "
           f"(target >= 20x: {'met' if res.real_time_factor >= 20 else 'NOT met'})")
     print(f"  setup     {tm.setup:7.2f} s, end to end {total:.1f} s")
-    print(f"  min λ2 {res.lambda2.min():.4g}, connected at {100 * res.connected_share:.1f}% of ticks")
+    print(f"  min λ2 {res.lambda2.min():.4g}, connected at {100 * res.connected_share:.1f}% of ticks, "
+          f"relays in use {res.relays_in_use.mean():.2f} on average")
     return 0
 
 

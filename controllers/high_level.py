@@ -40,6 +40,17 @@ second core, as a robot runs its planner beside its motion. A tick waits for its
 run is as deterministic as one planning in line; a relay that fails while a plan is in
 flight is capped out of it.
 
+Planning margin (`plan_margin_db`): the planner is asked for a radio this many dB weaker
+than the robots have (power only rescales distance, so this is a range margin, ~17 % at
+2 dB): relays are requested, and kept, while links still have slack, so that a relay in
+transit or a task robot pulling away does not break the network before the next plan is in
+place. The real network is then connected a fortiori (every link rate grows with the power,
+and λ2 with the rates). Measured on 17 patrols of 180 s (seeds 1-17 with 3-8 task robots,
+and Fig. 8; refined ConvAE): at 0 dB 6 of them stayed connected at every planning tick (the
+worst 83.4 %), at 1.5 dB 12, at 2 dB 15 (the other two 99.2 % and 96.7 %; over 600 s 99.4 %
+and 99.0 %), at 2.5 dB 15 again, but the Fig. 8 ring drops to 87.5 %. The 2 dB margin costs
+0.3-0.9 relays per tick on the seeded loops, none on Fig. 8 (4.0 either way).
+
 Targets are clipped into the drivable box (the district inside the buildings, from the
 world), so that a relay driving straight to a target never meets a building.
 """
@@ -54,7 +65,7 @@ from typing import Protocol
 import numpy as np
 
 from controllers.assignment import assign_relays
-from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity, check_positions
+from sim.radio import CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, algebraic_connectivity, check_positions
 
 
 class PlanLike(Protocol):
@@ -91,6 +102,15 @@ class HighLevelConfig:
     # (A worker process instead of a thread was slower on the Fig. 8 patrol: 16.1-17.9x vs
     # 20.1x over 300 s, the IPC of each plan and its images outweighing the GIL it avoids.)
     pipelined: bool = False
+    # Plan for a radio this many dB weaker than the robots' (see the module docstring); the
+    # planning power never goes below sim.radio.POWER_RANGE_DBM[0], and a plan that needs more
+    # relays than there are is made again without the margin.
+    plan_margin_db: float = 2.0
+
+    @property
+    def planning_power_dbm(self) -> float:
+        """The power the planner is asked to plan for."""
+        return max(self.power_dbm - self.plan_margin_db, POWER_RANGE_DBM[0])
 
 
 @dataclass(frozen=True)
@@ -108,10 +128,16 @@ class TickResult:
     events: list[str] = field(default_factory=list)
 
 
-def _timed_plan(planner: Planner, task_xy: np.ndarray, power_dbm: float, n_avail: int) -> tuple[PlanLike, float]:
-    """(plan capped at `n_avail` relays, the planner's wall time in ms)."""
+def _timed_plan(planner: Planner, task_xy: np.ndarray, cfg: HighLevelConfig, n_avail: int) -> tuple[PlanLike, float]:
+    """(plan capped at `n_avail` relays, the planner's wall time in ms).
+
+    Planned at `cfg.planning_power_dbm` (with the margin); if that plan needs more relays than
+    there are, planned again at the robots' own power, where fewer may do.
+    """
     t0 = time.perf_counter()
-    plan = planner.plan_detailed(task_xy, power_dbm=power_dbm, max_relays=n_avail)
+    plan = planner.plan_detailed(task_xy, power_dbm=cfg.planning_power_dbm, max_relays=n_avail)
+    if getattr(plan, "relays_needed", 0) > n_avail and cfg.planning_power_dbm != cfg.power_dbm:
+        plan = planner.plan_detailed(task_xy, power_dbm=cfg.power_dbm, max_relays=n_avail)
     return plan, 1e3 * (time.perf_counter() - t0)
 
 
@@ -154,8 +180,8 @@ class HighLevelController:
 
     def _plan_ahead(self, task_xy: np.ndarray) -> None:
         """Start planning for `task_xy` `(N, 2)` in the background; the next tick uses it."""
-        self._next = self._pool.submit(_timed_plan, self.planner, np.array(task_xy, dtype=float),
-                                       self.cfg.power_dbm, int(self.available.sum()))
+        self._next = self._pool.submit(_timed_plan, self.planner, np.array(task_xy, dtype=float), self.cfg,
+                                       int(self.available.sum()))
 
     def _planned(self, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
         """This tick's (plan, targets, ms): computed now, or (pipelined) the one started last tick,
@@ -169,7 +195,7 @@ class HighLevelController:
     def _plan(self, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
         """Call the planner capped at the available count; return plan, targets (K, 2), ms."""
         n_avail = int(self.available.sum())
-        plan, ms = _timed_plan(self.planner, task_xy, self.cfg.power_dbm, n_avail)
+        plan, ms = _timed_plan(self.planner, task_xy, self.cfg, n_avail)
         return plan, self._targets(plan, n_avail), ms
 
     def _targets(self, plan: PlanLike, n_avail: int) -> np.ndarray:

@@ -67,6 +67,9 @@ class PatrolConfig:
     # runs its planner beside its motion: the CNN's inference overlaps the physics on the second
     # core. Fig. 8 patrol, 120 s: 26.2x real time vs 16.3x planning in line, both 100 % connected.
     pipelined: bool = True
+    # Plan for a radio this many dB weaker than the robots' (HighLevelConfig.plan_margin_db): of 17
+    # patrols of 180 s, 6 connected at every tick at 0 dB, 15 at 2 dB (controllers/high_level.py).
+    plan_margin_db: float = 2.0
     weights: Path | None = None  # ConvAE weights; None: the shipped model
     out_dir: Path = Path("recordings")
     name: str | None = None  # recording base name; default from the settings
@@ -337,7 +340,7 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     planner = planner if planner is not None else make_planner(cfg)
     hl = HighLevelController(planner, cfg.n_relay,
                              HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
-                                             pipelined=cfg.pipelined))
+                                             pipelined=cfg.pipelined, plan_margin_db=cfg.plan_margin_db))
     try:
         return _run(cfg, world, hl, t_setup)
     finally:
@@ -455,6 +458,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plan in a background thread, each tick acting on the plan started at the tick before "
                         "(0.5 s old), so planning overlaps the physics: faster on 2+ cores, still deterministic "
                         "(default on; --no-pipelined plans in line)")
+    p.add_argument("--plan-margin", type=float, default=PatrolConfig.plan_margin_db, metavar="DB",
+                   help="plan for a radio this many dB weaker than the robots', so that links keep slack while "
+                        f"relays move (default {PatrolConfig.plan_margin_db:g}; 0 plans at --power)")
     p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: assets/models/convae.pt)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
     p.add_argument("--name", default=None, help="recording base name (default from the settings)")
@@ -480,6 +486,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         check_power(a.power)
     except ValueError as exc:
         raise InputError(str(exc)) from None
+    if not math.isfinite(a.plan_margin) or not 0.0 <= a.plan_margin <= 10.0:
+        raise InputError(f"--plan-margin must be between 0 and 10 dB, got {a.plan_margin:g}")
     for rid, _ in a.fail_relay:
         if rid >= a.relays:
             raise InputError(f"--fail-relay {rid}: there are only {a.relays} relays (ids 0..{a.relays - 1})")
@@ -492,7 +500,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
     _check_writable(a.out)
     return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
                         planner=a.planner, raw=a.raw, refine_iters=a.refine_iters,
-                        refine_ascent=a.refine_ascent, pipelined=a.pipelined, weights=a.weights, out_dir=a.out,
+                        refine_ascent=a.refine_ascent, pipelined=a.pipelined, plan_margin_db=a.plan_margin,
+                        weights=a.weights, out_dir=a.out,
                         name=a.name,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
                         progress=not a.no_progress)
@@ -518,7 +527,8 @@ def summary(res: PatrolResult) -> str:
     i = int(np.argmin(res.lambda2)) if len(res.lambda2) else 0
     lines += [
         f"planner {cfg.planner}{' raw' if cfg.raw else ''}, {cfg.n_task} task + {cfg.n_relay} relay robots, "
-        f"{cfg.power_dbm:g} dBm (d_c {ChannelModel(cfg.power_dbm).cutoff_distance:.0f} m), {cfg.duration:g} s simulated",
+        f"{cfg.power_dbm:g} dBm (d_c {ChannelModel(cfg.power_dbm).cutoff_distance:.0f} m; planned with a "
+        f"{cfg.plan_margin_db:g} dB margin), {cfg.duration:g} s simulated",
         f"min λ2 {res.lambda2.min():.4g} at t = {res.times[i]:.1f} s; connected at "
         f"{100 * res.connected_share:.1f}% of {len(res.lambda2)} planning ticks",
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "

@@ -141,6 +141,33 @@ def test_released_relay_holds_until_the_new_network_is_up() -> None:
     assert not res.relay_holding.any() and res.relay_active.tolist() == [True, False, True]
 
 
+class _PowerLog:
+    """Planner stand-in that records the power it is asked for and needs 3 relays below 20 dBm, 2 above."""
+
+    def __init__(self) -> None:
+        self.powers: list[float] = []
+
+    def plan_detailed(self, task_xy, power_dbm=21.0, max_relays=None):
+        self.powers.append(power_dbm)
+        need = 3 if power_dbm < 20.0 else 2
+        xy = np.linspace([0.0, 0.0], [100.0, 0.0], need)
+        return SimpleNamespace(relay_xy=xy[:max_relays], relays_needed=need, input_image=None, output_image=None)
+
+
+def test_planning_margin_plans_for_a_weaker_radio_and_drops_it_when_short_of_relays() -> None:
+    tasks = np.array([[-50.0, 0.0], [150.0, 0.0]])
+    planner = _PowerLog()
+    res, _ = HighLevelController(planner, 3, HighLevelConfig(power_dbm=21.0, plan_margin_db=2.0)).start(
+        tasks, np.zeros((3, 2)))
+    assert planner.powers == [19.0] and len(res.target_xy) == 3
+    planner = _PowerLog()  # two relays: the 19 dBm plan needs three, so plan again at 21 dBm
+    res, _ = HighLevelController(planner, 2, HighLevelConfig(power_dbm=21.0, plan_margin_db=2.0)).start(
+        tasks, np.zeros((2, 2)))
+    assert planner.powers == [19.0, 21.0] and res.relays_needed == 2
+    assert HighLevelConfig(power_dbm=-29.0, plan_margin_db=2.0).planning_power_dbm == -30.0  # the radio's floor
+    assert HighLevelConfig(power_dbm=21.0, plan_margin_db=0.0).planning_power_dbm == 21.0
+
+
 class _Centroid:
     """Planner stand-in whose one relay sits at the task team's centroid: shows which positions it saw."""
 
@@ -230,6 +257,16 @@ def test_expert_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFix
             assert Path(line.split(": ", 1)[1]).is_file()
 
 
+def test_seeded_patrol_needs_the_planning_margin(tmp_path: Path) -> None:
+    """Seeded street loops (5 task robots at 4 m/s, seed 7): planned at the robots' own power the
+    team breaks apart within seconds (links stretch past range while relays drive to their new
+    posts); with the default 2 dB margin it stays connected."""
+    cfg = patrol.PatrolConfig(duration=30.0, seed=7, progress=False, out_dir=tmp_path)
+    planner = patrol.make_planner(cfg)
+    assert patrol.run_patrol(cfg, planner=planner).always_connected
+    assert not patrol.run_patrol(replace(cfg, plan_margin_db=0.0, name="no-margin"), planner=planner).always_connected
+
+
 @pytest.mark.parametrize("pipelined", [False, True])
 def test_same_seed_same_trajectory(tmp_path: Path, pipelined: bool) -> None:
     cfg = patrol.PatrolConfig(n_task=4, n_relay=4, duration=8.0, seed=5, planner="expert", progress=False,
@@ -250,6 +287,7 @@ def test_same_seed_same_trajectory(tmp_path: Path, pipelined: bool) -> None:
     ["--fail-relay", "9@3"],
     ["--fail-relay", "x@y"],
     ["--agents", "five"],
+    ["--plan-margin", "-1"],
 ])
 def test_bad_input_exits_2_with_one_line(args: list[str], tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
