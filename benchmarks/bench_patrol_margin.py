@@ -1,7 +1,7 @@
 """Connectivity of 17 patrols at several planning margins (the patrol's `--plan-margin`).
 
 The Fig. 8 ring and 16 seeded street loops (3-8 task robots at 4 m/s), 180 s each, refined
-ConvAE, pipelined planning, no recordings kept. For each margin: every patrol's share of
+ConvAE (`--raw`: the raw CNN), pipelined planning, no recordings kept. For each margin: every patrol's share of
 planning ticks connected, mean relays in use and min λ2, then how many stayed connected
 at every tick.
 
@@ -36,17 +36,17 @@ def _label(case: dict) -> str:
     return f"seed {case['seed']:2d}, {case.get('n_task', 5)} task + {case.get('n_relay', 5)} relay"
 
 
-def _run(job: tuple[float, int, float]) -> tuple[float, int, float, float, float]:
+def _run(job: tuple[float, int, float, bool]) -> tuple[float, int, float, float, float]:
     """(margin, case index, connected share, mean relays in use, min λ2) of one patrol."""
     import torch
 
     from sim.patrol import PatrolConfig, run_patrol
 
     torch.set_num_threads(1)
-    margin, i, duration = job
+    margin, i, duration, raw = job
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = replace(PatrolConfig(), plan_margin_db=margin, duration=duration, progress=False, out_dir=Path(tmp),
-                      **CASES[i])
+        cfg = replace(PatrolConfig(), plan_margin_db=margin, duration=duration, raw=raw, progress=False,
+                      out_dir=Path(tmp), **CASES[i])
         r = run_patrol(cfg)
     return margin, i, r.connected_share, float(r.relays_in_use.mean()), float(r.lambda2.min())
 
@@ -56,13 +56,14 @@ def main() -> int:
     p.add_argument("--margins", default="0,2", help="comma-separated planning margins in dB (default 0,2)")
     p.add_argument("--duration", type=float, default=180.0, help="simulated seconds per patrol (default 180)")
     p.add_argument("--workers", type=int, default=2, help="patrols run side by side (default 2)")
+    p.add_argument("--raw", action="store_true", help="the raw CNN instead of the refined ConvAE")
     a = p.parse_args()
     try:
         margins = [float(m) for m in a.margins.split(",")]
     except ValueError:
         print(f"bench_patrol_margin: --margins wants numbers like 0,2, got {a.margins!r}", file=sys.stderr)
         return 2
-    jobs = [(m, i, a.duration) for m in margins for i in range(len(CASES))]
+    jobs = [(m, i, a.duration, a.raw) for m in margins for i in range(len(CASES))]
     results: dict[tuple[float, int], tuple[float, float, float]] = {}
     from tqdm import tqdm
 
@@ -70,7 +71,7 @@ def main() -> int:
         for m, i, share, relays, lam in tqdm(pool.imap_unordered(_run, jobs), total=len(jobs), unit="patrol"):
             results[(m, i)] = (share, relays, lam)
     for m in margins:
-        print(f"\nplanning margin {m:g} dB, {a.duration:g} s per patrol:")
+        print(f"\n{'raw CNN' if a.raw else 'refined ConvAE'}, planning margin {m:g} dB, {a.duration:g} s per patrol:")
         for i, case in enumerate(CASES):
             share, relays, lam = results[(m, i)]
             print(f"  {_label(case):32s} connected {100 * share:5.1f} %  relays {relays:.2f}  min λ2 {lam:.4f}")
