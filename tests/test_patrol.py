@@ -242,6 +242,31 @@ def test_default_planner_patrol_stays_connected(tmp_path: Path, capsys: pytest.C
     out = capsys.readouterr().out
     assert code == 0, out
     assert "connected at 100.0%" in out and "MuJoCo warnings 0" in out
+    if not mode:
+        _check_patrol_recordings(tmp_path / "patrol-5task-5relay-21dBm-convae", duration=120.0)
+
+
+def _check_patrol_recordings(base: Path, duration: float) -> None:
+    """A real patrol's .rrd and .mcap reopen with their own readers, hold every stream, and agree."""
+    from sim.recorders import readback
+    from sim.recorders.rerun_recorder import ENTITY_PATHS
+
+    rrd, mcap = base.with_suffix(".rrd"), base.with_suffix(".mcap")
+    assert readback.verify_rrd(rrd), "rerun rrd verify rejected the patrol's recording"
+    missing = {"/" + e for e in ENTITY_PATHS} - readback.rrd_entity_paths(rrd)
+    assert not missing, f"entities missing from the patrol's rrd: {sorted(missing)}"
+    assert readback.rrd_end_time(rrd) == pytest.approx(duration)
+    summary = readback.mcap_summary(mcap)
+    assert summary["complete"] and summary["end_time_s"] == pytest.approx(duration)
+    assert {"/scene/robots", "/scene/links", "/scene/buildings", "/team/state", "/team/metrics",
+            "/planner/input_image", "/planner/output_image"} <= set(summary["channels"])
+    states = readback.read_team_state(mcap)
+    assert len(states) == round(duration / 0.5) + 1  # every planning tick, t = 0 included
+    assert all(s["connected"] and s["lambda2"] > 5e-4 and s["power_dbm"] == 21.0 for s in states)
+    assert all(np.shape(s["task_xy"]) == (5, 2) and np.shape(s["relay_xy"]) == (5, 2) for s in states)
+    t, lam = readback.rrd_scalars(rrd, "metrics/lambda2")
+    np.testing.assert_allclose(t, [s["t"] for s in states], atol=1e-9)
+    np.testing.assert_allclose(lam, [s["lambda2"] for s in states], rtol=1e-12)  # the two files agree
 
 
 def test_expert_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
