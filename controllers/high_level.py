@@ -4,7 +4,10 @@ The online wrapper of the paper's §V-D (Mox, Kumar & Ribeiro, RA-L 2022): every
 tick (0.5 s of simulated time, 2 Hz) the measured task positions go to the planner (ConvAE
 or expert), the planned relay positions are assigned to the relays that still work
 (Hungarian, `controllers.assignment`), and each assigned relay gets its target as the
-waypoint for the low-level drive controller. Relays left over park where they are.
+waypoint for the low-level drive controller. Relays left over wait: those never used at
+their spots from `start` (`park_xy`), released ones where they stand. `keep_clear` moves
+every point where a relay will stop, targets and waiting spots, to where it blocks nobody
+(the patrol's: off the streets, `sim.world.routes.off_street`).
 
 Failures: a failed relay is never planned for again; the next tick plans with the relays
 that remain. The plan is capped at the available relay count (`max_relays`); when the
@@ -15,7 +18,15 @@ edges as the robots move; the CNN flips between nearby configurations), and a re
 drives off to a far post takes its links with it. A serving relay the new plan leaves out
 therefore *holds* its post, still active, until the new network is up: until the task
 robots and the assigned relays, where they measurably are, reach `release_ratio` of the
-plan's own λ2 (or `hold_timeout` passes). Then it parks where it stands. Measured on the
+plan's own λ2 (or `hold_timeout` passes). Then it waits near where it stands, off the
+street it may stand on (`keep_clear`): task robots on seeded loops ran into relays parked
+on avenues (a 3-robot patrol, seed 13: robots in contact at 729 of 1,801 pose samples), and
+into relays serving posts the planner put on a street (over 600 s, 4 of 17 benchmark
+patrols had contacts at 64-359 pose samples).
+Sending released relays back to the waiting spots by the district's centre instead kept
+them off the streets too, but left 12 of 17 benchmark patrols connected at every tick
+instead of 14 (`benchmarks/bench_patrol_margin.py`): a spare near the last action is more
+often near the next. Measured on the
 Fig. 8 patrol with the shipped, refined ConvAE (180 s): 87.3% of planning ticks connected
 without holding, 98.6% with it. (Sending spare relays rather than serving ones to far
 posts, by an assignment penalty, made it worse.)
@@ -45,11 +56,12 @@ than the robots have (power only rescales distance, so this is a range margin, ~
 2 dB): relays are requested, and kept, while links still have slack, so that a relay in
 transit or a task robot pulling away does not break the network before the next plan is in
 place. The real network is then connected a fortiori (every link rate grows with the power,
-and λ2 with the rates). Measured on 17 patrols of 180 s (seeds 1-17 with 3-8 task robots,
-and Fig. 8; refined ConvAE): at 0 dB 6 of them stayed connected at every planning tick (the
-worst 83.4 %), at 1.5 dB 12, at 2 dB 15 (the other two 99.2 % and 96.7 %; over 600 s 99.4 %
-and 99.0 %), at 2.5 dB 15 again, but the Fig. 8 ring drops to 87.5 %. The 2 dB margin costs
-0.3-0.9 relays per tick on the seeded loops, none on Fig. 8 (4.0 either way).
+and λ2 with the rates). Measured on 17 patrols of 180 s (16 seeded street loops with 3-8 task robots,
+and Fig. 8; refined ConvAE; `benchmarks/bench_patrol_margin.py`): at 0 dB 6 of them stayed
+connected at every planning tick (the worst 81.2 %, Fig. 8 95.0 %), at 1.5 dB 11, at 2 dB 13
+(the others 99.4 %, 98.6 %, 99.7 %, 97.2 %; Fig. 8 100 %), at 2.5 dB 14, but the Fig. 8 ring
+drops to 86.1 %. The 2 dB margin costs 0.3-0.9 relays per tick on the seeded loops, none on
+Fig. 8 (4.0 either way).
 
 Targets are clipped into the drivable box (the district inside the buildings, from the
 world), so that a relay driving straight to a target never meets a building.
@@ -60,7 +72,7 @@ from __future__ import annotations
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -102,6 +114,10 @@ class HighLevelConfig:
     # (A worker process instead of a thread was slower on the Fig. 8 patrol: 16.1-17.9x vs
     # 20.1x over 300 s, the IPC of each plan and its images outweighing the GIL it avoids.)
     pipelined: bool = False
+    # Points where relays will stop `(K, 2)` -> where they block nobody `(K, 2)`, applied to the
+    # targets (after the box) and to where a released relay waits (the world's
+    # `sim.world.routes.off_street` in the patrol); None: as planned / where it stands.
+    keep_clear: Callable[[np.ndarray], np.ndarray] | None = None
     # Plan for a radio this many dB weaker than the robots' (see the module docstring); the
     # planning power never goes below sim.radio.POWER_RANGE_DBM[0], and a plan that needs more
     # relays than there are is made again without the margin.
@@ -152,7 +168,7 @@ class HighLevelController:
         self.active = np.zeros(n_relay, dtype=bool)  # (M,) assigned to a target or holding
         self.holding = np.zeros(n_relay, dtype=bool)  # (M,) subset of active: holding an old post
         self._hold_since = np.zeros(n_relay)  # (M,) s
-        self.goal_xy = np.zeros((n_relay, 2))  # (M, 2) waypoint per relay (meaningful where active)
+        self.goal_xy = np.zeros((n_relay, 2))  # (M, 2) waypoint per relay (meaningful where not failed)
         self._short = 0  # shortfall last reported, to log changes only
         self._prev: tuple[np.ndarray, np.ndarray] | None = None  # last (targets (K, 2), target_relay (K,))
         self._channel = ChannelModel(cfg.power_dbm)
@@ -199,11 +215,14 @@ class HighLevelController:
         return plan, self._targets(plan, n_avail), ms
 
     def _targets(self, plan: PlanLike, n_avail: int) -> np.ndarray:
-        """The plan's relay positions `(K, 2)`, at most `n_avail`, clipped into the target box."""
+        """The plan's relay positions `(K, 2)`, at most `n_avail`, clipped into the target box and
+        moved clear (`keep_clear`)."""
         targets = check_positions(plan.relay_xy, "planner relay_xy")[:n_avail]  # cap, in case
         if self.cfg.target_box is not None:
             x0, x1, y0, y1 = self.cfg.target_box
             targets = np.stack([np.clip(targets[:, 0], x0, x1), np.clip(targets[:, 1], y0, y1)], axis=1)
+        if self.cfg.keep_clear is not None and len(targets):
+            targets = self.cfg.keep_clear(targets)
         return targets
 
     def _new_network_up(self, task_xy: np.ndarray, relay_xy: np.ndarray, targets: np.ndarray,
@@ -240,10 +259,16 @@ class HighLevelController:
                 relay_xy: np.ndarray | None = None) -> TickResult:
         """Update active set and waypoints (holding relays keep their last goal); log changes."""
         hold = self._hold(t, task_xy, relay_xy, targets, target_relay, events)
+        was_active = self.active.copy()
         self.active[:] = hold
         self.active[target_relay] = True
         self.holding = hold
         self.goal_xy[target_relay] = targets
+        if relay_xy is not None:
+            released = was_active & ~self.active & ~self.failed  # (M,) done serving this tick: wait
+            if released.any():
+                here = relay_xy[released]
+                self.goal_xy[released] = here if self.cfg.keep_clear is None else self.cfg.keep_clear(here)
         self._prev = (np.array(targets, dtype=float).reshape(-1, 2), np.array(target_relay))
         needed = int(getattr(plan, "relays_needed", len(targets)))
         short = max(0, needed - int(self.available.sum()))
@@ -261,12 +286,13 @@ class HighLevelController:
         """Tick 0: plan for the initial task team and say where to teleport every relay.
 
         Relays 0..K-1 start on the K planned positions; the others start parked at
-        `park_xy` `(M, 2)`. Returns the tick and the start positions `(M, 2)`.
+        `park_xy` `(M, 2)` and wait there. Returns the tick and the start positions `(M, 2)`.
         """
         plan, targets, ms = self._plan(check_positions(task_xy, "task_xy"))
         avail = np.flatnonzero(self.available)
         target_relay = avail[: len(targets)]
-        start = np.asarray(park_xy, dtype=float).reshape(self.n_relay, 2).copy()
+        start = check_positions(np.asarray(park_xy, dtype=float).reshape(self.n_relay, 2), "park_xy").copy()
+        self.goal_xy[:] = start
         start[target_relay] = targets
         if self._pool is not None:
             self._plan_ahead(task_xy)

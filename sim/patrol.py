@@ -31,7 +31,7 @@ from controllers.high_level import HighLevelConfig, HighLevelController, Planner
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import open_recorders
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, laplacian
-from sim.world.routes import PATROL_SPEED, RouteSet, carrots, due_positions, routes_for
+from sim.world.routes import PATROL_SPEED, RouteSet, carrots, due_positions, off_street, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, PARK_XY, ROBOT_XML, SceneConfig, World, build_world
 
 
@@ -68,7 +68,7 @@ class PatrolConfig:
     # core. Fig. 8 patrol, 120 s: 26.2x real time vs 16.3x planning in line, both 100 % connected.
     pipelined: bool = True
     # Plan for a radio this many dB weaker than the robots' (HighLevelConfig.plan_margin_db): of 17
-    # patrols of 180 s, 6 connected at every tick at 0 dB, 15 at 2 dB (controllers/high_level.py).
+    # patrols of 180 s, 6 connected at every tick at 0 dB, 13 at 2 dB (controllers/high_level.py).
     plan_margin_db: float = 2.0
     weights: Path | None = None  # ConvAE weights; None: the shipped model
     out_dir: Path = Path("recordings")
@@ -198,10 +198,16 @@ def team_links(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.ndarray
     return lam, np.stack([i, j], axis=1).astype(int), a[i, j]
 
 
+PARK_ROW = 8
+"""Relays per row of the waiting grid (rows 4 m apart): 8 fit a lawn with room to spare."""
+
+
 def park_positions(n_relay: int) -> np.ndarray:
-    """Waiting spots `(M, 2)` for relays the first plan does not use: a row 4 m apart at the district's centre."""
+    """Waiting spots `(M, 2)` for relays the first plan does not use: rows of `PARK_ROW`, 4 m apart,
+    growing north-east from `PARK_XY` (a lawn corner by the district's centre, off the streets)."""
     x0, y0 = PARK_XY
-    return np.stack([x0 + 4.0 * (np.arange(n_relay) - (n_relay - 1) / 2), np.full(n_relay, y0)], axis=1)
+    k = np.arange(n_relay)
+    return np.stack([x0 + 4.0 * (k % PARK_ROW), y0 + 4.0 * (k // PARK_ROW)], axis=1)
 
 
 class _PatrolLoop:
@@ -340,7 +346,8 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     planner = planner if planner is not None else make_planner(cfg)
     hl = HighLevelController(planner, cfg.n_relay,
                              HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
-                                             pipelined=cfg.pipelined, plan_margin_db=cfg.plan_margin_db))
+                                             pipelined=cfg.pipelined, plan_margin_db=cfg.plan_margin_db,
+                                             keep_clear=off_street))
     try:
         return _run(cfg, world, hl, t_setup)
     finally:
@@ -379,13 +386,14 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, t_setup: floa
 
 def _drive(world: World, hl: HighLevelController, routes: RouteSet, t: float, cfg: PatrolConfig,
            speed_ref: np.ndarray, standoff: np.ndarray) -> np.ndarray:
-    """Wheel commands `(N + M, 2)`: task robots chase their route carrots, active relays their
-    targets, parked and failed relays brake to a stop. One vectorized `track` call for all."""
+    """Wheel commands `(N + M, 2)`: task robots chase their route carrots, relays their waypoints
+    (active ones their targets, the others the spots where they wait), failed relays brake to a
+    stop. One vectorized `track` call for all."""
     n = world.n_task
     xy, yaw, v = world.state()
     goal = np.vstack([carrots(routes, t, cfg.lookahead), hl.goal_xy])  # (N + M, 2)
     cmd = track(xy, yaw, v, goal, cfg.drive, cfg.ctrl_dt, speed_ref=speed_ref, standoff=standoff)
-    idle = np.concatenate([np.zeros(n, bool), ~hl.active])  # (N + M,)
+    idle = np.concatenate([np.zeros(n, bool), hl.failed])  # (N + M,)
     if not idle.any():
         return cmd.wheel
     return np.where(idle[:, None], brake(v, cfg.drive, cfg.ctrl_dt).wheel, cmd.wheel)

@@ -23,7 +23,8 @@ from controllers.assignment import assign_relays, crossing_pairs, total_travel
 from controllers.high_level import HighLevelConfig, HighLevelController
 from sim import patrol
 from sim.radio import ChannelModel
-from sim.world.routes import GRID, RING, default_routes, due_positions, mst_relay_counts_along, seeded_routes
+from sim.world.routes import (CORNER_RADIUS, CROSSING_CLEAR_M, GRID, KEEP_CLEAR_M, LANE, RING, default_routes,
+                              due_positions, mst_relay_counts_along, off_street, seeded_routes)
 from sim.world.scene import DRIVABLE_BOX
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,6 +60,23 @@ def test_seeded_routes_are_deterministic_and_on_streets() -> None:
         xy, _ = due_positions(a, t)
         to_line = np.min(np.abs(xy[:, :, None] - grid[None, None, :]), axis=2)  # (N, 2) per axis
         assert np.all(to_line.min(axis=1) <= 10.0)  # on some street (half-width 10 m)
+
+
+def test_off_street_keeps_points_out_of_the_lanes_and_the_turns() -> None:
+    rng = np.random.default_rng(7)
+    xy = rng.uniform(-205.0, 205.0, (4000, 2))
+    out = off_street(xy)
+    gap = np.abs(out[:, :, None] - np.array(GRID)).min(axis=2)  # (K, 2) to the nearest centreline per axis
+    assert np.all(gap >= KEEP_CLEAR_M - 1e-9)
+    turning = np.all(np.abs(out[:, :, None] - np.array(GRID)).min(axis=2) < LANE + CORNER_RADIUS, axis=1)
+    assert np.all(gap[turning] >= CROSSING_CLEAR_M - 1e-9)  # near a crossing: clear of both streets
+    on_ring = np.abs(np.abs(xy) - RING) < KEEP_CLEAR_M  # (K, 2) in the ring road's lanes
+    assert np.all(np.abs(out[on_ring]) <= RING - KEEP_CLEAR_M + 1e-9)  # off them onto the district's side
+    far = np.all(np.abs(xy[:, :, None] - np.array(GRID)).min(axis=2) >= CROSSING_CLEAR_M, axis=1)
+    np.testing.assert_array_equal(out[far], xy[far])  # already clear: not moved
+    assert np.abs(out - xy).max() <= (205.0 - RING) + CROSSING_CLEAR_M + 1e-9
+    np.testing.assert_allclose(off_street(np.array([[1.0, -3.0], [190.0, 50.0], [40.0, 2.0]])),
+                               [[10.0, -10.0], [189.0, 50.0], [40.0, 6.0]])
 
 
 def test_routes_are_reordering_invariant() -> None:
@@ -182,6 +200,19 @@ class _Centroid:
         return SimpleNamespace(relay_xy=xy, relays_needed=1, input_image=None, output_image=None)
 
 
+def test_targets_and_released_relays_are_kept_clear() -> None:
+    tasks = np.array([[-50.0, 0.0], [150.0, 0.0]])
+    plans = [np.array([[0.0, 0.0], [100.0, 0.0]]), np.array([[0.0, 0.0]])]
+    park = np.array([[0.0, 40.0], [5.0, 40.0]])
+    cfg = HighLevelConfig(power_dbm=35.0, keep_ratio=0.0, keep_clear=lambda xy: xy + [0.0, 30.0])
+    hl = HighLevelController(_Scripted(plans), 2, cfg)
+    first, start = hl.start(tasks, park)
+    np.testing.assert_allclose(first.target_xy, plans[0] + [0.0, 30.0])  # targets are moved clear too
+    res = hl.tick(0.5, tasks, start)  # relay 1 is not needed any more (35 dBm: the pair links directly)
+    assert not res.relay_active[1] and not res.relay_holding.any()
+    np.testing.assert_allclose(hl.goal_xy[1], start[1] + [0.0, 30.0])
+
+
 def test_pipelined_ticks_act_on_the_plan_from_the_tick_before() -> None:
     """Pipelined: tick k uses the plan started at tick k-1 (from its task positions), planned in
     another thread; a relay failing while a plan is in flight is capped out of it."""
@@ -290,6 +321,16 @@ def test_seeded_patrol_needs_the_planning_margin(tmp_path: Path) -> None:
     planner = patrol.make_planner(cfg)
     assert patrol.run_patrol(cfg, planner=planner).always_connected
     assert not patrol.run_patrol(replace(cfg, plan_margin_db=0.0, name="no-margin"), planner=planner).always_connected
+
+
+def test_parked_relays_keep_out_of_the_task_robots_way(tmp_path: Path) -> None:
+    """Three task robots on seeded loops (seed 13) drive the avenues through the district's centre:
+    relays that parked there (on the crossing at first, later wherever they were released) were
+    run into at 1,002 of 1,801 pose samples. Now they wait on the lawns."""
+    cfg = patrol.PatrolConfig(n_task=3, duration=90.0, seed=13, progress=False, out_dir=tmp_path)
+    res = patrol.run_patrol(cfg)
+    assert res.robot_contacts == 0 and res.always_connected
+    np.testing.assert_array_equal(off_street(patrol.park_positions(12)), patrol.park_positions(12))  # clear
 
 
 @pytest.mark.parametrize("pipelined", [False, True])

@@ -36,6 +36,8 @@ from sim.radio import ChannelModel, check_positions, pairwise_distances
 RING = 195.0  # m, ring road centreline half-size (assets/city/make_city.py)
 GRID = (-195.0, -97.5, 0.0, 97.5, 195.0)  # m, district street and avenue centrelines, both axes
 LANE = 3.0  # m, drive right of the centreline so opposite directions pass
+KEEP_CLEAR_M = LANE + 3.0  # m from a street's centreline where a stopped robot leaves the lanes free
+CROSSING_CLEAR_M = 10.0  # m from both centrelines near a crossing: clear of the turning arcs
 CORNER_RADIUS = 12.0  # m; at 4 m/s the lateral acceleration is 1.3 m/s^2
 PATROL_SPEED = 4.0  # m/s
 SAMPLE_STEP = 0.5  # m between polyline vertices along arcs
@@ -227,3 +229,27 @@ def mst_relay_counts_along(routes: RouteSet, channel: ChannelModel, duration: fl
     """`mst_relay_count` of the due positions every `dt` seconds over `duration`, `(T,)`."""
     times = np.arange(0.0, duration + 1e-9, dt)
     return np.array([mst_relay_count(due_positions(routes, t)[0], channel) for t in times], dtype=int)
+
+
+def off_street(xy: np.ndarray, keep_m: float = KEEP_CLEAR_M, crossing_m: float = CROSSING_CLEAR_M) -> np.ndarray:
+    """The nearest points `(K, 2)` to `xy` `(K, 2)` out of the task robots' way: at least `keep_m`
+    from every district street's centreline (the lanes are `LANE` m either side), and at least
+    `crossing_m` from both centrelines near a crossing, where turning robots cut the corner
+    (`CORNER_RADIUS` arcs).
+
+    A point near an avenue's centreline moves to its nearer side, one near the ring road's to
+    the district's side (outside are buildings), one near a crossing to its nearest corner.
+    Points farther out stay where they are.
+    """
+    out = np.array(check_positions(xy, "xy"), dtype=float).reshape(-1, 2)
+    grid = np.array(GRID)
+    near = np.abs(out[:, :, None] - grid).min(axis=2) < LANE + CORNER_RADIUS  # (K, 2) within a turn's reach
+    at_crossing = near.all(axis=1)  # (K,)
+    for axis in (0, 1):
+        c = out[:, axis]  # (K,) a view: edited in place
+        lim = np.where(at_crossing, crossing_m, keep_m)  # (K,)
+        for g in GRID:
+            inside = np.abs(c - g) < lim
+            side = np.full(len(c), -np.sign(g)) if abs(g) >= RING else np.where(c >= g, 1.0, -1.0)
+            c[inside] = g + side[inside] * lim[inside]
+    return out

@@ -36,10 +36,16 @@ DRIVABLE_BOX = (-205.0, 205.0, -205.0, 205.0)
 """(xmin, xmax, ymin, ymax) m: lawns, avenues and ring road, free of buildings (city.xml
 puts facades at |x| or |y| >= 209). A convex box, so straight drives inside it are clear."""
 
-PARK_XY = (0.0, 0.0)
-"""m: the district's centre, where spare relays wait (closest on the whole to any post a plan
-can ask for, so a spare replaces a failed relay soonest) and robots are attached before
-they are placed."""
+PARK_XY = (14.0, 14.0)
+"""m: the corner of the lawn north-east of the district's centre, where spare relays wait (a
+grid growing north-east from here, `sim.patrol.park_positions`) and robots are attached
+before they are placed. Off every street (the central avenues end 8 m from their
+centrelines): task robots on seeded loops drive the avenues through the centre, and relays
+parked on the crossing itself were hit and pushed around (a 3-robot patrol, seed 13:
+contact at 1,002 of 1,801 pose samples). As near the centre as that allows, so a spare
+reaches any post in the district soon: parking them mid-lawn (48.75, 48.75) instead left 13
+of 17 benchmark patrols connected at every tick instead of 14 (both measured while released
+relays still parked where they stood)."""
 
 
 @dataclass(frozen=True)
