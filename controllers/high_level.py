@@ -61,7 +61,11 @@ and Fig. 8; refined ConvAE; `benchmarks/bench_patrol_margin.py`): at 0 dB 6 of t
 connected at every planning tick (the worst 81.2 %, Fig. 8 95.0 %), at 1.5 dB 11, at 2 dB 13
 (the others 99.4 %, 98.6 %, 99.7 %, 97.2 %; Fig. 8 100 %), at 2.5 dB 14, but the Fig. 8 ring
 drops to 86.1 %. The 2 dB margin costs 0.3-0.9 relays per tick on the seeded loops, none on
-Fig. 8 (4.0 either way).
+Fig. 8 (4.0 either way). It is spent only while it leaves a spare relay: at the start and
+after each failure, if the first plan then made with it needs every working relay, plans
+are made at the robots' own power from then on. Fig. 8 with one relay failing (at 15, 30,
+... 165 s; relay 0 or 2; 22 runs of 180 s): 94.4 % of ticks connected on average, against
+92.1 % planned without the margin throughout and 55.7-79.5 % (4 runs) with it kept on.
 
 Targets are clipped into the drivable box (the district inside the buildings, from the
 world), so that a relay driving straight to a target never meets a building.
@@ -144,17 +148,19 @@ class TickResult:
     events: list[str] = field(default_factory=list)
 
 
-def _timed_plan(planner: Planner, task_xy: np.ndarray, cfg: HighLevelConfig, n_avail: int) -> tuple[PlanLike, float]:
-    """(plan capped at `n_avail` relays, the planner's wall time in ms).
+def _timed_plan(planner: Planner, task_xy: np.ndarray, power_dbm: float, own_dbm: float, n_avail: int
+                ) -> tuple[PlanLike, float, bool]:
+    """(plan capped at `n_avail` relays, the planner's wall time in ms, whether it leaves a spare).
 
-    Planned at `cfg.planning_power_dbm` (with the margin); if that plan needs more relays than
-    there are, planned again at the robots' own power, where fewer may do.
+    Planned at `power_dbm` (with the margin); if that plan needs more relays than there are,
+    planned again at the robots' own power `own_dbm`, where fewer may do.
     """
     t0 = time.perf_counter()
-    plan = planner.plan_detailed(task_xy, power_dbm=cfg.planning_power_dbm, max_relays=n_avail)
-    if getattr(plan, "relays_needed", 0) > n_avail and cfg.planning_power_dbm != cfg.power_dbm:
-        plan = planner.plan_detailed(task_xy, power_dbm=cfg.power_dbm, max_relays=n_avail)
-    return plan, 1e3 * (time.perf_counter() - t0)
+    plan = planner.plan_detailed(task_xy, power_dbm=power_dbm, max_relays=n_avail)
+    need = getattr(plan, "relays_needed", 0)
+    if need > n_avail and power_dbm != own_dbm:
+        plan = planner.plan_detailed(task_xy, power_dbm=own_dbm, max_relays=n_avail)
+    return plan, 1e3 * (time.perf_counter() - t0), need < n_avail
 
 
 class HighLevelController:
@@ -174,6 +180,10 @@ class HighLevelController:
         self._channel = ChannelModel(cfg.power_dbm)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="planner") if cfg.pipelined else None
         self._next: Future | None = None  # the plan in flight (pipelined)
+        self.margin_on = cfg.plan_margin_db > 0  # planning with the margin (see _check_margin)
+        self._check_pending = True  # decide on the margin from the next plan started (start, failures)
+        self._check_next = False  # the plan in flight decides it
+        self._events: list[str] = []  # for the next TickResult
 
     @property
     def available(self) -> np.ndarray:
@@ -187,6 +197,7 @@ class HighLevelController:
         self.failed[relay] = True
         self.active[relay] = False
         self.holding[relay] = False
+        self._check_pending = self.margin_on
         return f"relay {relay} failed"
 
     def close(self) -> None:
@@ -194,24 +205,44 @@ class HighLevelController:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
 
+    @property
+    def planning_power_dbm(self) -> float:
+        """The power plans are made for now: with the margin while it is on."""
+        return self.cfg.planning_power_dbm if self.margin_on else self.cfg.power_dbm
+
+    def _check_margin(self, spare: bool) -> None:
+        """Keep the margin only while it leaves a spare relay (decided at the start and after each
+        failure, from the first plan made then): a margin that takes the last spare leaves
+        nothing to cover transitions (see the module docstring)."""
+        if self.margin_on and not spare:
+            self.margin_on = False
+            self._events.append(f"planning margin off: with it the plan needs all {int(self.available.sum())} "
+                                f"working relays")
+
     def _plan_ahead(self, task_xy: np.ndarray) -> None:
         """Start planning for `task_xy` `(N, 2)` in the background; the next tick uses it."""
-        self._next = self._pool.submit(_timed_plan, self.planner, np.array(task_xy, dtype=float), self.cfg,
-                                       int(self.available.sum()))
+        self._check_next, self._check_pending = self._check_pending, False
+        self._next = self._pool.submit(_timed_plan, self.planner, np.array(task_xy, dtype=float),
+                                       self.planning_power_dbm, self.cfg.power_dbm, int(self.available.sum()))
 
     def _planned(self, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
         """This tick's (plan, targets, ms): computed now, or (pipelined) the one started last tick,
         capped at the relays available now (one may have failed since)."""
         if self._pool is None:
             return self._plan(task_xy)
-        plan, ms = self._next.result()
+        plan, ms, spare = self._next.result()
+        if self._check_next:
+            self._check_margin(spare)
         self._plan_ahead(task_xy)
         return plan, self._targets(plan, int(self.available.sum())), ms
 
     def _plan(self, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
         """Call the planner capped at the available count; return plan, targets (K, 2), ms."""
         n_avail = int(self.available.sum())
-        plan, ms = _timed_plan(self.planner, task_xy, self.cfg, n_avail)
+        check, self._check_pending = self._check_pending, False
+        plan, ms, spare = _timed_plan(self.planner, task_xy, self.planning_power_dbm, self.cfg.power_dbm, n_avail)
+        if check:
+            self._check_margin(spare)
         return plan, self._targets(plan, n_avail), ms
 
     def _targets(self, plan: PlanLike, n_avail: int) -> np.ndarray:
@@ -270,6 +301,8 @@ class HighLevelController:
                 here = relay_xy[released]
                 self.goal_xy[released] = here if self.cfg.keep_clear is None else self.cfg.keep_clear(here)
         self._prev = (np.array(targets, dtype=float).reshape(-1, 2), np.array(target_relay))
+        events += self._events
+        self._events = []
         needed = int(getattr(plan, "relays_needed", len(targets)))
         short = max(0, needed - int(self.available.sum()))
         if short != self._short:

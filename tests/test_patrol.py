@@ -186,6 +186,25 @@ def test_planning_margin_plans_for_a_weaker_radio_and_drops_it_when_short_of_rel
     assert HighLevelConfig(power_dbm=21.0, plan_margin_db=0.0).planning_power_dbm == 21.0
 
 
+@pytest.mark.parametrize("pipelined", [False, True])
+def test_planning_margin_is_dropped_when_a_failure_leaves_no_spare(pipelined: bool) -> None:
+    """4 relays, the 19 dBm plan needs 3: margin on. Relay 1 fails: the 19 dBm plan would need all
+    3 that are left, so from the first plan made after the failure on, plans are made at 21 dBm."""
+    tasks = np.array([[-50.0, 0.0], [150.0, 0.0]])
+    planner = _PowerLog()
+    hl = HighLevelController(planner, 4, HighLevelConfig(power_dbm=21.0, plan_margin_db=2.0, pipelined=pipelined))
+    try:
+        _, start = hl.start(tasks, np.zeros((4, 2)))
+        hl.tick(0.5, tasks, start)
+        assert hl.margin_on and set(planner.powers) == {19.0}
+        hl.fail(1)
+        events = [e for k in range(1, 5) for e in hl.tick(0.5 + 0.5 * k, tasks, start).events]
+        assert not hl.margin_on and any("planning margin off" in e for e in events)
+        assert planner.powers[-1] == 21.0
+    finally:
+        hl.close()
+
+
 class _Centroid:
     """Planner stand-in whose one relay sits at the task team's centroid: shows which positions it saw."""
 
