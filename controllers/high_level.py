@@ -18,18 +18,17 @@ edges as the robots move; the CNN flips between nearby configurations), and a re
 drives off to a far post takes its links with it. A serving relay the new plan leaves out
 therefore *holds* its post, still active, until the new network is up: until the task
 robots and the assigned relays, where they measurably are, reach `release_ratio` of the
-plan's own λ2 (or `hold_timeout` passes). Then it waits near where it stands, off the
-street it may stand on (`keep_clear`): task robots on seeded loops ran into relays parked
-on avenues (a 3-robot patrol, seed 13: robots in contact at 729 of 1,801 pose samples), and
-into relays serving posts the planner put on a street (over 600 s, 4 of 17 benchmark
-patrols had contacts at 64-359 pose samples).
-Sending released relays back to the waiting spots by the district's centre instead kept
-them off the streets too, but left 12 of 17 benchmark patrols connected at every tick
-instead of 14 (`benchmarks/bench_patrol_margin.py`): a spare near the last action is more
-often near the next. Measured on the
-Fig. 8 patrol with the shipped, refined ConvAE (180 s): 87.3% of planning ticks connected
-without holding, 98.6% with it. (Sending spare relays rather than serving ones to far
-posts, by an assignment penalty, made it worse.)
+plan's own λ2 (or `hold_timeout` passes). Measured on the Fig. 8 patrol with the shipped,
+refined ConvAE (180 s): 87.3% of planning ticks connected without holding, 98.6% with it.
+(Sending spare relays rather than serving ones to far posts, by an assignment penalty, made
+it worse.) Then the relay waits near where it stands, off the street it may stand on
+(`keep_clear`): task robots on seeded loops ran into relays parked on avenues (a 3-robot
+patrol, seed 13: robots in contact at 729 of 1,801 pose samples), and into relays serving
+posts the planner put on a street (over 600 s, 4 of 17 benchmark patrols had contacts at
+64-359 pose samples). Sending released relays back to the waiting spots by the district's
+centre instead kept them off the streets too, but left 12 of 17 benchmark patrols
+connected at every tick instead of 14 (`benchmarks/bench_patrol_margin.py`): a spare near
+the last action is more often near the next.
 
 Tried and dropped (measured on the same patrol, refined ConvAE): deferring plan jumps until
 a second plan confirmed them (98.3% vs 98.6% without, i.e. no gain: the CNN's flips between
@@ -115,8 +114,10 @@ class HighLevelConfig:
     # Plan in a background thread, one tick behind: a tick acts on the plan started at the tick
     # before (from the task positions 0.5 s ago) and starts the next one, so the planner's work
     # overlaps the physics instead of stalling it. Deterministic: a tick waits for its plan.
-    # (A worker process instead of a thread was slower on the Fig. 8 patrol: 16.1-17.9x vs
-    # 20.1x over 300 s, the IPC of each plan and its images outweighing the GIL it avoids.)
+    # (A worker process instead of a thread: 16.1-17.9x vs 20.1x over 300 s in an early try;
+    # rebuilt 2026-12-15 with the planner loaded once in the worker, 62.1x / 58.0x vs 57.4x /
+    # 55.2x alternated: within the runs' spread, for a second interpreter and a torch import
+    # at every start. Not adopted.)
     pipelined: bool = False
     # Points where relays will stop `(K, 2)` -> where they block nobody `(K, 2)`, applied to the
     # targets (after the box) and to where a released relay waits (the world's
