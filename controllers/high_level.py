@@ -129,8 +129,8 @@ class HighLevelConfig:
     plan_margin_db: float = 2.0
 
     @property
-    def planning_power_dbm(self) -> float:
-        """The power the planner is asked to plan for."""
+    def margin_power_dbm(self) -> float:
+        """The power plans are made for while the margin is on."""
         return max(self.power_dbm - self.plan_margin_db, POWER_RANGE_DBM[0])
 
 
@@ -209,7 +209,7 @@ class HighLevelController:
     @property
     def planning_power_dbm(self) -> float:
         """The power plans are made for now: with the margin while it is on."""
-        return self.cfg.planning_power_dbm if self.margin_on else self.cfg.power_dbm
+        return self.cfg.margin_power_dbm if self.margin_on else self.cfg.power_dbm
 
     def _check_margin(self, spare: bool) -> None:
         """Keep the margin only while it leaves a spare relay (decided at the start and after each

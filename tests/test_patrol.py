@@ -68,7 +68,7 @@ def test_off_street_keeps_points_out_of_the_lanes_and_the_turns() -> None:
     out = off_street(xy)
     gap = np.abs(out[:, :, None] - np.array(GRID)).min(axis=2)  # (K, 2) to the nearest centreline per axis
     assert np.all(gap >= KEEP_CLEAR_M - 1e-9)
-    turning = np.all(np.abs(out[:, :, None] - np.array(GRID)).min(axis=2) < LANE + CORNER_RADIUS, axis=1)
+    turning = np.all(gap < LANE + CORNER_RADIUS, axis=1)
     assert np.all(gap[turning] >= CROSSING_CLEAR_M - 1e-9)  # near a crossing: clear of both streets
     on_ring = np.abs(np.abs(xy) - RING) < KEEP_CLEAR_M  # (K, 2) in the ring road's lanes
     assert np.all(np.abs(out[on_ring]) <= RING - KEEP_CLEAR_M + 1e-9)  # off them onto the district's side
@@ -182,8 +182,8 @@ def test_planning_margin_plans_for_a_weaker_radio_and_drops_it_when_short_of_rel
     res, _ = HighLevelController(planner, 2, HighLevelConfig(power_dbm=21.0, plan_margin_db=2.0)).start(
         tasks, np.zeros((2, 2)))
     assert planner.powers == [19.0, 21.0] and res.relays_needed == 2
-    assert HighLevelConfig(power_dbm=-29.0, plan_margin_db=2.0).planning_power_dbm == -30.0  # the radio's floor
-    assert HighLevelConfig(power_dbm=21.0, plan_margin_db=0.0).planning_power_dbm == 21.0
+    assert HighLevelConfig(power_dbm=-29.0, plan_margin_db=2.0).margin_power_dbm == -30.0  # the radio's floor
+    assert HighLevelConfig(power_dbm=21.0, plan_margin_db=0.0).margin_power_dbm == 21.0
 
 
 @pytest.mark.parametrize("pipelined", [False, True])

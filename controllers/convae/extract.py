@@ -47,9 +47,8 @@ of the expert).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import correlate1d
@@ -84,7 +83,7 @@ class ExtractConfig:
 @functools.lru_cache(maxsize=8)
 def _gaussian_weights(sigma: float, truncate: float = 4.0) -> np.ndarray:
     """The 1-D kernel `scipy.ndimage.gaussian_filter` correlates with (its radius and normalization;
-    tests/test_extract.py holds `blur` to scipy bit for bit)."""
+    tests/test_convae_pipeline.py holds `blur` to scipy bit for bit)."""
     x = np.arange(-int(truncate * sigma + 0.5), int(truncate * sigma + 0.5) + 1)
     phi = np.exp(-0.5 / (sigma * sigma) * x**2)
     return (phi / phi.sum())[::-1].copy()
