@@ -128,3 +128,29 @@ def brake(v_meas: np.ndarray, cfg: DriveConfig, dt: float) -> DriveCommand:
     v = np.where(np.abs(v_meas) <= step, 0.0, v_meas - np.sign(v_meas) * step)
     omega = np.zeros_like(v)
     return DriveCommand(v=v, omega=omega, wheel=unicycle_to_wheels(v, omega, cfg))
+
+
+def track_velocity(yaw: np.ndarray, v_meas: np.ndarray, vel_xy: np.ndarray, cfg: DriveConfig, dt: float,
+                   max_reverse: float = 2.0) -> DriveCommand:
+    """One control tick that makes each robot move with a planar velocity `vel_xy` `(R, 2)` m/s.
+
+    The unicycle realizes the velocity's projection on its heading, v = u·(cos ψ, sin ψ), and
+    turns toward u's direction; a small demand pointing behind the robot (|u| <= max_reverse)
+    is driven in reverse instead of turning around, so a correction of the motion layer
+    (`controllers.motion`) takes effect at once. Same acceleration and lateral limits as `track`.
+    """
+    speed = np.hypot(vel_xy[:, 0], vel_xy[:, 1])  # (R,)
+    err = wrap_angle(np.arctan2(vel_xy[:, 1], vel_xy[:, 0]) - yaw)  # (R,)
+    reverse = (np.abs(err) > 0.5 * np.pi) & (speed <= max_reverse)
+    err = np.where(reverse, wrap_angle(err + np.pi), err)
+    proj = speed * np.cos(err)  # (R,) >= 0 when |err| <= π/2
+    v_des = np.where(reverse, -proj, np.maximum(proj, 0.0))
+    v_des = np.clip(v_des, -max_reverse, cfg.max_speed)
+    still = speed < 1e-6
+    v_des[still] = 0.0
+    omega = np.clip(cfg.k_heading * err, -cfg.max_yaw_rate, cfg.max_yaw_rate)
+    omega[still] = 0.0
+    step = cfg.max_accel * dt
+    v_cmd = np.minimum(np.maximum(v_des, v_meas - step), v_meas + step)
+    v_cmd, omega = limit_lateral(v_cmd, omega, v_meas, cfg)
+    return DriveCommand(v=v_cmd, omega=omega, wheel=unicycle_to_wheels(v_cmd, omega, cfg))

@@ -2,72 +2,20 @@
 
 The online wrapper of the paper's §V-D (Mox, Kumar & Ribeiro, RA-L 2022): every planning
 tick (0.5 s of simulated time, 2 Hz) the measured task positions go to the planner (ConvAE
-or expert), the planned relay positions are assigned to the relays that still work
-(Hungarian, `controllers.assignment`), and each assigned relay gets its target as the
-waypoint for the low-level drive controller. Relays left over wait: those never used at
-their spots from `start` (`park_xy`), released ones where they stand. `keep_clear` moves
-every point where a relay will stop, targets and waiting spots, to where it blocks nobody
-(the patrol's: off the streets, `sim.world.routes.off_street`).
+or expert), the planned relay positions are assigned to working relays (Hungarian,
+`controllers.assignment`) and become their waypoints. Every working relay is part of the
+network: the ones the plan leaves over are *spares* that shadow the plan's most critical
+relays and back its weakest links (`spare_posts`), so that a failure or a task robot pulling
+away is not a break.
+
+What keeps the moving team connected between plans is the motion layer
+(`controllers.motion`), not this module: waypoints here are where relays should go, the
+connectivity filter decides how fast they may leave what they serve now.
 
 Failures: a failed relay is never planned for again; the next tick plans with the relays
-that remain. The plan is capped at the available relay count (`max_relays`); when the
-planner wanted more (`Plan.relays_needed`) the tick records it.
-
-Make-before-break: plans jump (the minimum spanning tree of a patrolling team changes
-edges as the robots move; the CNN flips between nearby configurations), and a relay that
-drives off to a far post takes its links with it. A serving relay the new plan leaves out
-therefore *holds* its post, still active, until the new network is up: until the task
-robots and the assigned relays, where they measurably are, reach `release_ratio` of the
-plan's own λ2 (or `hold_timeout` passes). Measured on the Fig. 8 patrol with the shipped,
-refined ConvAE (180 s): 87.3% of planning ticks connected without holding, 98.6% with it.
-(Sending spare relays rather than serving ones to far posts, by an assignment penalty, made
-it worse.) Then the relay waits near where it stands, off the street it may stand on
-(`keep_clear`): task robots on seeded loops ran into relays parked on avenues (a 3-robot
-patrol, seed 13: robots in contact at 729 of 1,801 pose samples), and into relays serving
-posts the planner put on a street (over 600 s, 4 of 17 benchmark patrols had contacts at
-64-359 pose samples). Sending released relays back to the waiting spots by the district's
-centre instead kept them off the streets too, but left 12 of 17 benchmark patrols
-connected at every tick instead of 14 (`benchmarks/bench_patrol_margin.py`): a spare near
-the last action is more often near the next.
-
-Tried and dropped (measured on the same patrol, refined ConvAE): deferring plan jumps until
-a second plan confirmed them (98.3% vs 98.6% without, i.e. no gain: the CNN's flips between
-mirror-image configurations last several ticks), and tracking the previous targets by λ2
-ascent over jumps (100%, but the relays then followed our own optimizer rather than the
-planner at ~80% of ticks).
-
-Hysteresis (`keep_ratio`): the previous tick's targets are kept while, at the task robots'
-current positions, they still carry 95% of the new plan's λ2; a new plan is taken only when
-it is clearly better or the old one degrades. With the 3-stage ConvAE shipped 2026-12-13
-the plans flip between near-mirror configurations often enough that the Hungarian
-assignment kept sending relays across the map: 91.7% of 1,201 ticks connected over 600 s
-without hysteresis, 98.75% at 0.9, 100% (min λ2 0.026) at 0.95 (`benchmarks/bench_patrol.py`).
-
-Pipelined planning (`pipelined`, the patrol's default): the planner runs in a background
-thread, and each tick acts on the plan started at the tick before (from the task positions
-0.5 s ago) while it starts the next one, so the CNN's inference overlaps the physics on the
-second core, as a robot runs its planner beside its motion. A tick waits for its plan, so a
-run is as deterministic as one planning in line; a relay that fails while a plan is in
-flight is capped out of it.
-
-Planning margin (`plan_margin_db`): the planner is asked for a radio this many dB weaker
-than the robots have (power only rescales distance, so this is a range margin, ~17 % at
-2 dB): relays are requested, and kept, while links still have slack, so that a relay in
-transit or a task robot pulling away does not break the network before the next plan is in
-place. The real network is then connected a fortiori (every link rate grows with the power,
-and λ2 with the rates). Measured on 17 patrols of 180 s (16 seeded street loops with 3-8 task robots,
-and Fig. 8; refined ConvAE; `benchmarks/bench_patrol_margin.py`): at 0 dB 6 of them stayed
-connected at every planning tick (the worst 81.2 %, Fig. 8 95.0 %), at 1.5 dB 11, at 2 dB 13
-(the others 99.4 %, 98.6 %, 99.7 %, 97.2 %; Fig. 8 100 %), at 2.5 dB 14, but the Fig. 8 ring
-drops to 86.1 %. The 2 dB margin costs 0.3-0.9 relays per tick on the seeded loops, none on
-Fig. 8 (4.0 either way). It is spent only while it leaves a spare relay: at the start and
-after each failure, if the first plan then made with it needs every working relay, plans
-are made at the robots' own power from then on. Fig. 8 with one relay failing (at 15, 30,
-... 165 s; relay 0 or 2; 22 runs of 180 s): 94.4 % of ticks connected on average, against
-92.1 % planned without the margin throughout and 55.7-79.5 % (4 runs) with it kept on.
-
-Targets are clipped into the drivable box (the district inside the buildings, from the
-world), so that a relay driving straight to a target never meets a building.
+that remain. Hysteresis (`keep_ratio`) keeps the previous targets while they are nearly as
+good as the new plan; the planning margin (`plan_margin_db`) plans for a weaker radio while
+that leaves a spare. Why each rule exists, with its measurement: docs/DESIGN.md.
 """
 
 from __future__ import annotations
@@ -80,7 +28,8 @@ from typing import Callable, Protocol
 import numpy as np
 
 from controllers.assignment import assign_relays
-from sim.radio import CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, algebraic_connectivity, check_positions
+from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, adjacency, algebraic_connectivity, check_positions,
+                       mst_edges)
 
 
 class PlanLike(Protocol):
@@ -103,30 +52,21 @@ class Planner(Protocol):
 class HighLevelConfig:
     """Planner settings of the high-level controller."""
 
-    power_dbm: float = 21.0
+    power_dbm: float = 21.0  # the robots' transmit power
     plan_dt: float = 0.5  # s of simulated time between planning ticks (2 Hz, paper §V-D)
-    target_box: tuple[float, float, float, float] | None = None  # (xmin, xmax, ymin, ymax) m
-    release_ratio: float = 0.5  # holding relays are released once the measured new network has this x the plan's λ2
-    hold_timeout: float = 60.0  # s; a released relay holds its post at most this long
-    # Hysteresis: keep the previous tick's targets while, at the task robots' current positions,
-    # they still give this fraction of the new plan's λ2 (0 disables it; see the module docstring).
-    keep_ratio: float = 0.95
-    # Plan in a background thread, one tick behind: a tick acts on the plan started at the tick
-    # before (from the task positions 0.5 s ago) and starts the next one, so the planner's work
-    # overlaps the physics instead of stalling it. Deterministic: a tick waits for its plan.
-    # (A worker process instead of a thread: 16.1-17.9x vs 20.1x over 300 s in an early try;
-    # rebuilt 2026-12-15 with the planner loaded once in the worker, 62.1x / 58.0x vs 57.4x /
-    # 55.2x alternated: within the runs' spread, for a second interpreter and a torch import
-    # at every start. Not adopted.)
-    pipelined: bool = False
-    # Points where relays will stop `(K, 2)` -> where they block nobody `(K, 2)`, applied to the
-    # targets (after the box) and to where a released relay waits (the world's
-    # `sim.world.routes.off_street` in the patrol); None: as planned / where it stands.
+    target_box: tuple[float, float, float, float] | None = None  # (xmin, xmax, ymin, ymax) m waypoints stay in
+    keep_ratio: float = 0.95  # keep the previous targets while they give this share of the new plan's λ2 (0: off)
+    pipelined: bool = False  # plan in a background thread, one tick behind (the tick waits: deterministic)
+    # Points where relays will stop `(K, 2)` -> where they block nobody `(K, 2)` (the patrol's:
+    # `sim.world.routes.off_street`); None: as planned.
     keep_clear: Callable[[np.ndarray], np.ndarray] | None = None
-    # Plan for a radio this many dB weaker than the robots' (see the module docstring); the
-    # planning power never goes below sim.radio.POWER_RANGE_DBM[0], and a plan that needs more
-    # relays than there are is made again without the margin.
-    plan_margin_db: float = 2.0
+    plan_margin_db: float = 2.0  # dB; plan for a weaker radio while that leaves a spare relay
+    shadow_m: float = 4.0  # m from its buddy where a spare relay waits
+    min_sep_m: float = 3.0  # m; spare posts at least this far from each other, the targets and the task robots
+    # Where the task robots will be at time t, `(N, 2)` (the patrol: from their routes); with
+    # `plan_lead_s` > 0 plans are made for t + plan_lead_s instead of for the measured positions.
+    task_forecast: Callable[[float], np.ndarray] | None = None
+    plan_lead_s: float = 0.0  # s
 
     @property
     def margin_power_dbm(self) -> float:
@@ -140,13 +80,107 @@ class TickResult:
 
     target_xy: np.ndarray  # (K, 2) m, after capping and clipping
     target_relay: np.ndarray  # (K,) relay index assigned to each target
-    relay_active: np.ndarray  # (M,) bool, assigned this tick or holding its post
-    relay_holding: np.ndarray  # (M,) bool, released by the plan but holding until it is in place
+    relay_active: np.ndarray  # (M,) bool, working relays (every one is part of the network)
+    spare_xy: np.ndarray  # (S, 2) m, where the spares wait (shadow posts)
+    spare_relay: np.ndarray  # (S,) relay index of each spare
     relays_needed: int  # planner's count before capping
     planner_ms: float
     input_image: np.ndarray | None = None
     output_image: np.ndarray | None = None
     events: list[str] = field(default_factory=list)
+
+
+def removal_lambda2(xy: np.ndarray, candidates: np.ndarray, channel: ChannelModel) -> np.ndarray:
+    """λ2 of the team `xy` `(P, 2)` with each of `candidates` `(C,)` removed in turn, `(C,)`.
+
+    One adjacency, C principal submatrices, one batched eigvalsh.
+    """
+    c = np.asarray(candidates, dtype=int)
+    if len(xy) < 3 or len(c) == 0:
+        return np.zeros(len(c))
+    a = adjacency(xy, channel)  # (P, P)
+    keep = np.ones((len(c), len(xy)), dtype=bool)
+    keep[np.arange(len(c)), c] = False
+    idx = np.nonzero(keep)[1].reshape(len(c), len(xy) - 1)  # (C, P-1)
+    sub = a[idx[:, :, None], idx[:, None, :]]  # (C, P-1, P-1)
+    lap = np.einsum("cij->ci", sub)[:, :, None] * np.eye(len(xy) - 1) - sub
+    return np.linalg.eigvalsh(lap)[:, 1]
+
+
+def spare_posts(task_xy: np.ndarray, target_xy: np.ndarray, n_spare: int, channel: ChannelModel,
+                radius: float, floor: float = 4 * CONNECTED_TOL) -> np.ndarray:
+    """Waiting posts `(S, 2)` for `n_spare` spare relays, so that spares make the planned team
+    (task `(N, 2)` + targets `(K, 2)`) harder to break.
+
+    Up to half of the spares (rounded up) *shadow* critical targets, those without which the
+    planned team's λ2 falls below `floor`, most critical first, `radius` m away: a failure of a
+    shadowed relay leaves a stand-in in range. The others go one by one to the midpoint of the
+    edge of the current team's minimum spanning tree where they raise λ2 most (the longest,
+    weakest links, which a task robot pulling away stretches first).
+    """
+    if n_spare <= 0:
+        return np.zeros((0, 2))
+    task_xy = np.asarray(task_xy, dtype=float).reshape(-1, 2)
+    target_xy = np.asarray(target_xy, dtype=float).reshape(-1, 2)
+    posts: list[np.ndarray] = []
+    if len(target_xy):
+        lam = removal_lambda2(np.vstack([task_xy, target_xy]), len(task_xy) + np.arange(len(target_xy)), channel)
+        critical = np.argsort(lam, kind="stable")[: int(np.sum(lam < floor))]
+        n_shadow = min(len(critical), (n_spare + 1) // 2)
+        ring = np.arange(n_shadow)
+        angle = np.pi / 4 + 2.0 * np.pi * ring / max(n_shadow, 1)
+        posts += list(target_xy[critical[:n_shadow]] + radius * np.stack([np.cos(angle), np.sin(angle)], axis=1))
+    team = np.vstack([task_xy, target_xy, *(p[None] for p in posts)]) if posts else np.vstack([task_xy, target_xy])
+    while len(posts) < n_spare:
+        if len(team) < 2:
+            cand = team + radius
+        else:
+            i, j, _ = mst_edges(team)
+            cand = 0.5 * (team[i] + team[j])  # (C, 2) midpoints of the tree's edges
+            cand = cand + 1e-3 * radius * np.arange(len(cand))[:, None]  # never two posts on one point
+        if len(cand) > 1:
+            stacks = np.concatenate([np.broadcast_to(team, (len(cand),) + team.shape), cand[:, None, :]], axis=1)
+            a = _batch_adjacency(stacks, channel)  # (C, P+1, P+1)
+            lap = np.einsum("cij->ci", a)[:, :, None] * np.eye(a.shape[1]) - a
+            best = int(np.argmax(np.linalg.eigvalsh(lap)[:, 1]))
+        else:
+            best = 0
+        posts.append(cand[best])
+        team = np.vstack([team, cand[best][None]])
+    return np.array(posts).reshape(-1, 2)
+
+
+def separate(xy: np.ndarray, fixed: np.ndarray, min_sep: float, iters: int = 20) -> np.ndarray:
+    """Points `xy` `(S, 2)` nudged apart until no two, and none and a `fixed` `(F, 2)` point, are
+    closer than `min_sep` m (robots are never sent, or teleported, onto one another)."""
+    xy = np.array(xy, dtype=float).reshape(-1, 2)
+    if len(xy) == 0:
+        return xy
+    n_fix = len(fixed)
+    jitter = np.stack([np.cos(np.arange(len(xy)) * 2.4), np.sin(np.arange(len(xy)) * 2.4)], axis=1)
+    for _ in range(iters):
+        allp = np.vstack([np.asarray(fixed, dtype=float).reshape(-1, 2), xy])  # (F + S, 2)
+        d = xy[:, None, :] - allp[None, :, :]  # (S, F + S, 2)
+        dist = np.sqrt(np.einsum("sok,sok->so", d, d))
+        dist[np.arange(len(xy)), n_fix + np.arange(len(xy))] = np.inf
+        close = dist < min_sep
+        if not close.any():
+            break
+        d = np.where((dist < 1e-9)[:, :, None], jitter[:, None, :], d)  # coincident: a fixed direction each
+        safe = np.minimum(dist, 1e9)
+        step = np.where(close, 0.5 * (min_sep - safe) / np.maximum(safe, 1e-9), 0.0)  # (S, F + S)
+        step = np.where(dist < 1e-9, 0.5 * min_sep, step)
+        xy = xy + np.einsum("so,sok->sk", np.where(close, step, 0.0), d)
+    return xy
+
+
+def _batch_adjacency(xy: np.ndarray, channel: ChannelModel) -> np.ndarray:
+    """Adjacency (Eq. 3) of a batch of teams `(C, P, 2)` -> `(C, P, P)`."""
+    d = xy[:, :, None, :] - xy[:, None, :, :]
+    a = channel.rate(np.sqrt(np.einsum("cijk,cijk->cij", d, d)))
+    idx = np.arange(xy.shape[1])
+    a[:, idx, idx] = 0.0
+    return a
 
 
 def _timed_plan(planner: Planner, task_xy: np.ndarray, power_dbm: float, own_dbm: float, n_avail: int
@@ -158,23 +192,20 @@ def _timed_plan(planner: Planner, task_xy: np.ndarray, power_dbm: float, own_dbm
     """
     t0 = time.perf_counter()
     plan = planner.plan_detailed(task_xy, power_dbm=power_dbm, max_relays=n_avail)
-    need = getattr(plan, "relays_needed", 0)
+    need = plan.relays_needed
     if need > n_avail and power_dbm != own_dbm:
         plan = planner.plan_detailed(task_xy, power_dbm=own_dbm, max_relays=n_avail)
     return plan, 1e3 * (time.perf_counter() - t0), need < n_avail
 
 
 class HighLevelController:
-    """Keeps the relay team's state (failed, active, waypoints) between planning ticks."""
+    """Keeps the relay team's state (failed, waypoints, previous plan) between planning ticks."""
 
     def __init__(self, planner: Planner, n_relay: int, cfg: HighLevelConfig = HighLevelConfig()) -> None:
         self.planner = planner
         self.cfg = cfg
         self.n_relay = n_relay
         self.failed = np.zeros(n_relay, dtype=bool)  # (M,)
-        self.active = np.zeros(n_relay, dtype=bool)  # (M,) assigned to a target or holding
-        self.holding = np.zeros(n_relay, dtype=bool)  # (M,) subset of active: holding an old post
-        self._hold_since = np.zeros(n_relay)  # (M,) s
         self.goal_xy = np.zeros((n_relay, 2))  # (M, 2) waypoint per relay (meaningful where not failed)
         self._short = 0  # shortfall last reported, to log changes only
         self._prev: tuple[np.ndarray, np.ndarray] | None = None  # last (targets (K, 2), target_relay (K,))
@@ -191,13 +222,16 @@ class HighLevelController:
         """(M,) bool: relays that have not failed."""
         return ~self.failed
 
+    @property
+    def active(self) -> np.ndarray:
+        """(M,) bool: relays in the network, i.e. every working one."""
+        return ~self.failed
+
     def fail(self, relay: int) -> str:
         """Mark relay `relay` failed: it stops for good and is planned around from the next tick."""
         if not 0 <= relay < self.n_relay:
             raise ValueError(f"relay {relay} does not exist (have {self.n_relay})")
         self.failed[relay] = True
-        self.active[relay] = False
-        self.holding[relay] = False
         self._check_pending = self.margin_on
         return f"relay {relay} failed"
 
@@ -213,136 +247,114 @@ class HighLevelController:
 
     def _check_margin(self, spare: bool) -> None:
         """Keep the margin only while it leaves a spare relay (decided at the start and after each
-        failure, from the first plan made then): a margin that takes the last spare leaves
-        nothing to cover transitions (see the module docstring)."""
+        failure, from the first plan made then)."""
         if self.margin_on and not spare:
             self.margin_on = False
             self._events.append(f"planning margin off: with it the plan needs all {int(self.available.sum())} "
                                 f"working relays")
 
-    def _plan_ahead(self, task_xy: np.ndarray) -> None:
-        """Start planning for `task_xy` `(N, 2)` in the background; the next tick uses it."""
+    def _plan_input(self, t: float, task_xy: np.ndarray) -> np.ndarray:
+        """The task positions `(N, 2)` to plan for: measured, or forecast `plan_lead_s` ahead."""
+        if self.cfg.task_forecast is None or self.cfg.plan_lead_s <= 0:
+            return np.array(task_xy, dtype=float)
+        return check_positions(self.cfg.task_forecast(t + self.cfg.plan_lead_s), "task forecast")
+
+    def _plan_ahead(self, t: float, task_xy: np.ndarray) -> None:
+        """Start planning for the team at `t` in the background; the next tick uses it."""
         self._check_next, self._check_pending = self._check_pending, False
-        self._next = self._pool.submit(_timed_plan, self.planner, np.array(task_xy, dtype=float),
+        self._next = self._pool.submit(_timed_plan, self.planner, self._plan_input(t, task_xy),
                                        self.planning_power_dbm, self.cfg.power_dbm, int(self.available.sum()))
 
-    def _planned(self, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
+    def _planned(self, t: float, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
         """This tick's (plan, targets, ms): computed now, or (pipelined) the one started last tick,
         capped at the relays available now (one may have failed since)."""
         if self._pool is None:
-            return self._plan(task_xy)
+            return self._plan(t, task_xy)
         plan, ms, spare = self._next.result()
         if self._check_next:
             self._check_margin(spare)
-        self._plan_ahead(task_xy)
+        self._plan_ahead(t, task_xy)
         return plan, self._targets(plan, int(self.available.sum())), ms
 
-    def _plan(self, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
+    def _plan(self, t: float, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
         """Call the planner capped at the available count; return plan, targets (K, 2), ms."""
         n_avail = int(self.available.sum())
         check, self._check_pending = self._check_pending, False
-        plan, ms, spare = _timed_plan(self.planner, task_xy, self.planning_power_dbm, self.cfg.power_dbm, n_avail)
+        plan, ms, spare = _timed_plan(self.planner, self._plan_input(t, task_xy), self.planning_power_dbm,
+                                      self.cfg.power_dbm, n_avail)
         if check:
             self._check_margin(spare)
         return plan, self._targets(plan, n_avail), ms
 
-    def _targets(self, plan: PlanLike, n_avail: int) -> np.ndarray:
-        """The plan's relay positions `(K, 2)`, at most `n_avail`, clipped into the target box and
-        moved clear (`keep_clear`)."""
-        targets = check_positions(plan.relay_xy, "planner relay_xy")[:n_avail]  # cap, in case
+    def _clear(self, xy: np.ndarray) -> np.ndarray:
+        """Points `(K, 2)` clipped into the target box and moved clear (`keep_clear`)."""
         if self.cfg.target_box is not None:
             x0, x1, y0, y1 = self.cfg.target_box
-            targets = np.stack([np.clip(targets[:, 0], x0, x1), np.clip(targets[:, 1], y0, y1)], axis=1)
-        if self.cfg.keep_clear is not None and len(targets):
-            targets = self.cfg.keep_clear(targets)
-        return targets
+            xy = np.stack([np.clip(xy[:, 0], x0, x1), np.clip(xy[:, 1], y0, y1)], axis=1)
+        if self.cfg.keep_clear is not None and len(xy):
+            xy = self.cfg.keep_clear(xy)
+        return xy
 
-    def _new_network_up(self, task_xy: np.ndarray, relay_xy: np.ndarray, targets: np.ndarray,
-                        target_relay: np.ndarray) -> bool:
-        """True when task robots + assigned relays, as measured, carry release_ratio of the plan's λ2."""
-        if len(task_xy) + len(targets) < 2:
-            return True
-        lam_plan = algebraic_connectivity(np.vstack([task_xy, targets]), self._channel)
-        lam_now = algebraic_connectivity(np.vstack([task_xy, relay_xy[target_relay]]), self._channel)
-        return lam_now > CONNECTED_TOL and lam_now >= self.cfg.release_ratio * lam_plan
+    def _targets(self, plan: PlanLike, n_avail: int) -> np.ndarray:
+        """The plan's relay positions `(K, 2)`, at most `n_avail`, clipped and moved clear."""
+        return self._clear(check_positions(plan.relay_xy, "planner relay_xy")[:n_avail])
 
-    def _hold(self, t: float, task_xy: np.ndarray | None, relay_xy: np.ndarray | None, targets: np.ndarray,
-              target_relay: np.ndarray, events: list[str]) -> np.ndarray:
-        """Relays `(M,)` bool that keep their old post this tick (make-before-break)."""
-        assigned = np.zeros(self.n_relay, dtype=bool)
-        assigned[target_relay] = True
-        released = self.active & ~assigned & ~self.failed
-        fresh = released & ~self.holding
-        self._hold_since[fresh] = t
-        if relay_xy is None or task_xy is None or not released.any():
-            return np.zeros(self.n_relay, dtype=bool)
-        settled = self._new_network_up(task_xy, relay_xy, targets, target_relay)
-        hold = released & (not settled) & (t - self._hold_since < self.cfg.hold_timeout)  # (M,) bool
-        if fresh.any() and hold[fresh].any():
-            events.append(f"relays {np.flatnonzero(fresh & hold).tolist()} hold their posts until the new plan is in place")
-        done = released & ~hold
-        if done.any() and self.holding[done].any():
-            why = "new plan in place" if settled else f"held {self.cfg.hold_timeout:g} s"
-            events.append(f"relays {np.flatnonzero(done & self.holding).tolist()} released ({why})")
-        return hold
+    def _spares(self, task_xy: np.ndarray, targets: np.ndarray, target_relay: np.ndarray,
+                relay_xy: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(posts `(S, 2)`, relay index `(S,)`) for the working relays no target took."""
+        free = self.available.copy()
+        free[target_relay] = False
+        spare = np.flatnonzero(free)
+        posts = self._clear(spare_posts(task_xy, targets, len(spare), self._channel, self.cfg.shadow_m))
+        posts = separate(posts, np.vstack([targets, task_xy]), self.cfg.min_sep_m)
+        if relay_xy is None or len(spare) == 0:
+            return posts, spare
+        order = assign_relays(relay_xy, free, posts)  # (S,) relay per post, least total travel
+        return posts, order
 
-    def _finish(self, plan: PlanLike, targets: np.ndarray, target_relay: np.ndarray, ms: float,
-                events: list[str], t: float = 0.0, task_xy: np.ndarray | None = None,
-                relay_xy: np.ndarray | None = None) -> TickResult:
-        """Update active set and waypoints (holding relays keep their last goal); log changes."""
-        hold = self._hold(t, task_xy, relay_xy, targets, target_relay, events)
-        was_active = self.active.copy()
-        self.active[:] = hold
-        self.active[target_relay] = True
-        self.holding = hold
+    def _finish(self, plan: PlanLike, task_xy: np.ndarray, targets: np.ndarray, target_relay: np.ndarray,
+                ms: float, relay_xy: np.ndarray | None = None) -> TickResult:
+        """Set every working relay's waypoint (targets, then shadow posts); log changes."""
+        posts, spare_relay = self._spares(task_xy, targets, target_relay, relay_xy)
         self.goal_xy[target_relay] = targets
-        if relay_xy is not None:
-            released = was_active & ~self.active & ~self.failed  # (M,) done serving this tick: wait
-            if released.any():
-                here = relay_xy[released]
-                self.goal_xy[released] = here if self.cfg.keep_clear is None else self.cfg.keep_clear(here)
+        self.goal_xy[spare_relay] = posts
         self._prev = (np.array(targets, dtype=float).reshape(-1, 2), np.array(target_relay))
-        events += self._events
-        self._events = []
-        needed = int(getattr(plan, "relays_needed", len(targets)))
+        events, self._events = self._events, []
+        needed = int(plan.relays_needed)
         short = max(0, needed - int(self.available.sum()))
         if short != self._short:
             events.append(f"planner needs {needed} relays, {int(self.available.sum())} available"
                           if short else f"plan fits the {int(self.available.sum())} available relays again")
             self._short = short
         return TickResult(target_xy=targets, target_relay=target_relay, relay_active=self.active.copy(),
-                          relay_holding=self.holding.copy(),
-                          relays_needed=needed, planner_ms=ms,
-                          input_image=getattr(plan, "input_image", None),
-                          output_image=getattr(plan, "output_image", None), events=events)
+                          spare_xy=posts, spare_relay=spare_relay, relays_needed=needed, planner_ms=ms,
+                          input_image=plan.input_image, output_image=plan.output_image, events=events)
 
-    def start(self, task_xy: np.ndarray, park_xy: np.ndarray) -> tuple[TickResult, np.ndarray]:
+    def start(self, task_xy: np.ndarray) -> tuple[TickResult, np.ndarray]:
         """Tick 0: plan for the initial task team and say where to teleport every relay.
 
-        Relays 0..K-1 start on the K planned positions; the others start parked at
-        `park_xy` `(M, 2)` and wait there. Returns the tick and the start positions `(M, 2)`.
+        Relays 0..K-1 start on the K planned positions, the others on their shadow posts.
+        Returns the tick and the start positions `(M, 2)`.
         """
-        plan, targets, ms = self._plan(check_positions(task_xy, "task_xy"))
-        avail = np.flatnonzero(self.available)
-        target_relay = avail[: len(targets)]
-        start = check_positions(np.asarray(park_xy, dtype=float).reshape(self.n_relay, 2), "park_xy").copy()
-        self.goal_xy[:] = start
-        start[target_relay] = targets
+        task_xy = check_positions(task_xy, "task_xy")
+        plan, targets, ms = self._plan(0.0, task_xy)
+        target_relay = np.flatnonzero(self.available)[: len(targets)]
+        res = self._finish(plan, task_xy, targets, target_relay, ms)
         if self._pool is not None:
-            self._plan_ahead(task_xy)
-        return self._finish(plan, targets, target_relay, ms, []), start
+            self._plan_ahead(0.0, task_xy)
+        return res, self.goal_xy.copy()
 
     def tick(self, t: float, task_xy: np.ndarray, relay_xy: np.ndarray) -> TickResult:
         """A planning tick at time t (s) from measured task `(N, 2)` and relay `(M, 2)` positions."""
         task_xy = check_positions(task_xy, "task_xy")
-        plan, targets, ms = self._planned(task_xy)
+        plan, targets, ms = self._planned(t, task_xy)
         relay_xy = check_positions(relay_xy, "relay_xy")
         kept = self._keep_previous(task_xy, targets)
         if kept is not None:
             targets, target_relay = kept
         else:
             target_relay = assign_relays(relay_xy, self.available, targets)
-        return self._finish(plan, targets, target_relay, ms, [], t, task_xy, relay_xy)
+        return self._finish(plan, task_xy, targets, target_relay, ms, relay_xy)
 
     def _keep_previous(self, task_xy: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The previous (targets, target_relay) if they are still nearly as good as the new plan, else None."""

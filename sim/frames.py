@@ -29,7 +29,10 @@ class PoseFrame:
     task_yaw: np.ndarray  # (N,)
     relay_xy: np.ndarray  # (M, 2)
     relay_yaw: np.ndarray  # (M,)
-    relay_active: np.ndarray  # (M,) bool: False once a relay failed or is parked
+    relay_active: np.ndarray  # (M,) bool: working relays (False once a relay failed)
+    lambda2: float = float("nan")  # λ2 of task + active relays at t (nan: not measured)
+    feasible: bool = True  # the working relays can connect the task team at all (task MST count)
+    power_dbm: float = float("nan")
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,12 @@ Three rates, as in mujoco_playground: physics every `sim_dt`, drive control ever
 Data flows one way: world (measured state) → planner → controllers → world (wheel
 commands); recorders only watch.
 
-Exit status: 0 success; 1 `--assert-connected` saw λ2 <= 5e-4 at a planning tick;
-2 bad input (one line on stderr).
+Between plans the motion layer (`controllers.motion`) filters the relays' velocities at
+every control step so that the actual team stays connected while it moves; λ2 of the team
+is measured at every control step and recorded (`/team/poses`).
+
+Exit status: 0 success; 1 `--assert-connected` saw λ2 <= 5e-4 at a control step where the
+working relays could connect the team; 2 bad input (one line on stderr).
 """
 
 from __future__ import annotations
@@ -26,13 +30,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from controllers.drive import DriveConfig, brake, track
+from controllers.drive import DriveConfig, brake, track, track_velocity
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
+from controllers.motion import MotionConfig, clearance_velocity, filter_velocities, nominal_velocity
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import open_recorders
-from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, laplacian
+from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, laplacian, mst_relays
 from sim.world.routes import PATROL_SPEED, RouteSet, carrots, due_positions, off_street, routes_for
-from sim.world.scene import CITY_XML, DRIVABLE_BOX, PARK_XY, ROBOT_XML, SceneConfig, World, build_world
+from sim.world.scene import CITY_XML, DRIVABLE_BOX, ROBOT_XML, SceneConfig, World, build_world
 
 
 MAX_EVENT_LINES = 12
@@ -54,22 +59,12 @@ class PatrolConfig:
     seed: int | None = None  # None: the Fig. 8 ring-road patrol; K: seeded street loops
     planner: str = "convae"  # "convae" | "expert"
     raw: bool = False  # ConvAE without the refinement step
-    # L-BFGS iterations of the refinement per tick (ConvAEPlanner.refine_iters). Fig. 8 patrol,
-    # 600 s (benchmarks/bench_patrol.py): 30 keep every tick connected; 20 and 15 plan ~15% faster
-    # but leave pruned, marginal networks that the lagging relays lose at 4% of ticks.
-    refine_iters: int = 30
-    # ConvAEPlanner.ascent. Fig. 8 patrol, 600 s, shipped weights (refine then still at the 0.5 dB
-    # margin), one machine state: "always" 24.4 ms of planning per tick, min λ2 0.041; "repair"
-    # (climb λ2 only from CNN proposals that needed relays added; connected ones are only pruned)
-    # 14.7 ms, min λ2 0.019; both 100% connected.
-    refine_ascent: str = "repair"
-    # Plan in a background thread one tick (0.5 s) behind (HighLevelConfig.pipelined), as a robot
-    # runs its planner beside its motion: the CNN's inference overlaps the physics on the second
-    # core. Fig. 8 patrol, 120 s: 26.2x real time vs 16.3x planning in line, both 100 % connected.
-    pipelined: bool = True
-    # Plan for a radio this many dB weaker than the robots' (HighLevelConfig.plan_margin_db): of 17
-    # patrols of 180 s, 6 connected at every tick at 0 dB, 13 at 2 dB (controllers/high_level.py).
-    plan_margin_db: float = 2.0
+    refine_iters: int = 30  # L-BFGS iterations of the ConvAE's refinement per tick (ConvAEPlanner.refine_iters)
+    refine_ascent: str = "repair"  # ConvAEPlanner.ascent: "repair" (climb λ2 only after adding relays) | "always"
+    pipelined: bool = True  # plan in a background thread one tick behind (HighLevelConfig.pipelined)
+    plan_margin_db: float = 2.0  # dB; plan for a weaker radio while that leaves a spare (HighLevelConfig)
+    plan_lead_s: float = 3.0  # s; plan for where the task robots will be this much later (their routes)
+    motion: MotionConfig = MotionConfig()  # the connectivity filter between plan and wheels
     weights: Path | None = None  # ConvAE weights; None: the shipped model
     out_dir: Path = Path("recordings")
     name: str | None = None  # recording base name; default from the settings
@@ -93,7 +88,8 @@ class PatrolConfig:
             return self.name
         planner = self.planner + ("-raw" if self.raw and self.planner == "convae" else "")
         seed = "" if self.seed is None else f"-seed{self.seed}"
-        return f"patrol-{self.n_task}task-{self.n_relay}relay-{self.power_dbm:g}dBm-{planner}{seed}"
+        fails = "".join(f"-fail{r}at{t:g}s" for r, t in self.failures)
+        return f"patrol-{self.n_task}task-{self.n_relay}relay-{self.power_dbm:g}dBm-{planner}{seed}{fails}"
 
 
 @dataclass
@@ -120,6 +116,10 @@ class PatrolResult:
     config: PatrolConfig
     times: np.ndarray  # (T,) planning tick times, s
     lambda2: np.ndarray  # (T,) measured λ2 at each tick
+    ctrl_times: np.ndarray  # (C,) control step times, s
+    ctrl_lambda2: np.ndarray  # (C,) λ2 of task + working relays at every control step
+    ctrl_feasible: np.ndarray  # (C,) bool: the working relays could connect the task team (MST count)
+    relay_distance: float  # m driven by all relays together
     relays_in_use: np.ndarray  # (T,) K
     relays_needed: np.ndarray  # (T,) the planner's count before capping
     relays_available: np.ndarray  # (T,) working relays at each tick
@@ -142,8 +142,24 @@ class PatrolResult:
 
     @property
     def always_connected(self) -> bool:
-        """True when every planning tick was connected."""
-        return bool(np.all(self.lambda2 > CONNECTED_TOL))
+        """True when every feasible control step was connected."""
+        return not len(self.breaks)
+
+    @property
+    def breaks(self) -> np.ndarray:
+        """Times (s) of feasible control steps with λ2 <= 5e-4, `(B,)`."""
+        return self.ctrl_times[self.ctrl_feasible & (self.ctrl_lambda2 <= CONNECTED_TOL)]
+
+    @property
+    def feasible_connected_share(self) -> float:
+        """Fraction of feasible control steps with λ2 > 5e-4 (1.0 if none was feasible)."""
+        ok = self.ctrl_feasible
+        return float(np.mean(self.ctrl_lambda2[ok] > CONNECTED_TOL)) if ok.any() else 1.0
+
+    @property
+    def infeasible_share(self) -> float:
+        """Fraction of control steps at which the working relays could not connect the team by any placement."""
+        return float(np.mean(~self.ctrl_feasible)) if len(self.ctrl_feasible) else 0.0
 
     @property
     def real_time_factor(self) -> float:
@@ -198,16 +214,20 @@ def team_links(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.ndarray
     return lam, np.stack([i, j], axis=1).astype(int), a[i, j]
 
 
-PARK_ROW = 8
-"""Relays per row of the waiting grid (rows 4 m apart): 8 fit a lawn with room to spare."""
+def can_connect(task_xy: np.ndarray, n_relay: int, channel: ChannelModel) -> bool:
+    """Whether `n_relay` relays can connect the task team `(N, 2)`: the relays that split every
+    edge of its minimum spanning tree into hops shorter than d_c are no more than `n_relay`.
+
+    The MST count is what the patrol calls feasible; a Steiner placement may need fewer.
+    """
+    return mst_relays(task_xy, channel.cutoff_distance) <= n_relay
 
 
-def park_positions(n_relay: int) -> np.ndarray:
-    """Waiting spots `(M, 2)` for relays the first plan does not use: rows of `PARK_ROW`, 4 m apart,
-    growing north-east from `PARK_XY` (a lawn corner by the district's centre, off the streets)."""
-    x0, y0 = PARK_XY
-    k = np.arange(n_relay)
-    return np.stack([x0 + 4.0 * (k % PARK_ROW), y0 + 4.0 * (k // PARK_ROW)], axis=1)
+def task_velocity(routes: RouteSet, t: float) -> np.ndarray:
+    """Velocities `(N, 2)` m/s the task robots' routes prescribe at time t (the filter's feed-forward)."""
+    s = routes.due_arc(t)
+    h = routes.heading_at(s)
+    return routes.speed[:, None] * np.stack([np.cos(h), np.sin(h)], axis=1)
 
 
 class _PatrolLoop:
@@ -222,8 +242,6 @@ class _PatrolLoop:
         self.channel = ChannelModel(cfg.power_dbm)
         n, m = cfg.n_task, cfg.n_relay
         self.per_ctrl = _ratio(cfg.ctrl_dt, cfg.sim_dt, "ctrl_dt")
-        self.speed_ref = np.concatenate([np.full(n, cfg.task_speed), np.zeros(m)])  # (N + M,) relays: fixed goals
-        self.standoff = np.concatenate([np.full(n, cfg.lookahead), np.zeros(m)])  # (N + M,)
         self.timing = Timing()
         self.ticks: list[float] = []
         self.lam: list[float] = []
@@ -238,6 +256,11 @@ class _PatrolLoop:
         self.hits = [0, 0]  # record ticks with robot-robot / robot-building contact
         self.max_lat = 0.0  # m/s^2
         self.first: TickResult | None = None
+        self.ctrl_t: list[float] = []
+        self.ctrl_lam: list[float] = []
+        self.ctrl_ok: list[bool] = []
+        self.driven = 0.0  # m, all relays
+        self._last_relay_xy: np.ndarray | None = None
 
     def start(self) -> None:
         """t = 0: task robots on their routes, first plan, relays teleported onto it."""
@@ -245,7 +268,7 @@ class _PatrolLoop:
         xy0, yaw0 = due_positions(self.routes, 0.0)
         self.world.set_poses(xy0, yaw0, robots=np.arange(n))
         t0 = time.perf_counter()
-        self.first, relay_start = self.hl.start(self.world.task_xy(), park_positions(m))
+        self.first, relay_start = self.hl.start(self.world.task_xy())
         self.timing.planning += time.perf_counter() - t0
         self.world.set_poses(relay_start, np.zeros(m), robots=n + np.arange(m))
 
@@ -290,6 +313,22 @@ class _PatrolLoop:
         rec.log_plan(frame)
         self.timing.recording += time.perf_counter() - tr
 
+    def measure(self, t: float) -> None:
+        """λ2 of task + working relays and whether they can connect at all, at a control step."""
+        tc = time.perf_counter()
+        n, xy = self.cfg.n_task, self.world.xy()
+        working = self.hl.active
+        team = np.vstack([xy[:n], xy[n:][working]])
+        lam = float(np.linalg.eigvalsh(laplacian(adjacency(team, self.channel)))[1]) if len(team) > 1 else 1.0
+        self.ctrl_t.append(t)
+        self.ctrl_lam.append(lam)
+        self.ctrl_ok.append(can_connect(xy[:n], int(working.sum()), self.channel))
+        if self._last_relay_xy is not None:
+            d = xy[n:] - self._last_relay_xy
+            self.driven += float(np.sum(np.hypot(d[:, 0], d[:, 1])))
+        self._last_relay_xy = xy[n:].copy()
+        self.timing.control += time.perf_counter() - tc
+
     def record_tick(self, t: float, rec: Any) -> None:
         """Log every robot's pose; keep trajectories and safety counters for the summary."""
         n, w = self.cfg.n_task, self.world
@@ -306,14 +345,14 @@ class _PatrolLoop:
         self.timing.control += time.perf_counter() - tc
         tr = time.perf_counter()
         rec.log_poses(PoseFrame(t=t, task_xy=xy[:n], task_yaw=yaw[:n], relay_xy=xy[n:], relay_yaw=yaw[n:],
-                                relay_active=self.hl.active.copy()))
+                                relay_active=self.hl.active.copy(), lambda2=self.ctrl_lam[-1],
+                                feasible=self.ctrl_ok[-1], power_dbm=self.cfg.power_dbm))
         self.timing.recording += time.perf_counter() - tr
 
     def control_step(self, t: float) -> None:
         """Drive commands for every robot, then physics until the next control tick."""
         tc = time.perf_counter()
-        self.world.set_wheel_speeds(_drive(self.world, self.hl, self.routes, t, self.cfg, self.speed_ref,
-                                           self.standoff))
+        self.world.set_wheel_speeds(_drive(self.world, self.hl, self.routes, t, self.cfg, self.channel))
         tp = time.perf_counter()
         self.timing.control += tp - tc
         self.world.step(self.per_ctrl)
@@ -324,9 +363,12 @@ class _PatrolLoop:
         n, m = self.cfg.n_task, self.cfg.n_relay
         return PatrolResult(
             config=self.cfg, times=np.array(self.ticks), lambda2=np.array(self.lam),
+            ctrl_times=np.array(self.ctrl_t), ctrl_lambda2=np.array(self.ctrl_lam),
+            ctrl_feasible=np.array(self.ctrl_ok, dtype=bool), relay_distance=self.driven,
             relays_in_use=np.array(self.in_use), relays_needed=np.array(self.needed),
             relays_available=np.array(self.available),
-            task_xy=np.array(self.task_rec).reshape(-1, n, 2), relay_xy=np.array(self.relay_rec).reshape(-1, m, 2),
+            task_xy=np.array(self.task_rec).reshape(len(self.task_rec), n, 2),
+            relay_xy=np.array(self.relay_rec).reshape(len(self.relay_rec), m, 2),
             timing=self.timing, wall=wall, paths=paths, events=self.events, warnings=self.world.warnings(),
             min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1],
             max_lateral=self.max_lat)
@@ -344,33 +386,38 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     except (FileNotFoundError, ValueError) as exc:
         raise InputError(str(exc)) from None
     planner = planner if planner is not None else make_planner(cfg)
+    routes = routes_for(cfg.n_task, cfg.seed, cfg.task_speed)
     hl = HighLevelController(planner, cfg.n_relay,
                              HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
                                              pipelined=cfg.pipelined, plan_margin_db=cfg.plan_margin_db,
-                                             keep_clear=off_street))
+                                             keep_clear=off_street, plan_lead_s=cfg.plan_lead_s,
+                                             task_forecast=lambda t: due_positions(routes, t)[0]))
     try:
-        return _run(cfg, world, hl, t_setup)
+        return _run(cfg, world, hl, routes, t_setup)
     finally:
         hl.close()
 
 
-def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, t_setup: float) -> PatrolResult:
+def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, routes: RouteSet, t_setup: float) -> PatrolResult:
     """The simulation loop of `run_patrol`: one control tick at a time, planning and recording at their rates."""
     per_plan = _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
     per_record = _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
     n_ctrl = int(math.ceil(cfg.duration / cfg.ctrl_dt - 1e-9))
-    loop = _PatrolLoop(cfg, world, hl, routes_for(cfg.n_task, cfg.seed, cfg.task_speed))
+    loop = _PatrolLoop(cfg, world, hl, routes)
     loop.start()
     failures = sorted((round(t / cfg.ctrl_dt), r) for r, t in cfg.failures)  # (control tick, relay)
     progress = _progress(cfg)
     with open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=cfg.n_task,
                         n_relay=cfg.n_relay) as rec:
+        rec.log_event(0.0, f"patrol start: {cfg.n_task} task + {cfg.n_relay} relay robots, {cfg.power_dbm:g} dBm, "
+                           f"planner {cfg.planner}, filter {'on' if cfg.motion.enabled else 'off'}")
         loop.timing.setup = time.perf_counter() - t_setup
         wall0 = time.perf_counter()
         for k in range(n_ctrl + 1):
             t = k * cfg.ctrl_dt
             while failures and failures[0][0] <= k:
                 loop.fail(t, failures.pop(0)[1], rec)
+            loop.measure(t)
             if k % per_plan == 0:
                 loop.plan_tick(t, rec)
                 progress.update(cfg.plan_dt if k > 0 else 0.0)
@@ -385,18 +432,28 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, t_setup: floa
 
 
 def _drive(world: World, hl: HighLevelController, routes: RouteSet, t: float, cfg: PatrolConfig,
-           speed_ref: np.ndarray, standoff: np.ndarray) -> np.ndarray:
-    """Wheel commands `(N + M, 2)`: task robots chase their route carrots, relays their waypoints
-    (active ones their targets, the others the spots where they wait), failed relays brake to a
-    stop. One vectorized `track` call for all."""
+           channel: ChannelModel) -> np.ndarray:
+    """Wheel commands `(N + M, 2)`: task robots chase their route carrots; working relays drive the
+    velocities the connectivity filter lets through toward their waypoints; failed relays brake."""
     n = world.n_task
     xy, yaw, v = world.state()
-    goal = np.vstack([carrots(routes, t, cfg.lookahead), hl.goal_xy])  # (N + M, 2)
-    cmd = track(xy, yaw, v, goal, cfg.drive, cfg.ctrl_dt, speed_ref=speed_ref, standoff=standoff)
-    idle = np.concatenate([np.zeros(n, bool), hl.failed])  # (N + M,)
-    if not idle.any():
-        return cmd.wheel
-    return np.where(idle[:, None], brake(v, cfg.drive, cfg.ctrl_dt).wheel, cmd.wheel)
+    wheel = np.empty((world.n_robots, 2))
+    speed_ref = np.full(n, cfg.task_speed)
+    wheel[:n] = track(xy[:n], yaw[:n], v[:n], carrots(routes, t, cfg.lookahead), cfg.drive, cfg.ctrl_dt,
+                      speed_ref=speed_ref, standoff=np.full(n, cfg.lookahead)).wheel
+    working = hl.active  # (M,)
+    relays = n + np.flatnonzero(working)
+    if len(relays):
+        u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], cfg.motion)
+        u_nom += clearance_velocity(xy[relays], xy[:n], cfg.motion)
+        heading = np.stack([np.cos(yaw[relays]), np.sin(yaw[relays])], axis=1)
+        u = filter_velocities(xy[:n], task_velocity(routes, t), xy[relays], u_nom, channel, cfg.motion,
+                              relay_vel=v[relays, None] * heading).u
+        wheel[relays] = track_velocity(yaw[relays], v[relays], u, cfg.drive, cfg.ctrl_dt).wheel
+    failed = n + np.flatnonzero(~working)
+    if len(failed):
+        wheel[failed] = brake(v[failed], cfg.drive, cfg.ctrl_dt).wheel
+    return wheel
 
 
 class _NoBar:
@@ -447,7 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m sim.patrol",
                 description="Dynamic patrol (Mox et al. 2022, §V-D, Fig. 8): task robots patrol a MuJoCo city, a "
                             "planner places relays every 0.5 s, drive controllers steer; recorded to .rrd and .mcap.",
-                epilog="exit status: 0 ok, 1 --assert-connected saw λ2 <= 5e-4 at a planning tick, 2 bad input. "
+                epilog="exit status: 0 ok, 1 --assert-connected saw λ2 <= 5e-4 at a control step where the working relays "
+                       "could connect the team (the task team's MST needs no more relays than work), 2 bad input. "
                        "example: python -m sim.patrol --agents 5 --power 21 --planner expert --assert-connected")
     p.add_argument("--agents", type=int, default=5, help="task robots (default 5)")
     p.add_argument("--power", type=float, default=21.0, help="transmit power in dBm (default 21)")
@@ -469,10 +527,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plan-margin", type=float, default=PatrolConfig.plan_margin_db, metavar="DB",
                    help="plan for a radio this many dB weaker than the robots', so that links keep slack while "
                         f"relays move (default {PatrolConfig.plan_margin_db:g}; 0 plans at --power)")
+    p.add_argument("--plan-lead", type=float, default=PatrolConfig.plan_lead_s, metavar="S",
+                   help="plan for where the task robots will be S seconds later, from their routes, so that relays "
+                        f"are on their way before a link runs out (default {PatrolConfig.plan_lead_s:g}; 0: plan "
+                        "for where they are)")
+    p.add_argument("--no-filter", action="store_true",
+                   help="drive relays straight to their waypoints, without the connectivity filter (for comparison)")
     p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: assets/models/convae.pt)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
     p.add_argument("--name", default=None, help="recording base name (default from the settings)")
-    p.add_argument("--assert-connected", action="store_true", help="exit 1 if λ2 <= 5e-4 at any planning tick")
+    p.add_argument("--assert-connected", action="store_true", help="exit 1 if λ2 <= 5e-4 at any control step where the working relays can connect the team "
+                        "(moments where the task team's MST needs more relays than work are reported, not failed)")
     p.add_argument("--fail-relay", type=_failure, action="append", default=[], metavar="ID@T",
                    help="relay ID stops working at T seconds (repeatable)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -494,6 +559,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         check_power(a.power)
     except ValueError as exc:
         raise InputError(str(exc)) from None
+    if not math.isfinite(a.plan_lead) or not 0.0 <= a.plan_lead <= 30.0:
+        raise InputError(f"--plan-lead must be between 0 and 30 s, got {a.plan_lead:g}")
     if not math.isfinite(a.plan_margin) or not 0.0 <= a.plan_margin <= 10.0:
         raise InputError(f"--plan-margin must be between 0 and 10 dB, got {a.plan_margin:g}")
     for rid, _ in a.fail_relay:
@@ -509,6 +576,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
     return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
                         planner=a.planner, raw=a.raw, refine_iters=a.refine_iters,
                         refine_ascent=a.refine_ascent, pipelined=a.pipelined, plan_margin_db=a.plan_margin,
+                        plan_lead_s=a.plan_lead, motion=MotionConfig(enabled=not a.no_filter),
                         weights=a.weights, out_dir=a.out,
                         name=a.name,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
@@ -526,6 +594,12 @@ def _check_writable(out: Path) -> None:
         raise InputError(f"--out {out}: not writable ({exc.strerror or exc})") from None
 
 
+def _min_feasible(res: PatrolResult) -> float:
+    """Smallest λ2 over the feasible control steps (nan if none)."""
+    lam = res.ctrl_lambda2[res.ctrl_feasible]
+    return float(lam.min()) if len(lam) else float("nan")
+
+
 def summary(res: PatrolResult) -> str:
     """Human-readable end-of-run report."""
     cfg, tm = res.config, res.timing
@@ -537,8 +611,11 @@ def summary(res: PatrolResult) -> str:
         f"planner {cfg.planner}{' raw' if cfg.raw else ''}, {cfg.n_task} task + {cfg.n_relay} relay robots, "
         f"{cfg.power_dbm:g} dBm (d_c {ChannelModel(cfg.power_dbm).cutoff_distance:.0f} m; planned with a "
         f"{cfg.plan_margin_db:g} dB margin), {cfg.duration:g} s simulated",
-        f"min λ2 {res.lambda2.min():.4g} at t = {res.times[i]:.1f} s; connected at "
-        f"{100 * res.connected_share:.1f}% of {len(res.lambda2)} planning ticks",
+        f"connected at {100 * res.feasible_connected_share:.2f}% of {int(res.ctrl_feasible.sum())} feasible "
+        f"control steps ({1 / cfg.ctrl_dt:g} Hz; min λ2 {_min_feasible(res):.4g}); infeasible (the task team's MST "
+        f"needs more relays than work) at {100 * res.infeasible_share:.1f}% of {len(res.ctrl_times)} steps",
+        f"planning ticks: min λ2 {res.lambda2.min():.4g} at t = {res.times[i]:.1f} s; connected at "
+        f"{100 * res.connected_share:.1f}% of {len(res.lambda2)}; relays drove {res.relay_distance / 1e3:.2f} km",
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
         f"of {cfg.n_relay}; planner wanted more than were available at "
         f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()})",
@@ -572,8 +649,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     print(summary(res))
     if cfg.assert_connected and not res.always_connected:
-        bad = res.times[res.lambda2 <= CONNECTED_TOL]
-        print(f"sim.patrol: NOT CONNECTED at {len(bad)} planning ticks (first t = {bad[0]:.1f} s)", file=sys.stderr)
+        bad = res.breaks
+        print(f"sim.patrol: NOT CONNECTED at {len(bad)} feasible control steps (first t = {bad[0]:.1f} s)",
+              file=sys.stderr)
         return 1
     return 0
 

@@ -236,3 +236,26 @@ def power_to_connect(xy: np.ndarray, channel: ChannelModel | None = None, step_d
             return p
         k += 1
     return float("inf")
+
+
+def mst_edges(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Euclidean minimum spanning tree of `xy` `(N, 2)`: (i `(N-1,)`, j `(N-1,)`, length `(N-1,)`).
+
+    SciPy's csgraph reads a zero entry as "no edge", so coincident points get a tiny positive
+    distance instead of being left out of the tree.
+    """
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    xy = check_positions(xy)
+    if len(xy) < 2:
+        return np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0)
+    _, dist = pairwise_distances(xy)
+    tree = minimum_spanning_tree(np.where(dist > 0, dist, 1e-12)).tocoo()
+    length = np.where(tree.data <= 1e-12, 0.0, tree.data)
+    return tree.row.astype(int), tree.col.astype(int), length
+
+
+def mst_relays(xy: np.ndarray, hop_m: float) -> int:
+    """Relays that split every MST edge of `xy` `(N, 2)` into hops of at most `hop_m`: Σ ceil(d / hop) - 1."""
+    _, _, length = mst_edges(xy)
+    return int(np.sum(np.maximum(np.ceil(length / hop_m) - 1.0, 0.0)))

@@ -20,9 +20,10 @@ import numpy as np
 import pytest
 
 from controllers.assignment import assign_relays, crossing_pairs, total_travel
-from controllers.high_level import HighLevelConfig, HighLevelController
+from controllers.motion import MotionConfig
+from controllers.high_level import HighLevelConfig, HighLevelController, removal_lambda2, separate, spare_posts
 from sim import patrol
-from sim.radio import ChannelModel
+from sim.radio import CONNECTED_TOL, ChannelModel
 from sim.world.routes import (CORNER_RADIUS, CROSSING_CLEAR_M, GRID, KEEP_CLEAR_M, LANE, RING, default_routes,
                               due_positions, mst_relay_counts_along, off_street, seeded_routes)
 from sim.world.scene import DRIVABLE_BOX
@@ -132,7 +133,7 @@ def test_failure_caps_the_plan_and_records_the_shortfall() -> None:
     planner = _Scripted([plan])
     hl = HighLevelController(planner, 3, HighLevelConfig())
     tasks = np.array([[-50.0, 0.0], [150.0, 0.0]])
-    first, start = hl.start(tasks, np.zeros((3, 2)))
+    first, start = hl.start(tasks)
     np.testing.assert_allclose(start, plan)
     assert first.relay_active.all() and planner.calls == [3]
     hl.fail(1)
@@ -143,20 +144,40 @@ def test_failure_caps_the_plan_and_records_the_shortfall() -> None:
     assert any("needs 3 relays, 2 available" in e for e in res.events)
 
 
-def test_released_relay_holds_until_the_new_network_is_up() -> None:
-    """Make-before-break: a relay the new plan drops stays active until the new links exist."""
+def test_a_relay_the_plan_drops_stays_in_the_network_as_a_spare() -> None:
+    """No relay is released out of the team: one the new plan leaves out becomes a spare, still
+    active, waiting at a post that backs the new plan (the motion layer lets it leave only while
+    the team stays connected)."""
     tasks = np.array([[-150.0, 0.0], [150.0, 0.0], [0.0, 330.0]])
     a = np.array([[0.0, 0.0], [100.0, 0.0]])
     b = np.array([[0.0, 0.0], [0.0, 165.0]])  # the second post moves to reach the third task robot
     hl = HighLevelController(_Scripted([a, b, b]), 3, HighLevelConfig(power_dbm=21.0))
-    _, start = hl.start(tasks, np.array([[0.0, 0.0], [100.0, 0.0], [0.0, 40.0]]))
-    res = hl.tick(0.5, tasks, start)  # spare relay 2 is nearest the new post
-    assert res.target_relay.tolist() == [0, 2]
-    assert res.relay_holding.tolist() == [False, True, False] and res.relay_active.all()
-    arrived = start.copy()
-    arrived[2] = b[1]
-    res = hl.tick(1.0, tasks, arrived)
-    assert not res.relay_holding.any() and res.relay_active.tolist() == [True, False, True]
+    _, start = hl.start(tasks)
+    res = hl.tick(0.5, tasks, start)
+    assert res.relay_active.all() and len(res.spare_relay) == 1
+    assert sorted(res.target_relay.tolist() + res.spare_relay.tolist()) == [0, 1, 2]
+    np.testing.assert_allclose(hl.goal_xy[res.spare_relay], res.spare_xy)
+
+
+def test_spares_shadow_the_critical_relay_and_back_the_weakest_link() -> None:
+    """A chain task - relay - task with a long second task-task link: the first spare shadows the
+    relay (its loss disconnects the team), the second splits the weakest link."""
+    ch = ChannelModel(0.0)  # d_c 29.8 m
+    tasks = np.array([[-25.0, 0.0], [25.0, 0.0], [25.0, 28.0]])
+    relay = np.array([[0.0, 0.0]])
+    posts = spare_posts(tasks, relay, 2, ch, radius=4.0)
+    assert np.linalg.norm(posts[0] - relay[0]) == pytest.approx(4.0)
+    np.testing.assert_allclose(posts[1], [25.0, 14.0], atol=0.05)  # midpoint of the 28 m link
+    team = np.vstack([tasks, relay, posts])
+    assert removal_lambda2(team, np.array([3]), ch)[0] > CONNECTED_TOL  # losing the relay is no break now
+    assert len(spare_posts(tasks, relay, 0, ch, 4.0)) == 0
+
+
+def test_spare_posts_are_never_on_top_of_each_other() -> None:
+    pts = separate(np.zeros((5, 2)), np.array([[0.5, 0.0]]), 3.0, iters=200)
+    allp = np.vstack([pts, [[0.5, 0.0]]])
+    d = np.linalg.norm(allp[:, None] - allp[None], axis=2) + np.eye(6) * 1e9
+    assert d.min() >= 3.0 - 1e-6
 
 
 class _PowerLog:
@@ -175,12 +196,10 @@ class _PowerLog:
 def test_planning_margin_plans_for_a_weaker_radio_and_drops_it_when_short_of_relays() -> None:
     tasks = np.array([[-50.0, 0.0], [150.0, 0.0]])
     planner = _PowerLog()
-    res, _ = HighLevelController(planner, 3, HighLevelConfig(power_dbm=21.0, plan_margin_db=2.0)).start(
-        tasks, np.zeros((3, 2)))
+    res, _ = HighLevelController(planner, 3, HighLevelConfig(power_dbm=21.0, plan_margin_db=2.0)).start(tasks)
     assert planner.powers == [19.0] and len(res.target_xy) == 3
     planner = _PowerLog()  # two relays: the 19 dBm plan needs three, so plan again at 21 dBm
-    res, _ = HighLevelController(planner, 2, HighLevelConfig(power_dbm=21.0, plan_margin_db=2.0)).start(
-        tasks, np.zeros((2, 2)))
+    res, _ = HighLevelController(planner, 2, HighLevelConfig(power_dbm=21.0, plan_margin_db=2.0)).start(tasks)
     assert planner.powers == [19.0, 21.0] and res.relays_needed == 2
     assert HighLevelConfig(power_dbm=-29.0, plan_margin_db=2.0).margin_power_dbm == -30.0  # the radio's floor
     assert HighLevelConfig(power_dbm=21.0, plan_margin_db=0.0).margin_power_dbm == 21.0
@@ -194,7 +213,7 @@ def test_planning_margin_is_dropped_when_a_failure_leaves_no_spare(pipelined: bo
     planner = _PowerLog()
     hl = HighLevelController(planner, 4, HighLevelConfig(power_dbm=21.0, plan_margin_db=2.0, pipelined=pipelined))
     try:
-        _, start = hl.start(tasks, np.zeros((4, 2)))
+        _, start = hl.start(tasks)
         hl.tick(0.5, tasks, start)
         assert hl.margin_on and set(planner.powers) == {19.0}
         hl.fail(1)
@@ -225,11 +244,12 @@ def test_targets_and_released_relays_are_kept_clear() -> None:
     park = np.array([[0.0, 40.0], [5.0, 40.0]])
     cfg = HighLevelConfig(power_dbm=35.0, keep_ratio=0.0, keep_clear=lambda xy: xy + [0.0, 30.0])
     hl = HighLevelController(_Scripted(plans), 2, cfg)
-    first, start = hl.start(tasks, park)
+    first, start = hl.start(tasks)
     np.testing.assert_allclose(first.target_xy, plans[0] + [0.0, 30.0])  # targets are moved clear too
     res = hl.tick(0.5, tasks, start)  # relay 1 is not needed any more (35 dBm: the pair links directly)
-    assert not res.relay_active[1] and not res.relay_holding.any()
-    np.testing.assert_allclose(hl.goal_xy[1], start[1] + [0.0, 30.0])
+    assert res.relay_active[1] and res.spare_relay.tolist() == [1]
+    raw = spare_posts(tasks, res.target_xy, 1, ChannelModel(35.0), cfg.shadow_m)
+    np.testing.assert_allclose(hl.goal_xy[1], raw[0] + [0.0, 30.0])  # the spare's post is moved clear
 
 
 def test_pipelined_ticks_act_on_the_plan_from_the_tick_before() -> None:
@@ -239,7 +259,7 @@ def test_pipelined_ticks_act_on_the_plan_from_the_tick_before() -> None:
     hl = HighLevelController(planner, 1, HighLevelConfig(keep_ratio=0.0, pipelined=True))
     try:
         walk = [np.array([[0.0, 0.0], [100.0, 0.0]]) + [10.0 * k, 0.0] for k in range(4)]
-        first, _ = hl.start(walk[0], np.zeros((1, 2)))
+        first, _ = hl.start(walk[0])
         np.testing.assert_allclose(first.target_xy, [[50.0, 0.0]])  # the first plan is made at once
         for k in range(1, 4):
             res = hl.tick(0.5 * k, walk[k], first.target_xy)
@@ -247,7 +267,7 @@ def test_pipelined_ticks_act_on_the_plan_from_the_tick_before() -> None:
         assert any(name.startswith("planner") for name in planner.threads)
         hl.fail(0)
         res = hl.tick(2.0, walk[3], first.target_xy)
-        assert len(res.target_xy) == 0 and not res.relay_active.any()
+        assert len(res.target_xy) == 0 and not res.relay_active.any() and len(res.spare_relay) == 0
     finally:
         hl.close()
 
@@ -256,7 +276,7 @@ def test_targets_are_clipped_into_the_drivable_box() -> None:
     """A planned post inside a building block is moved to the nearest point of the free district."""
     plan = np.array([[0.0, 0.0], [260.0, -300.0]])
     hl = HighLevelController(_Scripted([plan]), 2, HighLevelConfig(target_box=DRIVABLE_BOX))
-    res, start = hl.start(np.zeros((2, 2)), np.zeros((2, 2)))
+    res, start = hl.start(np.zeros((2, 2)))
     np.testing.assert_allclose(res.target_xy, [[0.0, 0.0], [DRIVABLE_BOX[1], DRIVABLE_BOX[2]]])
     np.testing.assert_allclose(start, res.target_xy)
 
@@ -291,7 +311,7 @@ def test_default_planner_patrol_stays_connected(tmp_path: Path, capsys: pytest.C
                         "--out", str(tmp_path), "--no-progress", *mode])
     out = capsys.readouterr().out
     assert code == 0, out
-    assert "connected at 100.0%" in out and "MuJoCo warnings 0" in out
+    assert "connected at 100.00% of" in out and "MuJoCo warnings 0" in out
     if not mode:
         _check_patrol_recordings(tmp_path / "patrol-5task-5relay-21dBm-convae", duration=120.0)
 
@@ -317,6 +337,17 @@ def _check_patrol_recordings(base: Path, duration: float) -> None:
     t, lam = readback.rrd_scalars(rrd, "metrics/lambda2")
     np.testing.assert_allclose(t, [s["t"] for s in states], atol=1e-9)
     np.testing.assert_allclose(lam, [s["lambda2"] for s in states], rtol=1e-12)  # the two files agree
+    poses = readback.read_team_poses(mcap)
+    assert len(poses) == round(duration / 0.1) + 1  # every control step
+    ch = ChannelModel(21.0)
+    from sim.radio import algebraic_connectivity
+
+    for p in poses[::37]:  # λ2 recomputed from the recorded positions of task robots and active relays
+        team = np.vstack([p["task_xy"], np.asarray(p["relay_xy"])[np.asarray(p["relay_active"])]])
+        assert algebraic_connectivity(team, ch) == pytest.approx(p["lambda2"], rel=1e-9, abs=1e-12)
+    assert all(p["connected"] and p["feasible"] for p in poses)
+    t10, lam10 = readback.rrd_scalars(rrd, "metrics/lambda2_control")
+    np.testing.assert_allclose(lam10, [p["lambda2"] for p in poses], rtol=1e-12)
 
 
 def test_expert_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -325,31 +356,43 @@ def test_expert_patrol_stays_connected(tmp_path: Path, capsys: pytest.CaptureFix
                         "--assert-connected", "--out", str(tmp_path), "--no-progress"])
     out = capsys.readouterr().out
     assert code == 0, out
-    assert "connected at 100.0%" in out
+    assert "connected at 100.00% of" in out
     assert "collisions:" not in out and "tipped" not in out and "MuJoCo warnings 0" in out
     for line in out.splitlines():
         if line.startswith("recording ("):
             assert Path(line.split(": ", 1)[1]).is_file()
 
 
-def test_seeded_patrol_needs_the_planning_margin(tmp_path: Path) -> None:
-    """Seeded street loops (5 task robots at 4 m/s, seed 7): planned at the robots' own power the
-    team breaks apart within seconds (links stretch past range while relays drive to their new
-    posts); with the default 2 dB margin it stays connected."""
-    cfg = patrol.PatrolConfig(duration=30.0, seed=7, progress=False, out_dir=tmp_path)
+def test_the_hard_case_needs_the_connectivity_filter(tmp_path: Path) -> None:
+    """Fig. 8 at 18 dBm with 8 relays (long chains around the ring), 60 s: relays driving
+    straight to each new plan break the team; with the motion layer's filter it holds at every
+    control step. (Tuned on other scenarios: the battery's.)"""
+    cfg = patrol.PatrolConfig(duration=60.0, power_dbm=18.0, n_relay=8, progress=False, out_dir=tmp_path)
     planner = patrol.make_planner(cfg)
     assert patrol.run_patrol(cfg, planner=planner).always_connected
-    assert not patrol.run_patrol(replace(cfg, plan_margin_db=0.0, name="no-margin"), planner=planner).always_connected
+    off = patrol.run_patrol(replace(cfg, motion=MotionConfig(enabled=False), name="off"), planner=planner)
+    assert not off.always_connected
+
+
+def test_too_few_relays_are_reported_as_infeasible_not_failed(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """Fig. 8 needs 4 relays; with 1 the team cannot be connected by any placement, so
+    --assert-connected reports those moments and exits 0."""
+    code = patrol.main(["--relays", "1", "--duration", "5", "--assert-connected", "--out", str(tmp_path),
+                        "--no-progress"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "infeasible (the task team's MST needs more relays than work) at 100.0% of 51 steps" in out
+    assert patrol.can_connect(np.array([[0.0, 0.0], [350.0, 0.0]]), 1, ChannelModel(21.0))
+    assert not patrol.can_connect(np.array([[0.0, 0.0], [450.0, 0.0]]), 1, ChannelModel(21.0))
 
 
 def test_parked_relays_keep_out_of_the_task_robots_way(tmp_path: Path) -> None:
     """Three task robots on seeded loops (seed 13) drive the avenues through the district's centre:
-    relays that parked there (on the crossing at first, later wherever they were released) were
-    run into at 1,002 of 1,801 pose samples. Now they wait on the lawns."""
+    relays wait and serve off the lanes and keep clear of passing task robots."""
     cfg = patrol.PatrolConfig(n_task=3, duration=90.0, seed=13, progress=False, out_dir=tmp_path)
     res = patrol.run_patrol(cfg)
     assert res.robot_contacts == 0 and res.always_connected
-    np.testing.assert_array_equal(off_street(patrol.park_positions(12)), patrol.park_positions(12))  # clear
 
 
 @pytest.mark.parametrize("pipelined", [False, True])

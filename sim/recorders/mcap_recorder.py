@@ -9,6 +9,7 @@ Channels (log_time = simulated time in ns from the patrol's start):
 | /scene/links | protobuf | foxglove.SceneUpdate | every PlanFrame (links, targets) |
 | /team/metrics | protobuf | relaynet.TeamMetrics | every PlanFrame (plottable λ2 etc.) |
 | /team/state | json | jsonschema | every PlanFrame (positions, λ2, power) |
+| /team/poses | json | jsonschema | every PoseFrame, i.e. every control step (positions, λ2, feasible, power) |
 | /planner/input_image, /planner/output_image | protobuf | foxglove.RawImage | when present |
 | /events | protobuf | foxglove.Log | events |
 
@@ -57,6 +58,7 @@ T_ROBOT_POINTS = "/robots/points"
 T_LINKS = "/scene/links"
 T_METRICS = "/team/metrics"
 T_STATE = "/team/state"
+T_POSES = "/team/poses"
 T_IMG_IN = "/planner/input_image"
 T_IMG_OUT = "/planner/output_image"
 T_EVENTS = "/events"
@@ -78,6 +80,25 @@ TEAM_STATE_SCHEMA: dict[str, Any] = {
         "relays_in_use": {"type": "integer"},
     },
     "required": ["t", "task_xy", "relay_xy", "lambda2", "connected", "power_dbm"],
+}
+
+TEAM_POSES_SCHEMA: dict[str, Any] = {
+    "title": "relaynet.TeamPoses",
+    "description": "Team state at one control step (10 Hz); positions in metres, world frame. λ2 is over the task "
+                   "robots and the active relays; feasible is false when the working relays cannot connect the "
+                   "task team by any placement (the task team's MST needs more relays than work).",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "simulated time, s"},
+        "task_xy": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+        "relay_xy": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+        "relay_active": {"type": "array", "items": {"type": "boolean"}},
+        "lambda2": {"type": "number"},
+        "connected": {"type": "boolean"},
+        "feasible": {"type": "boolean"},
+        "power_dbm": {"type": "number"},
+    },
+    "required": ["t", "task_xy", "relay_xy", "relay_active", "lambda2", "connected", "power_dbm"],
 }
 
 
@@ -283,6 +304,8 @@ class McapRecorder:
             self._channels[topic] = w.register_channel(topic, "protobuf", schema_ids[name])
         sid = w.register_schema("relaynet.TeamState", "jsonschema", json.dumps(TEAM_STATE_SCHEMA).encode())
         self._channels[T_STATE] = w.register_channel(T_STATE, "json", sid)
+        sid = w.register_schema("relaynet.TeamPoses", "jsonschema", json.dumps(TEAM_POSES_SCHEMA).encode())
+        self._channels[T_POSES] = w.register_channel(T_POSES, "json", sid)
 
     def _write(self, topic: str, t: float, data: bytes) -> None:
         ns = _ns(t)
@@ -321,6 +344,8 @@ class McapRecorder:
             r = self._robots = _RobotsTemplate(n, m, self._marker, frame.relay_active)
         self._write(T_ROBOTS, frame.t, r.fill(frame))
         self._write(T_ROBOT_POINTS, frame.t, self._robot_points(frame))
+        if np.isfinite(frame.lambda2):
+            self._write(T_POSES, frame.t, json.dumps(team_poses(frame), separators=(",", ":")).encode())
         self._maybe_flush(frame.t)
 
     def _robot_points(self, f: PoseFrame) -> bytes:
@@ -463,6 +488,20 @@ def team_state(f: PlanFrame) -> dict[str, Any]:
         "connected": bool(f.connected),
         "power_dbm": float(f.power_dbm),
         "relays_in_use": int(f.relays_in_use),
+    }
+
+
+def team_poses(f: PoseFrame) -> dict[str, Any]:
+    """The /team/poses record for one control step (plain JSON types)."""
+    return {
+        "t": float(f.t),
+        "task_xy": np.asarray(f.task_xy, dtype=float).tolist(),
+        "relay_xy": np.asarray(f.relay_xy, dtype=float).tolist(),
+        "relay_active": np.asarray(f.relay_active, dtype=bool).tolist(),
+        "lambda2": float(f.lambda2),
+        "connected": bool(f.lambda2 > pal.LAMBDA2_THRESHOLD),
+        "feasible": bool(f.feasible),
+        "power_dbm": float(f.power_dbm),
     }
 
 

@@ -99,6 +99,11 @@ def read_team_state(mcap_path: str | Path) -> list[dict[str, Any]]:
     return [json.loads(data) for _, _, data in read_mcap(mcap_path, {T_STATE}).messages]
 
 
+def read_team_poses(mcap_path: str | Path) -> list[dict[str, Any]]:
+    """The JSON `/team/poses` records of a patrol's MCAP, one per control step, in time order."""
+    return [json.loads(data) for _, _, data in read_mcap(mcap_path, {"/team/poses"}).messages]
+
+
 def mcap_summary(path: str | Path) -> dict[str, Any]:
     """Channels with schema name, encoding and message count, and whether the file was finished."""
     r = read_mcap(path)

@@ -55,6 +55,7 @@ E_TARGETS = "world/targets"
 E_ASSIGN = "world/assignments"
 E_LAMBDA2 = "metrics/lambda2"
 E_THRESHOLD = "metrics/lambda2_threshold"
+E_LAMBDA2_CTRL = "metrics/lambda2_control"  # λ2 at every control step (pose frames that carry it)
 E_CONNECTED = "metrics/connected"
 E_IN_USE = "metrics/relays_in_use"
 E_NEEDED = "metrics/relays_needed"
@@ -84,6 +85,9 @@ class _PoseBuffer:
     color_t: list[float] = field(default_factory=list)
     color_tick: list[int] = field(default_factory=list)
     color_rgba: list[np.ndarray] = field(default_factory=list)  # each (M, 4)
+    lam_t: list[float] = field(default_factory=list)  # frames that carry λ2
+    lam_tick: list[int] = field(default_factory=list)
+    lam: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -148,7 +152,7 @@ def make_blueprint(buildings: Buildings | None, images: bool = True) -> rrb.Blue
     lambda2 = rrb.TimeSeriesView(
         name="λ2 (connected above 5e-4)",
         origin="/metrics",
-        contents=[f"/{E_LAMBDA2}", f"/{E_THRESHOLD}"],
+        contents=[f"/{E_LAMBDA2_CTRL}", f"/{E_LAMBDA2}", f"/{E_THRESHOLD}"],
         plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop),
     )
     relays = rrb.TimeSeriesView(
@@ -233,7 +237,8 @@ class RerunRecorder:
     def _log_static_styles(self) -> None:
         """Series names and colours, once; the per-tick rows then carry only numbers."""
         s = rr.SeriesLines
-        self._rec.log(E_LAMBDA2, s(names="λ2", colors=[80, 200, 255], widths=2.0), static=True)
+        self._rec.log(E_LAMBDA2, s(names="λ2 at planning ticks", colors=[80, 200, 255], widths=2.0), static=True)
+        self._rec.log(E_LAMBDA2_CTRL, s(names="λ2 at 10 Hz", colors=[230, 230, 120], widths=1.0), static=True)
         self._rec.log(E_THRESHOLD, s(names="threshold 5e-4", colors=[255, 80, 80], widths=1.5), static=True)
         self._rec.log(E_CONNECTED, s(names="connected", colors=[40, 200, 90]), static=True)
         self._rec.log(E_IN_USE, s(names="relays in use", colors=list(pal.RELAY_RGBA[:3]), widths=2.0), static=True)
@@ -319,6 +324,10 @@ class RerunRecorder:
             b.color_tick.append(self._tick)
             b.color_rgba.append(pal.relay_rgba(active))
             self._last_active = active.copy()
+        if np.isfinite(frame.lambda2):
+            b.lam_t.append(t)
+            b.lam_tick.append(self._tick)
+            b.lam.append(float(frame.lambda2))
         self._maybe_flush(t)
 
     def log_plan(self, frame: PlanFrame) -> None:
@@ -429,6 +438,9 @@ class RerunRecorder:
                 indexes=_time_columns(b.color_t, b.color_tick),
                 columns=rr.Boxes3D.columns(colors=rgba).partition(lens),
             )
+        if b.lam_t:
+            send(E_LAMBDA2_CTRL, indexes=_time_columns(b.lam_t, b.lam_tick),
+                 columns=rr.Scalars.columns(scalars=np.asarray(b.lam, dtype=np.float64)))
         self._poses = _PoseBuffer()
 
     def _send_plans(self) -> None:

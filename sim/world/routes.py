@@ -29,9 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse.csgraph import minimum_spanning_tree
-
-from sim.radio import ChannelModel, check_positions, pairwise_distances
+from sim.radio import ChannelModel, check_positions, mst_relays
 
 RING = 195.0  # m, ring road centreline half-size (assets/city/make_city.py)
 GRID = (-195.0, -97.5, 0.0, 97.5, 195.0)  # m, district street and avenue centrelines, both axes
@@ -212,16 +210,10 @@ def carrots(routes: RouteSet, t: float, lookahead: float) -> np.ndarray:
 def mst_relay_count(task_xy: np.ndarray, channel: ChannelModel) -> int:
     """Relays the MST seed deploys: Σ over task-team MST edges of ceil(d / comm_range) - 1.
 
-    Every MST edge longer than the comm range is split into equal hops no longer than it
-    (DESIGN.md §2); this is the relay count the expert starts from.
+    Every MST edge longer than the comm range is split into equal hops no longer than it;
+    this is the relay count the expert starts from.
     """
-    xy = check_positions(task_xy, "task_xy")
-    if len(xy) < 2:
-        return 0
-    _, dist = pairwise_distances(xy)
-    edges = minimum_spanning_tree(dist).toarray()
-    edges = edges[edges > 0]
-    return int(np.sum(np.ceil(edges / channel.comm_range) - 1.0))
+    return mst_relays(check_positions(task_xy, "task_xy"), channel.comm_range)
 
 
 def mst_relay_counts_along(routes: RouteSet, channel: ChannelModel, duration: float,

@@ -1,0 +1,360 @@
+"""`python -m sim.battery`: run a named set of patrol scenarios and tabulate whether the team stayed connected.
+
+Scenarios live in a TOML file users can edit (the default, `sim/scenarios/battery.toml`, is
+the project's own acceptance battery); each `[[scenario]]` table names a patrol:
+
+    [[scenario]]
+    name = "seed7-6task-15dBm-9relay-fail"
+    agents = 6          # task robots
+    power = 15.0        # dBm
+    relays = 9
+    seed = 7            # street loops; leave out for the Fig. 8 ring
+    duration = 180.0    # s
+    failures = ["2@60"] # relay ID @ time s (optional)
+
+Scenarios run in parallel in local processes (`--workers`, default the core count) or on a
+Ray cluster (`--ray`, `--ray-address`). Each finished scenario is written at once to
+`<out>/rows/<name>.json`, so a rerun skips what is done (resumable; `--force` reruns);
+then `<out>/battery.json`, `battery.csv` and `battery.md` hold the table. Connectivity is
+measured at every control step (10 Hz) over the task robots and the working relays, and
+counted only where the working relays can connect the team at all (`sim.patrol.can_connect`).
+
+Exit status: 0 every scenario held 100 % of its feasible control steps, 1 some did not,
+2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import tomllib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+DEFAULT_SCENARIOS = Path(__file__).resolve().parent / "scenarios" / "battery.toml"
+
+
+class BatteryError(Exception):
+    """Bad scenario file or arguments: one line on stderr, exit status 2."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One patrol of the battery (the fields of a `[[scenario]]` table)."""
+
+    name: str
+    agents: int = 5
+    power: float = 21.0  # dBm
+    relays: int = 5
+    seed: int | None = None  # None: the Fig. 8 ring
+    duration: float = 180.0  # s
+    failures: tuple[str, ...] = ()  # "ID@T"
+    planner: str = "convae"
+    plan_margin: float = 2.0  # dB
+    filter: bool = True  # the connectivity filter of the motion layer
+
+
+@dataclass
+class Row:
+    """What one scenario measured (one line of the table)."""
+
+    name: str
+    agents: int
+    power: float
+    relays: int
+    seed: int | None
+    failures: str
+    duration: float
+    connected_pct: float  # % of feasible control steps with λ2 > 5e-4
+    feasible_steps: int
+    infeasible_pct: float  # % of control steps the working relays could not connect the team
+    break_steps: int  # feasible control steps with λ2 <= 5e-4
+    longest_break_s: float
+    min_lambda2: float  # over feasible control steps
+    relays_in_use: float  # mean planned relays per planning tick
+    relay_km: float  # distance all relays drove together
+    real_time_factor: float
+    robot_contacts: int  # pose samples with a robot-robot contact
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _failure(text: str, relays: int, where: str) -> tuple[int, float]:
+    rid, sep, when = str(text).partition("@")
+    try:
+        r, t = int(rid), float(when)
+    except ValueError:
+        raise BatteryError(f"{where}: failure {text!r} must be ID@T, e.g. 2@60") from None
+    if not sep or r < 0 or r >= relays or not math.isfinite(t) or t < 0:
+        raise BatteryError(f"{where}: failure {text!r} needs 0 <= ID < {relays} relays and T >= 0 s")
+    return r, t
+
+
+def load_scenarios(path: Path) -> list[Scenario]:
+    """The scenarios of a TOML file (`[[scenario]]` tables), checked; BatteryError names what to fix."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise BatteryError(f"scenario file {path} not found") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise BatteryError(f"scenario file {path} is not valid TOML: {exc}") from None
+    rows = data.get("scenario")
+    if not isinstance(rows, list) or not rows:
+        raise BatteryError(f"scenario file {path} has no [[scenario]] tables")
+    known = set(Scenario.__dataclass_fields__)
+    out, names = [], set()
+    for i, row in enumerate(rows):
+        where = f"{path} scenario {i + 1}"
+        unknown = set(row) - known
+        if unknown:
+            raise BatteryError(f"{where}: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+        if "name" not in row:
+            raise BatteryError(f"{where}: every scenario needs a name")
+        try:
+            sc = Scenario(**{**row, "failures": tuple(row.get("failures", ()))})
+        except TypeError as exc:
+            raise BatteryError(f"{where}: {exc}") from None
+        if sc.name in names or not sc.name or Path(sc.name).name != sc.name:
+            raise BatteryError(f"{where}: name {sc.name!r} must be unique and a plain file name")
+        names.add(sc.name)
+        if sc.agents < 2 or sc.relays < 0 or not (sc.duration > 0 and math.isfinite(sc.duration)):
+            raise BatteryError(f"{where}: needs agents >= 2, relays >= 0 and a positive duration")
+        for f in sc.failures:
+            _failure(f, sc.relays, where)
+        out.append(sc)
+    return out
+
+
+def run_scenario(sc: Scenario, record_dir: str | None = None) -> Row:
+    """Run one scenario's patrol (recordings to `record_dir`, else a scratch folder) and measure it.
+
+    A scenario that raises becomes a row with `extra["error"]` (and 0 % connected), so one bad
+    scenario never costs the others' results."""
+    try:
+        return _measure(sc, record_dir)
+    except Exception as exc:  # noqa: BLE001 (reported in the row and the table)
+        return Row(name=sc.name, agents=sc.agents, power=sc.power, relays=sc.relays, seed=sc.seed,
+                   failures=" ".join(sc.failures), duration=sc.duration, connected_pct=0.0, feasible_steps=0,
+                   infeasible_pct=float("nan"), break_steps=0, longest_break_s=float("nan"),
+                   min_lambda2=float("nan"), relays_in_use=float("nan"), relay_km=float("nan"),
+                   real_time_factor=float("nan"), robot_contacts=0,
+                   extra={"error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"})
+
+
+def _measure(sc: Scenario, record_dir: str | None) -> Row:
+    """`run_scenario` without the error row."""
+    from controllers.motion import MotionConfig
+    from sim.patrol import PatrolConfig, run_patrol
+
+    failures = tuple(_failure(f, sc.relays, sc.name) for f in sc.failures)
+    with tempfile.TemporaryDirectory(prefix="battery-") as scratch:
+        cfg = PatrolConfig(n_task=sc.agents, n_relay=sc.relays, power_dbm=sc.power, duration=sc.duration,
+                           seed=sc.seed, planner=sc.planner, plan_margin_db=sc.plan_margin, failures=failures,
+                           motion=MotionConfig(enabled=sc.filter), progress=False,
+                           out_dir=Path(record_dir or scratch), name=sc.name)
+        res = run_patrol(cfg)
+    ok = res.ctrl_feasible
+    bad = ok & (res.ctrl_lambda2 <= 5e-4)
+    return Row(
+        name=sc.name, agents=sc.agents, power=sc.power, relays=sc.relays, seed=sc.seed,
+        failures=" ".join(sc.failures), duration=sc.duration,
+        connected_pct=100.0 * res.feasible_connected_share, feasible_steps=int(ok.sum()),
+        infeasible_pct=100.0 * res.infeasible_share, break_steps=int(bad.sum()),
+        longest_break_s=_longest_run(bad) * res.config.ctrl_dt,
+        min_lambda2=float(res.ctrl_lambda2[ok].min()) if ok.any() else float("nan"),
+        relays_in_use=float(np.mean(res.relays_in_use)), relay_km=res.relay_distance / 1e3,
+        real_time_factor=res.real_time_factor, robot_contacts=int(res.robot_contacts),
+    )
+
+
+def _longest_run(mask: np.ndarray) -> int:
+    """Length of the longest run of True in a bool array."""
+    best = cur = 0
+    for m in mask.tolist():
+        cur = cur + 1 if m else 0
+        best = max(best, cur)
+    return best
+
+
+def _run_local(todo: list[Scenario], workers: int, record_dir: str | None) -> Iterator[Row]:
+    if workers <= 1:
+        for sc in todo:
+            yield run_scenario(sc, record_dir)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(run_scenario, sc, record_dir) for sc in todo]
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def _run_ray(todo: list[Scenario], address: str | None, record_dir: str | None) -> Iterator[Row]:
+    try:
+        import ray
+    except ImportError:
+        raise BatteryError("--ray needs the 'cluster' extra: pip install 'relaynet[cluster]'") from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(run_scenario)
+    pending = [remote.remote(sc, record_dir) for sc in todo]
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                yield ray.get(ref)
+    finally:
+        for ref in pending:
+            ray.cancel(ref)
+        if started:
+            ray.shutdown()
+
+
+COLUMNS = ("name", "agents", "power", "relays", "failures", "connected_pct", "infeasible_pct", "longest_break_s",
+           "min_lambda2", "relays_in_use", "relay_km", "real_time_factor", "robot_contacts")
+
+
+def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
+    """battery.json (every field), battery.csv and battery.md (the table) under `out`."""
+    rows = sorted(rows, key=lambda r: r.name)
+    paths = {"json": out / "battery.json", "csv": out / "battery.csv", "md": out / "battery.md"}
+    paths["json"].write_text(json.dumps([asdict(r) for r in rows], indent=1) + "\n")
+    with open(paths["csv"], "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=[k for k in asdict(rows[0]) if k != "extra"], extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow(asdict(r))
+    held = sum(r.connected_pct >= 100.0 for r in rows)
+    lines = [f"{held} of {len(rows)} scenarios connected at 100 % of their feasible control steps (10 Hz).", "",
+             "| scenario | task | dBm | relays | failures | connected (feasible steps) | infeasible | longest break | "
+             "min λ2 | relays in use | relay km | real time | contacts |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if "error" in r.extra:
+            lines.append(f"| {r.name} | {r.agents} | {r.power:g} | {r.relays} | {r.failures or '–'} | "
+                         f"error: {r.extra['error']} | | | | | | | |")
+            continue
+        lines.append(f"| {r.name} | {r.agents} | {r.power:g} | {r.relays} | {r.failures or '–'} | "
+                     f"{r.connected_pct:.2f} % | {r.infeasible_pct:.1f} % | {r.longest_break_s:.1f} s | "
+                     f"{r.min_lambda2:.2g} | {r.relays_in_use:.2f} | {r.relay_km:.2f} | "
+                     f"{r.real_time_factor:.1f}x | {r.robot_contacts} |")
+    paths["md"].write_text("\n".join(lines) + "\n")
+    return paths
+
+
+def run_battery(scenarios: list[Scenario], out: Path, workers: int = 0, force: bool = False,
+                use_ray: bool = False, ray_address: str | None = None, record: bool = False,
+                progress: bool = True) -> list[Row]:
+    """Run the scenarios not yet in `<out>/rows/` (all with `force`), then write the tables."""
+    rows_dir = out / "rows"
+    try:
+        rows_dir.mkdir(parents=True, exist_ok=True)
+        probe = rows_dir / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise BatteryError(f"--out {out}: not writable ({exc.strerror or exc})") from None
+    record_dir = str(out / "recordings") if record else None
+    if record_dir:
+        os.makedirs(record_dir, exist_ok=True)
+    done: dict[str, Row] = {}
+    wanted = {sc.name for sc in scenarios}
+    for p in rows_dir.glob("*.json"):
+        try:
+            row = Row(**json.loads(p.read_text()))
+        except (ValueError, TypeError):
+            continue  # a torn row is rerun
+        if row.name in wanted and not force:
+            done[row.name] = row
+    todo = [sc for sc in scenarios if sc.name not in done]
+    workers = workers or (os.cpu_count() or 1)
+    bar = _bar(len(scenarios), len(done), progress)
+    results = (_run_ray(todo, ray_address, record_dir) if use_ray or ray_address
+               else _run_local(todo, min(workers, max(len(todo), 1)), record_dir))
+    try:
+        for row in results:
+            tmp = rows_dir / f".{row.name}.tmp"
+            tmp.write_text(json.dumps(asdict(row)))
+            os.replace(tmp, rows_dir / f"{row.name}.json")
+            done[row.name] = row
+            bar.set_postfix_str(f"{row.name}: {row.connected_pct:.1f} %", refresh=False)
+            bar.update(1)
+    finally:
+        bar.close()
+    rows = [done[sc.name] for sc in scenarios if sc.name in done]
+    write_tables(rows, out)
+    return rows
+
+
+def _bar(total: int, initial: int, progress: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="scenario", desc="battery", disable=not progress,
+                dynamic_ncols=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    p = argparse.ArgumentParser(prog="python -m sim.battery", description=__doc__.split("\n\n")[0],
+                                epilog="exit status: 0 every scenario connected at 100 % of its feasible control "
+                                       "steps, 1 some were not, 2 bad input")
+    p.add_argument("--scenarios", type=Path, default=DEFAULT_SCENARIOS,
+                   help="TOML file of [[scenario]] tables (default: the project's battery, sim/scenarios/battery.toml)")
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run only these scenarios")
+    p.add_argument("--duration", type=float, default=None, help="override every scenario's duration (s)")
+    p.add_argument("--out", type=Path, default=Path("battery"), help="output folder (default battery/)")
+    p.add_argument("--workers", type=int, default=0, help="local worker processes (default: the core count)")
+    p.add_argument("--ray", action="store_true", help="run on a local Ray instance (needs the 'cluster' extra)")
+    p.add_argument("--ray-address", default=None, help="run on this Ray cluster")
+    p.add_argument("--force", action="store_true", help="rerun scenarios already in <out>/rows/")
+    p.add_argument("--record", action="store_true", help="keep each patrol's .rrd and .mcap in <out>/recordings/")
+    p.add_argument("--no-filter", action="store_true", help="every scenario without the connectivity filter")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    a = build_parser().parse_args(argv)
+    try:
+        if a.workers < 0:
+            raise BatteryError(f"--workers must be >= 0, got {a.workers}")
+        scenarios = load_scenarios(a.scenarios)
+        if a.only:
+            missing = set(a.only) - {s.name for s in scenarios}
+            if missing:
+                raise BatteryError(f"--only: no scenarios named {sorted(missing)} in {a.scenarios}")
+            scenarios = [s for s in scenarios if s.name in a.only]
+        if a.duration is not None:
+            if not (a.duration > 0 and math.isfinite(a.duration)):
+                raise BatteryError(f"--duration must be a positive number of seconds, got {a.duration:g}")
+            scenarios = [Scenario(**{**asdict(s), "duration": a.duration}) for s in scenarios]
+        if a.no_filter:
+            scenarios = [Scenario(**{**asdict(s), "filter": False}) for s in scenarios]
+        t0 = time.perf_counter()
+        rows = run_battery(scenarios, a.out, a.workers, a.force, a.ray, a.ray_address, a.record, not a.no_progress)
+    except BatteryError as exc:
+        print(f"sim.battery: error: {exc}", file=sys.stderr)
+        return 2
+    held = sum(r.connected_pct >= 100.0 for r in rows)
+    print((a.out / "battery.md").read_text(), end="")
+    print(f"{held} of {len(rows)} held; {time.perf_counter() - t0:.0f} s; tables in {a.out}/battery.md, "
+          f"battery.csv, battery.json")
+    return 0 if held == len(rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

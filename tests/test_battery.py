@@ -1,0 +1,75 @@
+"""The scenario battery: a scenario file, parallel runs, resumable rows and the tables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from sim import battery
+
+SHORT = """
+[[scenario]]
+name = "fig8"
+duration = 20.0
+
+[[scenario]]
+name = "loop-4task-15dBm"
+agents = 4
+power = 15.0
+relays = 6
+seed = 31
+duration = 20.0
+
+[[scenario]]
+name = "loop-fail"
+agents = 3
+power = 18.0
+relays = 4
+seed = 44
+duration = 20.0
+failures = ["1@8"]
+"""
+
+
+def test_a_short_battery_holds_and_writes_its_tables(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = tmp_path / "short.toml"
+    spec.write_text(SHORT)
+    out = tmp_path / "out"
+    code = battery.main(["--scenarios", str(spec), "--out", str(out), "--workers", "2", "--no-progress"])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    rows = json.loads((out / "battery.json").read_text())
+    assert [r["name"] for r in rows] == ["fig8", "loop-4task-15dBm", "loop-fail"]
+    assert all(r["connected_pct"] == 100.0 and r["feasible_steps"] > 0 and r["real_time_factor"] > 0 for r in rows)
+    assert (out / "battery.csv").read_text().count("\n") == 4
+    assert "3 of 3 scenarios connected" in (out / "battery.md").read_text()
+    # resumable: a second run finds every row and runs nothing
+    mtime = (out / "rows" / "fig8.json").stat().st_mtime_ns
+    assert battery.main(["--scenarios", str(spec), "--out", str(out), "--no-progress"]) == 0
+    assert (out / "rows" / "fig8.json").stat().st_mtime_ns == mtime
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[[scenario]]\nagents = 3\n", "needs a name"),
+    ("[[scenario]]\nname = 'a'\nrelays = 2\nfailures = ['5@3']\n", "failure '5@3'"),
+    ("[[scenario]]\nname = 'a'\nspeed = 3\n", "unknown keys ['speed']"),
+    ("[[scenario]]\nname = 'a'\n[[scenario]]\nname = 'a'\n", "must be unique"),
+    ("not toml [", "not valid TOML"),
+    ("x = 1\n", "no [[scenario]] tables"),
+])
+def test_bad_scenario_files_get_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
+                                         message: str) -> None:
+    spec = tmp_path / "bad.toml"
+    spec.write_text(text)
+    assert battery.main(["--scenarios", str(spec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_the_shipped_battery_has_what_the_issue_asks_for() -> None:
+    sc = battery.load_scenarios(battery.DEFAULT_SCENARIOS)
+    assert len(sc) >= 40 and all(s.duration == 180.0 for s in sc)
+    assert {s.agents for s in sc} >= set(range(3, 13)) and min(s.power for s in sc) <= 9 and max(s.power for s in sc) >= 24
+    assert sum(bool(s.failures) for s in sc) >= 10 and any(s.seed is None for s in sc)
