@@ -29,6 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from controllers.motion import MotionConfig  # noqa: E402
 from sim.patrol import InputError, PatrolConfig, run_patrol  # noqa: E402
 
 
@@ -63,6 +64,18 @@ def steal_share(before: np.ndarray | None, after: np.ndarray | None) -> str:
     return f"{100 * d[7] / d.sum():.0f}%"
 
 
+def cpu_features() -> str:
+    """"bf16 units" (AMX or AVX512-BF16 in /proc/cpuinfo) or "no bf16 units", and the model name."""
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return "unknown CPU"
+    flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
+    model = next((ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")), "?")
+    bf16 = {"amx_bf16", "avx512_bf16"} & set(flags)
+    return f"{model}, {'bf16 units (' + ', '.join(sorted(bf16)) + ')' if bf16 else 'no bf16 units'}"
+
+
 def main() -> int:
     """Run one benchmark patrol and print the breakdown."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -81,13 +94,17 @@ def main() -> int:
     p.add_argument("--sim-dt", type=float, default=PatrolConfig.sim_dt)
     p.add_argument("--ctrl-dt", type=float, default=PatrolConfig.ctrl_dt)
     p.add_argument("--out", type=Path, default=None, help="keep the recordings here (default: a temp dir)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="ConvAE inference precision (fp32: what a CPU without bf16 units runs)")
+    p.add_argument("--no-filter", action="store_true", help="without the motion layer's connectivity filter")
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         out = a.out or Path(tmp)
         planner = _SeedPlanner() if a.planner == "seed" else None
         cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, weights=a.weights,
                       refine_iters=a.refine_iters, refine_ascent=a.refine_ascent, pipelined=a.pipelined, sim_dt=a.sim_dt,
-                      plan_margin_db=a.plan_margin, seed=a.seed,
+                      plan_margin_db=a.plan_margin, seed=a.seed, precision=a.precision,
+                      motion=MotionConfig(enabled=not a.no_filter),
                       ctrl_dt=a.ctrl_dt, out_dir=out, name="bench", progress=False)
         t0, cpu0 = time.perf_counter(), cpu_times()
         try:
@@ -104,6 +121,8 @@ def main() -> int:
           f"margin {cfg.plan_margin_db:g} dB{'' if cfg.seed is None else f', seed {cfg.seed}'}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
           f"plan_dt {cfg.plan_dt:g} s, record_dt {cfg.record_dt:g} s; cpus {os.cpu_count()}, "
           f"load {os.getloadavg()[0]:.1f}, CPU time stolen by the hypervisor {steal_share(cpu0, cpu1)}")
+    print(f"  CPU: {cpu_features()}; ConvAE precision {a.precision}, 1 torch thread; "
+          f"filter {'off' if a.no_filter else 'on'}")
     print(f"  physics   {tm.physics:7.2f} s  ({cfg.duration / cfg.sim_dt / max(tm.physics, 1e-9):,.0f} mj_step/s)")
     print(f"  control   {tm.control:7.2f} s  ({1e6 * tm.control / (cfg.duration / cfg.ctrl_dt):.0f} µs per tick)")
     print(f"  planning  {tm.planning:7.2f} s  ({1e3 * tm.planning / max(n_plan, 1):.1f} ms per tick, {n_plan} ticks"
@@ -113,6 +132,8 @@ def main() -> int:
     print(f"  loop      {res.wall:7.2f} s  -> real-time factor {res.real_time_factor:.1f}x "
           f"(target >= 20x: {'met' if res.real_time_factor >= 20 else 'NOT met'})")
     print(f"  setup     {tm.setup:7.2f} s, end to end {total:.1f} s")
+    print(f"  connected at {100 * res.feasible_connected_share:.2f}% of {int(res.ctrl_feasible.sum())} feasible "
+          f"control steps, relays drove {res.relay_distance / 1e3:.2f} km")
     print(f"  min λ2 {res.lambda2.min():.4g}, connected at {100 * res.connected_share:.1f}% of ticks, "
           f"relays in use {res.relays_in_use.mean():.2f} on average")
     return 0

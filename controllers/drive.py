@@ -7,8 +7,8 @@ Mobile Robots*, §3.6) with the limits a wheeled robot in the MuJoCo world needs
 - speed and yaw-rate limits;
 - a longitudinal acceleration limit relative to the *measured* speed (no wheel slip);
 - a lateral-acceleration cap |v ω| <= a_lat, applied to the measured speed as well as the
-  command, because the ball caster tips in tight fast turns (MEASURED.md: turning at
-  5 m/s on a 3 m radius flipped robots; 2.6 m/s^2 was fine).
+  command, because the ball caster tips in tight fast turns (docs/DESIGN.md,
+  "Drive limits").
 
 Unicycle to wheels: ω_L = (v - ω W / 2) / r, ω_R = (v + ω W / 2) / r (W track, r radius).
 
@@ -111,6 +111,11 @@ def track(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal_xy: np.ndarr
     omega = np.minimum(np.maximum(cfg.k_heading * heading_err, -cfg.max_yaw_rate), cfg.max_yaw_rate)
     omega[arrived] = 0.0
 
+    return _limited(v_des, omega, v_meas, cfg, dt)
+
+
+def _limited(v_des: np.ndarray, omega: np.ndarray, v_meas: np.ndarray, cfg: DriveConfig, dt: float) -> DriveCommand:
+    """The command for desired speed and yaw rate `(R,)` under the acceleration and lateral limits."""
     step = cfg.max_accel * dt  # speed change allowed this tick, relative to what was measured
     v_cmd = np.minimum(np.maximum(v_des, v_meas - step), v_meas + step)
     v_cmd, omega = limit_lateral(v_cmd, omega, v_meas, cfg)
@@ -150,7 +155,4 @@ def track_velocity(yaw: np.ndarray, v_meas: np.ndarray, vel_xy: np.ndarray, cfg:
     v_des[still] = 0.0
     omega = np.clip(cfg.k_heading * err, -cfg.max_yaw_rate, cfg.max_yaw_rate)
     omega[still] = 0.0
-    step = cfg.max_accel * dt
-    v_cmd = np.minimum(np.maximum(v_des, v_meas - step), v_meas + step)
-    v_cmd, omega = limit_lateral(v_cmd, omega, v_meas, cfg)
-    return DriveCommand(v=v_cmd, omega=omega, wheel=unicycle_to_wheels(v_cmd, omega, cfg))
+    return _limited(v_des, omega, v_meas, cfg, dt)

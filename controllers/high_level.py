@@ -28,8 +28,8 @@ from typing import Callable, Protocol
 import numpy as np
 
 from controllers.assignment import assign_relays
-from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, adjacency, algebraic_connectivity, check_positions,
-                       mst_edges)
+from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, adjacency, algebraic_connectivity,
+                       batch_algebraic_connectivity, check_positions, lambda2_of_adjacencies, mst_edges)
 
 
 class PlanLike(Protocol):
@@ -102,9 +102,7 @@ def removal_lambda2(xy: np.ndarray, candidates: np.ndarray, channel: ChannelMode
     keep = np.ones((len(c), len(xy)), dtype=bool)
     keep[np.arange(len(c)), c] = False
     idx = np.nonzero(keep)[1].reshape(len(c), len(xy) - 1)  # (C, P-1)
-    sub = a[idx[:, :, None], idx[:, None, :]]  # (C, P-1, P-1)
-    lap = np.einsum("cij->ci", sub)[:, :, None] * np.eye(len(xy) - 1) - sub
-    return np.linalg.eigvalsh(lap)[:, 1]
+    return lambda2_of_adjacencies(a[idx[:, :, None], idx[:, None, :]])  # (C, P-1, P-1) submatrices
 
 
 def spare_posts(task_xy: np.ndarray, target_xy: np.ndarray, n_spare: int, channel: ChannelModel,
@@ -137,14 +135,8 @@ def spare_posts(task_xy: np.ndarray, target_xy: np.ndarray, n_spare: int, channe
         else:
             i, j, _ = mst_edges(team)
             cand = 0.5 * (team[i] + team[j])  # (C, 2) midpoints of the tree's edges
-            cand = cand + 1e-3 * radius * np.arange(len(cand))[:, None]  # never two posts on one point
-        if len(cand) > 1:
-            stacks = np.concatenate([np.broadcast_to(team, (len(cand),) + team.shape), cand[:, None, :]], axis=1)
-            a = _batch_adjacency(stacks, channel)  # (C, P+1, P+1)
-            lap = np.einsum("cij->ci", a)[:, :, None] * np.eye(a.shape[1]) - a
-            best = int(np.argmax(np.linalg.eigvalsh(lap)[:, 1]))
-        else:
-            best = 0
+        stacks = np.concatenate([np.broadcast_to(team, (len(cand),) + team.shape), cand[:, None, :]], axis=1)
+        best = int(np.argmax(batch_algebraic_connectivity(stacks, channel))) if len(cand) > 1 else 0
         posts.append(cand[best])
         team = np.vstack([team, cand[best][None]])
     return np.array(posts).reshape(-1, 2)
@@ -172,15 +164,6 @@ def separate(xy: np.ndarray, fixed: np.ndarray, min_sep: float, iters: int = 20)
         step = np.where(dist < 1e-9, 0.5 * min_sep, step)
         xy = xy + np.einsum("so,sok->sk", np.where(close, step, 0.0), d)
     return xy
-
-
-def _batch_adjacency(xy: np.ndarray, channel: ChannelModel) -> np.ndarray:
-    """Adjacency (Eq. 3) of a batch of teams `(C, P, 2)` -> `(C, P, P)`."""
-    d = xy[:, :, None, :] - xy[:, None, :, :]
-    a = channel.rate(np.sqrt(np.einsum("cijk,cijk->cij", d, d)))
-    idx = np.arange(xy.shape[1])
-    a[:, idx, idx] = 0.0
-    return a
 
 
 def _timed_plan(planner: Planner, task_xy: np.ndarray, power_dbm: float, own_dbm: float, n_avail: int
@@ -219,12 +202,7 @@ class HighLevelController:
 
     @property
     def available(self) -> np.ndarray:
-        """(M,) bool: relays that have not failed."""
-        return ~self.failed
-
-    @property
-    def active(self) -> np.ndarray:
-        """(M,) bool: relays in the network, i.e. every working one."""
+        """(M,) bool: relays that have not failed; every one of them is part of the network."""
         return ~self.failed
 
     def fail(self, relay: int) -> str:
@@ -326,7 +304,7 @@ class HighLevelController:
             events.append(f"planner needs {needed} relays, {int(self.available.sum())} available"
                           if short else f"plan fits the {int(self.available.sum())} available relays again")
             self._short = short
-        return TickResult(target_xy=targets, target_relay=target_relay, relay_active=self.active.copy(),
+        return TickResult(target_xy=targets, target_relay=target_relay, relay_active=self.available.copy(),
                           spare_xy=posts, spare_relay=spare_relay, relays_needed=needed, planner_ms=ms,
                           input_image=plan.input_image, output_image=plan.output_image, events=events)
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.radio import CONNECTED_TOL, ChannelModel, pairwise_distances
+from sim.radio import CONNECTED_TOL, ChannelModel, batch_algebraic_connectivity, pairwise_distances
 
 
 @dataclass(frozen=True)
@@ -158,20 +158,24 @@ def govern(xy: np.ndarray, n: int, task_vel: np.ndarray, u_nom: np.ndarray, rela
     """Scale in `governor_scales` for the nominal relay velocities (see `MotionConfig.governor_s`).
 
     xy (N + M, 2) task robots then relays; each candidate's motion is extrapolated with the
-    relays moving at the mean of their measured and nominal velocities. One batched eigvalsh.
+    relays moving at the mean of their measured and nominal velocities. The first scale is
+    tried alone (it usually passes), the others in one batched eigvalsh.
     """
     scales = np.asarray(cfg.governor_scales, dtype=float)
     v0 = np.zeros_like(u_nom) if relay_vel is None else relay_vel
-    pred = np.broadcast_to(xy, (len(scales),) + xy.shape).copy()  # (S, N + M, 2)
-    pred[:, :n] += cfg.governor_s * task_vel
-    pred[:, n:] += cfg.governor_s * 0.5 * (v0[None] + scales[:, None, None] * _ball(u_nom, cfg.max_speed)[None])
-    d = pred[:, :, None, :] - pred[:, None, :, :]
-    a = channel.rate(np.sqrt(np.einsum("sijk,sijk->sij", d, d)))
-    idx = np.arange(xy.shape[0])
-    a[:, idx, idx] = 0.0
-    lam = np.linalg.eigvalsh(np.einsum("sij->si", a)[:, :, None] * np.eye(xy.shape[0]) - a)[:, 1]  # (S,)
-    ok = lam >= min(lam2, cfg.governor_floor)
-    return float(scales[np.argmax(ok)] if ok.any() else scales[int(np.argmax(lam))])
+    floor = min(lam2, cfg.governor_floor)
+
+    def predicted(sc: np.ndarray) -> np.ndarray:
+        pred = np.broadcast_to(xy, (len(sc),) + xy.shape).copy()  # (S, N + M, 2)
+        pred[:, :n] += cfg.governor_s * task_vel
+        pred[:, n:] += cfg.governor_s * 0.5 * (v0[None] + sc[:, None, None] * _ball(u_nom, cfg.max_speed)[None])
+        return batch_algebraic_connectivity(pred, channel)  # (S,)
+
+    if predicted(scales[:1])[0] >= floor:
+        return float(scales[0])
+    lam = predicted(scales[1:])
+    ok = lam >= floor
+    return float(scales[1:][np.argmax(ok)] if ok.any() else scales[1:][int(np.argmax(lam))])
 
 
 def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.ndarray, u_nom: np.ndarray,
@@ -201,7 +205,8 @@ def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.nd
     if lam2 <= 0.1 * CONNECTED_TOL or not np.any(a):
         # disconnected: λ2 carries no direction that reconnects; the plan's waypoints do
         return FilterResult(_ball(u_nom, cfg.max_speed), h, lam2, False, False)
-    u_nom = u_nom * govern(xy, n, task_vel, u_nom, relay_vel, lam2, channel, cfg)
+    if np.any(u_nom):  # relays at rest: nothing to govern
+        u_nom = u_nom * govern(xy, n, task_vel, u_nom, relay_vel, lam2, channel, cfg)
     u, feasible = project_halfspace_balls(u_nom, a, b, cfg.max_speed)
-    changed = not np.allclose(u, _ball(u_nom, cfg.max_speed))
+    changed = bool(np.max(np.abs(u - _ball(u_nom, cfg.max_speed))) > 1e-9)
     return FilterResult(u, h, lam2, changed, feasible)

@@ -178,11 +178,8 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
 
 def _longest_run(mask: np.ndarray) -> int:
     """Length of the longest run of True in a bool array."""
-    best = cur = 0
-    for m in mask.tolist():
-        cur = cur + 1 if m else 0
-        best = max(best, cur)
-    return best
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(int), [0]])))  # starts, ends alternate
+    return int(np.max(edges[1::2] - edges[::2])) if len(edges) else 0
 
 
 def _run_local(todo: list[Scenario], workers: int, record_dir: str | None) -> Iterator[Row]:
@@ -190,15 +187,11 @@ def _run_local(todo: list[Scenario], workers: int, record_dir: str | None) -> It
         for sc in todo:
             yield run_scenario(sc, record_dir)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(run_scenario, sc, record_dir) for sc in todo]
-        try:
-            for fut in as_completed(futures):
-                yield fut.result()
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+    pool = ProcessPoolExecutor(max_workers=workers)
+    try:  # run_scenario reports its own errors; what reaches here is an interrupt or a dead worker
+        yield from (fut.result() for fut in as_completed([pool.submit(run_scenario, sc, record_dir) for sc in todo]))
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _run_ray(todo: list[Scenario], address: str | None, record_dir: str | None) -> Iterator[Row]:
@@ -259,14 +252,13 @@ def run_battery(scenarios: list[Scenario], out: Path, workers: int = 0, force: b
                 use_ray: bool = False, ray_address: str | None = None, record: bool = False,
                 progress: bool = True) -> list[Row]:
     """Run the scenarios not yet in `<out>/rows/` (all with `force`), then write the tables."""
+    from sim.recorders import writable_dir
+
     rows_dir = out / "rows"
     try:
-        rows_dir.mkdir(parents=True, exist_ok=True)
-        probe = rows_dir / ".write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
+        writable_dir(rows_dir)
     except OSError as exc:
-        raise BatteryError(f"--out {out}: not writable ({exc.strerror or exc})") from None
+        raise BatteryError(f"--out {out}: {exc}") from None
     record_dir = str(out / "recordings") if record else None
     if record_dir:
         os.makedirs(record_dir, exist_ok=True)

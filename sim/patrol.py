@@ -79,6 +79,7 @@ class PatrolConfig:
     drive: DriveConfig = DriveConfig()  # one robot model, so one set of limits for both teams
     progress: bool = True  # tqdm bar on stderr
     torch_threads: int = 1  # CNN inference threads; see make_planner
+    precision: str = "auto"  # ConvAE inference: "auto" (bf16 where the CPU has bf16 units), "fp32" or "bf16"
     city_xml: Path = CITY_XML
     robot_xml: Path = ROBOT_XML
 
@@ -184,7 +185,7 @@ def make_planner(cfg: PatrolConfig) -> Planner:
         torch.set_num_threads(max(1, cfg.torch_threads))
         try:
             return ConvAEPlanner.load(cfg.weights, refine=not cfg.raw, refine_iters=cfg.refine_iters,
-                                     ascent=cfg.refine_ascent)
+                                     ascent=cfg.refine_ascent, precision=cfg.precision)
         except (FileNotFoundError, ValueError) as exc:
             raise InputError(str(exc).strip().splitlines()[0] if str(exc).strip() else "cannot load ConvAE weights") from None
     raise InputError(f"unknown planner {cfg.planner!r}; use convae or expert")
@@ -286,7 +287,7 @@ class _PatrolLoop:
         n = self.cfg.n_task
         tp = time.perf_counter()
         task_xy, relay_xy = self.world.task_xy(), self.world.relay_xy()
-        active = self.hl.active.copy()  # relays serving the network now (before replanning)
+        active = self.hl.available.copy()  # relays serving the network now (before replanning)
         mask = np.concatenate([np.ones(n, bool), active])  # (N + M,) task + active relays
         lam, links, rates = team_links(np.vstack([task_xy, relay_xy])[mask], self.channel)
         links = np.flatnonzero(mask)[links]  # (E, 2) indices into [task; all relays]
@@ -317,7 +318,7 @@ class _PatrolLoop:
         """λ2 of task + working relays and whether they can connect at all, at a control step."""
         tc = time.perf_counter()
         n, xy = self.cfg.n_task, self.world.xy()
-        working = self.hl.active
+        working = self.hl.available
         team = np.vstack([xy[:n], xy[n:][working]])
         lam = float(np.linalg.eigvalsh(laplacian(adjacency(team, self.channel)))[1]) if len(team) > 1 else 1.0
         self.ctrl_t.append(t)
@@ -345,7 +346,7 @@ class _PatrolLoop:
         self.timing.control += time.perf_counter() - tc
         tr = time.perf_counter()
         rec.log_poses(PoseFrame(t=t, task_xy=xy[:n], task_yaw=yaw[:n], relay_xy=xy[n:], relay_yaw=yaw[n:],
-                                relay_active=self.hl.active.copy(), lambda2=self.ctrl_lam[-1],
+                                relay_active=self.hl.available.copy(), lambda2=self.ctrl_lam[-1],
                                 feasible=self.ctrl_ok[-1], power_dbm=self.cfg.power_dbm))
         self.timing.recording += time.perf_counter() - tr
 
@@ -441,7 +442,7 @@ def _drive(world: World, hl: HighLevelController, routes: RouteSet, t: float, cf
     speed_ref = np.full(n, cfg.task_speed)
     wheel[:n] = track(xy[:n], yaw[:n], v[:n], carrots(routes, t, cfg.lookahead), cfg.drive, cfg.ctrl_dt,
                       speed_ref=speed_ref, standoff=np.full(n, cfg.lookahead)).wheel
-    working = hl.active  # (M,)
+    working = hl.available  # (M,)
     relays = n + np.flatnonzero(working)
     if len(relays):
         u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], cfg.motion)

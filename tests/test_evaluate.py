@@ -25,7 +25,7 @@ from controllers.evaluation.report import TITLES, render
 from controllers.expert import mst_seed
 from sim.radio import ChannelModel
 
-PAPER_TEXT = Path("/work/shared/paper/000_3ca379dd00e83124.txt")
+PAPER_TEXT = Path(__file__).parent / "data" / "paper_fig7.tex"  # the paper's Fig. 7 tables, verbatim
 
 
 def tiny_config(root: Path, model: Path):
@@ -108,7 +108,7 @@ def test_histogram_counts_equal_case_counts(tiny_run):
 
 
 def test_line_expert_reproduces_the_paper(tiny_run):
-    """DESIGN.md §1: task agents at ±23.39 m and one relay give λ2 = 0.1110 (paper: 0.11)."""
+    """The radio model's worked example: task agents at ±23.39 m and one relay give λ2 = 0.1110 (paper: 0.11)."""
     row = next(r for r in record(tiny_run, "line")["rows"] if r["name"] == "line_a")
     assert row["expert"]["relays"] == 1 and row["expert"]["lambda2"] == pytest.approx(0.111, abs=0.002)
     assert row["paper"]["opt_lambda2"] == 0.11
@@ -179,8 +179,6 @@ def test_histogram_helpers():
 
 def test_timing_constants_match_the_papers_table():
     """Fig. 7's numbers are copied from the LaTeX; parse the two tables and compare."""
-    if not PAPER_TEXT.exists():
-        pytest.skip("paper text not available")
     text = PAPER_TEXT.read_text()
     tables = re.findall(r"x\s+y\s+error\s*\n(.*?)\};", text, flags=re.S)
     assert len(tables) == 2

@@ -1,7 +1,7 @@
 """Patrol: routes, relay assignment, the high-level controller, and `python -m sim.patrol` end to end.
 
 Properties, not snapshots: the default Fig. 8 route needs relays but never more than five
-(MST seed count, DESIGN.md §2); routes stay on streets; the Hungarian assignment is optimal
+(MST seed count); routes stay on streets; the Hungarian assignment is optimal
 and its paths do not cross; a failed relay is never planned for; a headless expert patrol
 stays connected (λ2 > 5e-4 at every planning tick); same seed, same trajectory; bad input
 exits 2 with one line on stderr.
@@ -167,7 +167,7 @@ def test_spares_shadow_the_critical_relay_and_back_the_weakest_link() -> None:
     relay = np.array([[0.0, 0.0]])
     posts = spare_posts(tasks, relay, 2, ch, radius=4.0)
     assert np.linalg.norm(posts[0] - relay[0]) == pytest.approx(4.0)
-    np.testing.assert_allclose(posts[1], [25.0, 14.0], atol=0.05)  # midpoint of the 28 m link
+    np.testing.assert_allclose(posts[1], [25.0, 14.0], atol=1e-9)  # midpoint of the 28 m link
     team = np.vstack([tasks, relay, posts])
     assert removal_lambda2(team, np.array([3]), ch)[0] > CONNECTED_TOL  # losing the relay is no break now
     assert len(spare_posts(tasks, relay, 0, ch, 4.0)) == 0

@@ -145,3 +145,21 @@ def test_rate_and_slope_in_one_pass_gives_the_rate():
         d = np.concatenate([[0.0, 1e-6], np.linspace(0.1, 1.5 * ch.cutoff_distance, 500),
                             [ch.transition_distance, ch.cutoff_distance]])
         np.testing.assert_allclose(ch.rate_and_slope(d)[0], ch.rate(d), rtol=1e-12, atol=1e-15)
+
+
+def test_mst_edges_match_scipy_and_keep_coincident_points() -> None:
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    from sim.radio import mst_edges, mst_relays, pairwise_distances
+
+    rng = np.random.default_rng(8)
+    for n in (2, 3, 7, 30):
+        xy = rng.uniform(0, 200, (n, 2))
+        i, j, length = mst_edges(xy)
+        assert len(i) == n - 1
+        np.testing.assert_allclose(length, np.hypot(*(xy[i] - xy[j]).T))
+        assert length.sum() == pytest.approx(minimum_spanning_tree(pairwise_distances(xy)[1]).toarray().sum())
+    # SciPy reads a zero distance as "no edge"; here two coincident agents are one edge of length 0
+    xy = np.array([[0.0, 0.0], [0.0, 0.0], [100.0, 0.0]])
+    assert sorted(mst_edges(xy)[2].tolist()) == [0.0, 100.0]
+    assert mst_relays(xy, 29.0) == 3

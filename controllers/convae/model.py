@@ -7,8 +7,8 @@ multiple of 64 runs through the same weights.
 
 `skip=True` adds U-Net style skip connections (encoder features *added* to the decoder
 features of the same resolution). They cost nothing in speed and let the decoder place
-blobs with sub-pixel accuracy from the early, high-resolution features (MEASURED.md:
-+33 points of "connected at 0 dBm" at equal training time).
+blobs with sub-pixel accuracy from the early, high-resolution features (the model
+study, docs/MODEL_STUDY.md, measures what they buy).
 
 `coord=True` appends two coordinate channels (x and y of each pixel centre in metres from
 the image centre, divided by 160 m) to the input, "CoordConv" style: a convolution alone

@@ -58,7 +58,7 @@ class Recorders:
         self.close()
 
 
-def _writable_dir(out_dir: Path) -> Path:
+def writable_dir(out_dir: Path) -> Path:
     """Create out_dir and prove it is writable, or raise one line naming the folder."""
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -98,7 +98,7 @@ def open_recorders(
         raise ValueError(f"recording name {name!r} must be a plain file name (no folders)")
     if n_task < 1 or n_relay < 0:
         raise ValueError(f"team sizes must be n_task >= 1 and n_relay >= 0, got {n_task} and {n_relay}")
-    folder = _writable_dir(Path(out_dir))
+    folder = writable_dir(Path(out_dir))
     # Imported here: rerun is a heavy import and a caller may want only the MCAP file.
     recorders: dict[str, object] = {}
     paths: dict[str, Path] = {}
@@ -123,4 +123,4 @@ def open_recorders(
     return Recorders(recorders, paths)
 
 
-__all__ = ["Recorders", "open_recorders"]
+__all__ = ["Recorders", "open_recorders", "writable_dir"]

@@ -64,21 +64,22 @@ T_IMG_OUT = "/planner/output_image"
 T_EVENTS = "/events"
 FRAME = "world"
 
+_XY_LIST = {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}
+_TEAM_FIELDS: dict[str, Any] = {
+    "t": {"type": "number", "description": "simulated time, s"},
+    "task_xy": _XY_LIST,
+    "relay_xy": _XY_LIST,
+    "relay_active": {"type": "array", "items": {"type": "boolean"}},
+    "lambda2": {"type": "number"},
+    "connected": {"type": "boolean"},
+    "power_dbm": {"type": "number"},
+}
+
 TEAM_STATE_SCHEMA: dict[str, Any] = {
     "title": "relaynet.TeamState",
     "description": "Team state at one planning tick; positions in metres, world frame (x east, y north).",
     "type": "object",
-    "properties": {
-        "t": {"type": "number", "description": "simulated time, s"},
-        "tick": {"type": "integer"},
-        "task_xy": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
-        "relay_xy": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
-        "relay_active": {"type": "array", "items": {"type": "boolean"}},
-        "lambda2": {"type": "number"},
-        "connected": {"type": "boolean"},
-        "power_dbm": {"type": "number"},
-        "relays_in_use": {"type": "integer"},
-    },
+    "properties": {**_TEAM_FIELDS, "tick": {"type": "integer"}, "relays_in_use": {"type": "integer"}},
     "required": ["t", "task_xy", "relay_xy", "lambda2", "connected", "power_dbm"],
 }
 
@@ -88,16 +89,7 @@ TEAM_POSES_SCHEMA: dict[str, Any] = {
                    "robots and the active relays; feasible is false when the working relays cannot connect the "
                    "task team by any placement (the task team's MST needs more relays than work).",
     "type": "object",
-    "properties": {
-        "t": {"type": "number", "description": "simulated time, s"},
-        "task_xy": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
-        "relay_xy": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
-        "relay_active": {"type": "array", "items": {"type": "boolean"}},
-        "lambda2": {"type": "number"},
-        "connected": {"type": "boolean"},
-        "feasible": {"type": "boolean"},
-        "power_dbm": {"type": "number"},
-    },
+    "properties": {**_TEAM_FIELDS, "feasible": {"type": "boolean"}},
     "required": ["t", "task_xy", "relay_xy", "relay_active", "lambda2", "connected", "power_dbm"],
 }
 
@@ -476,33 +468,27 @@ class McapRecorder:
         self.close()
 
 
-def team_state(f: PlanFrame) -> dict[str, Any]:
-    """The /team/state record for one planning tick (plain JSON types)."""
+def _team_fields(f: PlanFrame | PoseFrame, connected: bool) -> dict[str, Any]:
+    """The fields /team/state and /team/poses share (plain JSON types)."""
     return {
         "t": float(f.t),
-        "tick": int(f.tick),
         "task_xy": np.asarray(f.task_xy, dtype=float).tolist(),
         "relay_xy": np.asarray(f.relay_xy, dtype=float).tolist(),
         "relay_active": np.asarray(f.relay_active, dtype=bool).tolist(),
         "lambda2": float(f.lambda2),
-        "connected": bool(f.connected),
+        "connected": bool(connected),
         "power_dbm": float(f.power_dbm),
-        "relays_in_use": int(f.relays_in_use),
     }
+
+
+def team_state(f: PlanFrame) -> dict[str, Any]:
+    """The /team/state record for one planning tick."""
+    return {**_team_fields(f, f.connected), "tick": int(f.tick), "relays_in_use": int(f.relays_in_use)}
 
 
 def team_poses(f: PoseFrame) -> dict[str, Any]:
-    """The /team/poses record for one control step (plain JSON types)."""
-    return {
-        "t": float(f.t),
-        "task_xy": np.asarray(f.task_xy, dtype=float).tolist(),
-        "relay_xy": np.asarray(f.relay_xy, dtype=float).tolist(),
-        "relay_active": np.asarray(f.relay_active, dtype=bool).tolist(),
-        "lambda2": float(f.lambda2),
-        "connected": bool(f.lambda2 > pal.LAMBDA2_THRESHOLD),
-        "feasible": bool(f.feasible),
-        "power_dbm": float(f.power_dbm),
-    }
+    """The /team/poses record for one control step."""
+    return {**_team_fields(f, f.lambda2 > pal.LAMBDA2_THRESHOLD), "feasible": bool(f.feasible)}
 
 
 def _raw_image(t: float, img: np.ndarray, max_px: int | None) -> bytes:

@@ -1,6 +1,6 @@
 """Render a recording in the real rerun viewer, headless, and save a screenshot.
 
-Recipe (see /work/shared/MEASURED.md): a virtual X server (Xvfb) and Vulkan on the CPU
+Recipe: a virtual X server (Xvfb) and Vulkan on the CPU
 (Mesa llvmpipe, Debian package `mesa-vulkan-drivers`), then
 `rerun --window-size WxH --screenshot-to shot.png FILE.rrd`. The viewer renders with the
 recording's own blueprint, so the screenshot shows what a user sees on opening the file.

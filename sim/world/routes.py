@@ -8,7 +8,7 @@ drive 3 m right of the centreline, so the patrolled loop is a 396 m square with 
 corners, 1,560 m around, and five robots run 312 m apart along it (the paper's robots sit
 210-260 m from the centre, ours 198-280 m). With that spacing the minimum-spanning-tree
 seed (every task-team MST edge longer than the comm range split by evenly spaced relays,
-DESIGN.md §2) needs exactly 4 relays at every phase of the patrol (`mst_relay_count`;
+`controllers.expert.mst_seed`) needs exactly 4 relays at every phase of the patrol (`mst_relay_count`;
 tests/test_patrol.py checks it), one under the 5 relays deployed.
 
 Why not a bigger block: measured with the λ2-ascent expert along the patrol, a 486 m loop

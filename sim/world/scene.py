@@ -54,7 +54,7 @@ class SceneConfig:
 
     city_xml: Path = CITY_XML
     robot_xml: Path = ROBOT_XML
-    sim_dt: float = 0.01  # s; physics timestep (MEASURED.md: 0.01 is stable for diffbot)
+    sim_dt: float = 0.01  # s; physics timestep (0.01 is stable for diffbot)
     park_xy: tuple[float, float] = PARK_XY  # m; where robots are attached before placement
 
 
