@@ -25,7 +25,7 @@ from controllers.evaluation.report import TITLES, render
 from controllers.expert import mst_seed
 from sim.radio import ChannelModel
 
-PAPER_TEXT = Path(__file__).parent / "data" / "paper_fig7.tex"  # the paper's Fig. 7 tables, verbatim
+PAPER_TEXT = Path(__file__).parent / "fixtures" / "paper_fig7.tex"  # the paper's Fig. 7 tables, verbatim
 
 
 def tiny_config(root: Path, model: Path):

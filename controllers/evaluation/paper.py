@@ -1,6 +1,6 @@
 """The numbers the paper prints, to compare against (Mox, Kumar & Ribeiro, RA-L 2022, §III).
 
-Source: the paper's LaTeX (Fig. 7's tables are excerpted in `tests/data/paper_fig7.tex`). Line and
+Source: the paper's LaTeX (Fig. 7's tables are excerpted in `tests/fixtures/paper_fig7.tex`). Line and
 circle configurations come from `controllers.paper_figures` (Figs. 4 and 5); everything
 else is copied here with the figure it comes from. Nothing in this module is measured.
 """
