@@ -137,6 +137,10 @@ def project_halfspace_balls(u_nom: np.ndarray, a: np.ndarray, b: float, r: float
     if float(np.sum(a * u0)) >= b:
         return u0, True
     an = np.hypot(a[:, 0], a[:, 1])  # (M,)
+    mu = (b - float(np.sum(a * u_nom))) / max(float(np.sum(an * an)), 1e-300)  # no speed bound active
+    u = u_nom + mu * a
+    if mu >= 0 and np.all(np.einsum("mk,mk->m", u, u) <= r * r):
+        return u, True
     if r * float(an.sum()) <= b:
         return a * (r / np.maximum(an, 1e-12))[:, None] * (an > 0)[:, None], False
     lo, hi = 0.0, 1.0
@@ -145,6 +149,8 @@ def project_halfspace_balls(u_nom: np.ndarray, a: np.ndarray, b: float, r: float
         if hi > 1e30:
             return a * (r / np.maximum(an, 1e-12))[:, None], False
     for _ in range(iters):
+        if hi - lo <= 1e-9 * hi:
+            break
         mid = 0.5 * (lo + hi)
         if float(np.sum(a * _ball(u_nom + mid * a, r))) >= b:
             hi = mid
