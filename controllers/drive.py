@@ -89,7 +89,7 @@ def track(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal_xy: np.ndarr
       the robot stops within `arrive_tol`;
     - a moving carrot (task robots on a route): the goal runs `standoff` metres ahead of the
       robot's timed reference point at `speed_ref`; speed = speed_ref + k_along · (distance -
-      standoff), so the robot settles on its reference point.
+      standoff), so the robot settles on its reference point (also at speed_ref 0).
     Written with few, whole-array NumPy calls: it runs for every robot 20 times per simulated second.
     """
     delta = goal_xy - xy  # (R, 2)
@@ -101,7 +101,10 @@ def track(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal_xy: np.ndarr
         v_des = cfg.k_dist * dist
         arrived = dist < cfg.arrive_tol
     else:
-        moving = speed_ref > 0
+        # a carrot (standoff > 0) is followed even at speed_ref 0: a task robot yielding to its
+        # relays settles on its reference point instead of driving on to the carrot
+        standoff = np.zeros_like(speed_ref) if standoff is None else standoff
+        moving = (speed_ref > 0) | (standoff > 0)
         v_des = np.where(moving, speed_ref + cfg.k_along * (dist - standoff), cfg.k_dist * dist)
         arrived = ~moving & (dist < cfg.arrive_tol)
     # slow down for heading error: full speed straight ahead, zero beyond turn_in_place

@@ -25,14 +25,13 @@ from typing import Literal
 import cvxpy as cp
 import numpy as np
 from scipy.linalg import null_space
-from scipy.sparse.csgraph import minimum_spanning_tree
 
 from sim.radio import (
     ChannelModel,
     algebraic_connectivity,
     check_positions,
     lambda2_gradient_unchecked,
-    pairwise_distances,
+    mst_edges,
     rate_gradient,
     adjacency,
     laplacian,
@@ -70,19 +69,18 @@ class ExpertResult:
     history: list[float] = field(default_factory=list)  # λ2 after each step
 
 
-def mst_seed(task_xy: np.ndarray, channel: ChannelModel) -> np.ndarray:
+def mst_seed(task_xy: np.ndarray, channel: ChannelModel, hop_m: float | None = None) -> np.ndarray:
     """Relays that make the task team's MST feasible: `(M, 2)`.
 
-    Every MST edge longer than `channel.comm_range` is split into equal hops by evenly
-    spaced relays (paper §II-B), so each hop is shorter than d_c and carries a gradient.
+    Every MST edge longer than `hop_m` (default `channel.comm_range`) is split into equal hops
+    by evenly spaced relays (paper §II-B), so each hop is shorter than d_c and carries a gradient.
     """
+    hop = channel.comm_range if hop_m is None else float(hop_m)
     task_xy = check_positions(task_xy, "task_xy", min_agents=1)
     if len(task_xy) < 2:
         return np.zeros((0, 2))
-    _, dist = pairwise_distances(task_xy)
-    tree = minimum_spanning_tree(dist).tocoo()
-    i, j, length = tree.row, tree.col, tree.data  # (E,)
-    n_relays = np.maximum(np.ceil(length / channel.comm_range).astype(int) - 1, 0)  # (E,)
+    i, j, length = mst_edges(task_xy)  # (E,); coincident robots stay edges (SciPy's sparse MST drops them)
+    n_relays = np.maximum(np.ceil(length / hop).astype(int) - 1, 0)  # (E,)
     if n_relays.sum() == 0:
         return np.zeros((0, 2))
     edge = np.repeat(np.arange(len(length)), n_relays)  # (M,) edge of each relay

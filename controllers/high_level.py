@@ -28,6 +28,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from controllers.assignment import assign_relays
+from controllers.expert import mst_seed
 from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, adjacency, algebraic_connectivity,
                        batch_algebraic_connectivity, check_positions, lambda2_of_adjacencies, mst_edges)
 
@@ -199,6 +200,9 @@ class HighLevelController:
         self._check_pending = True  # decide on the margin from the next plan started (start, failures)
         self._check_next = False  # the plan in flight decides it
         self._events: list[str] = []  # for the next TickResult
+        self._next_for = np.zeros((0, 2))  # (N, 2) task positions the plan in flight is for
+        self.seed_fallbacks = 0  # plans replaced by the MST seed because they did not connect
+        self._planned_for = np.zeros((0, 2))  # (N, 2) task positions this tick's plan is for
 
     @property
     def available(self) -> np.ndarray:
@@ -240,7 +244,8 @@ class HighLevelController:
     def _plan_ahead(self, t: float, task_xy: np.ndarray) -> None:
         """Start planning for the team at `t` in the background; the next tick uses it."""
         self._check_next, self._check_pending = self._check_pending, False
-        self._next = self._pool.submit(_timed_plan, self.planner, self._plan_input(t, task_xy),
+        self._next_for = self._plan_input(t, task_xy)
+        self._next = self._pool.submit(_timed_plan, self.planner, self._next_for,
                                        self.planning_power_dbm, self.cfg.power_dbm, int(self.available.sum()))
 
     def _planned(self, t: float, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
@@ -251,18 +256,20 @@ class HighLevelController:
         plan, ms, spare = self._next.result()
         if self._check_next:
             self._check_margin(spare)
+        planned_for = self._next_for
         self._plan_ahead(t, task_xy)
-        return plan, self._targets(plan, int(self.available.sum())), ms
+        return plan, self._targets(plan, int(self.available.sum()), planned_for), ms
 
-    def _plan(self, t: float, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
-        """Call the planner capped at the available count; return plan, targets (K, 2), ms."""
+    def _plan(self, t: float, task_xy: np.ndarray, forecast: bool = True) -> tuple[PlanLike, np.ndarray, float]:
+        """Call the planner capped at the available count (for the forecast positions, or with
+        `forecast` False for `task_xy` itself); return plan, targets (K, 2), ms."""
         n_avail = int(self.available.sum())
         check, self._check_pending = self._check_pending, False
-        plan, ms, spare = _timed_plan(self.planner, self._plan_input(t, task_xy), self.planning_power_dbm,
-                                      self.cfg.power_dbm, n_avail)
+        planned_for = self._plan_input(t, task_xy) if forecast else np.array(task_xy, dtype=float)
+        plan, ms, spare = _timed_plan(self.planner, planned_for, self.planning_power_dbm, self.cfg.power_dbm, n_avail)
         if check:
             self._check_margin(spare)
-        return plan, self._targets(plan, n_avail), ms
+        return plan, self._targets(plan, n_avail, planned_for), ms
 
     def _clear(self, xy: np.ndarray) -> np.ndarray:
         """Points `(K, 2)` clipped into the target box and moved clear (`keep_clear`)."""
@@ -273,9 +280,38 @@ class HighLevelController:
             xy = self.cfg.keep_clear(xy)
         return xy
 
-    def _targets(self, plan: PlanLike, n_avail: int) -> np.ndarray:
-        """The plan's relay positions `(K, 2)`, at most `n_avail`, clipped and moved clear."""
-        return self._clear(check_positions(plan.relay_xy, "planner relay_xy")[:n_avail])
+    def _targets(self, plan: PlanLike, n_avail: int, task_xy: np.ndarray) -> np.ndarray:
+        """The plan's relay positions `(K, 2)`, at most `n_avail`, clipped and moved clear.
+
+        A plan that leaves the team it was made for (`task_xy` `(N, 2)`) disconnected is replaced
+        by the MST seed (`controllers.expert.mst_seed`, connected by construction) where that fits
+        the working relays and connects: the motion layer can only hold a team its plan connects.
+        """
+        self._planned_for = task_xy
+        targets = self._clear(check_positions(plan.relay_xy, "planner relay_xy")[:n_avail])
+        if len(task_xy) + len(targets) < 2 or algebraic_connectivity(np.vstack([task_xy, targets]),
+                                                                     self._channel) > CONNECTED_TOL:
+            return targets
+        seed = self._seed(task_xy, n_avail)
+        if seed is None:
+            return targets
+        self.seed_fallbacks += 1
+        if self.seed_fallbacks == 1:
+            self._events.append("plan left the team disconnected: the MST seed's relays instead "
+                                "(counted in seed_fallbacks)")
+        return seed
+
+    def _seed(self, task_xy: np.ndarray, n_avail: int) -> np.ndarray | None:
+        """The MST seed `(K, 2)` with the shortest hops (most slack) that fit `n_avail` relays and
+        still connect the team once moved clear; None if none does."""
+        for frac in (0.7, 0.8, 0.9, 1.0):
+            seed = mst_seed(task_xy, self._channel, frac * self._channel.comm_range)
+            if len(seed) > n_avail:
+                continue
+            seed = self._clear(seed)
+            if algebraic_connectivity(np.vstack([task_xy, seed]), self._channel) > CONNECTED_TOL:
+                return seed
+        return None
 
     def _spares(self, task_xy: np.ndarray, targets: np.ndarray, target_relay: np.ndarray,
                 relay_xy: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -311,11 +347,12 @@ class HighLevelController:
     def start(self, task_xy: np.ndarray) -> tuple[TickResult, np.ndarray]:
         """Tick 0: plan for the initial task team and say where to teleport every relay.
 
-        Relays 0..K-1 start on the K planned positions, the others on their shadow posts.
+        Relays 0..K-1 start on the K planned positions, the others on their shadow posts; the plan
+        is for the team where it stands (relays start on it, so there is nothing to lead).
         Returns the tick and the start positions `(M, 2)`.
         """
         task_xy = check_positions(task_xy, "task_xy")
-        plan, targets, ms = self._plan(0.0, task_xy)
+        plan, targets, ms = self._plan(0.0, task_xy, forecast=False)
         target_relay = np.flatnonzero(self.available)[: len(targets)]
         res = self._finish(plan, task_xy, targets, target_relay, ms)
         if self._pool is not None:
@@ -327,7 +364,7 @@ class HighLevelController:
         task_xy = check_positions(task_xy, "task_xy")
         plan, targets, ms = self._planned(t, task_xy)
         relay_xy = check_positions(relay_xy, "relay_xy")
-        kept = self._keep_previous(task_xy, targets)
+        kept = self._keep_previous(self._planned_for, targets)
         if kept is not None:
             targets, target_relay = kept
         else:

@@ -1,30 +1,36 @@
-"""Motion layer: a connectivity control barrier function between the plan and the wheels.
+"""Motion layer: a connectivity barrier and a braking guard between the plan and the wheels.
 
-Each control step the relays' nominal velocities (toward the waypoints the high-level
-controller set) are corrected as little as possible so that the *actual* team stays
-connected while it moves (Wang, Ames & Egerstedt, arXiv 1608.06887; for repeated
-eigenvalues, Ong, Capelli, Sabattini & Cortés, arXiv 2112.05935):
+Each control step (1) the relays' nominal velocities (toward the waypoints the high-level
+controller set) and the task robots' speeds along their routes are corrected as little as
+possible so that the *actual* team stays connected while it moves (a control barrier
+function: Wang, Ames & Egerstedt, arXiv 1608.06887; smooth at repeated eigenvalues as in
+Ong, Capelli, Sabattini & Cortés, arXiv 2112.05935):
 
-    min_u Σ_i |u_i - u_nom,i|²   s.t.   ∇_relay h · u >= -α (h - h_min) - ∇_task h · v_task,
-                                        |u_i| <= v_max  for every relay i,
+    min Σ_i |u_i - u_nom,i|² + Σ_j w_j (s_j - s_nom,j)²
+    s.t. ∇_relay h · u + Σ_j s_j ∇_task_j h · v_route,j >= -α (h_ahead - h_min),
+         |u_i| <= v_max,  0 <= s_j <= s_max,
 
 where h is a smooth lower bound of λ2 (a soft minimum over the Laplacian's nontrivial
-eigenvalues, so its gradient exists where λ2 is repeated) and v_task the task robots'
-velocities from their routes (feed-forward). One linear constraint and per-relay speed
-balls: the KKT conditions reduce to one scalar multiplier μ, u_i = Π_ball(u_nom,i + μ a_i),
-found by bisection (exact, vectorized, no solver call on the hot path).
+eigenvalues) and s_j the speed scale of task robot j on its route: relays correct first,
+a task robot waits only where the relays cannot hold the team. One linear constraint and
+box / ball bounds: the KKT conditions reduce to one scalar multiplier (closed form, else
+bisection; no solver call on the hot path).
 
-The filter runs on single-integrator velocities; `controllers.drive.track_velocity` turns
-them into unicycle wheel commands.
+(2) The barrier is first order and the robots are unicycles with inertia, so a guard checks
+the resulting wheel commands: one control step of them, then every robot braking to rest,
+must keep the team connected (`stopping_lambda2`). Braking is always available and, from a
+state the previous step proved safe, safe, so the first command that passes of (filtered;
+stretching task robots wait; all task robots wait; everyone brakes) is applied
+(`guarded_choice`; the candidates are built in `sim.patrol`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from sim.radio import CONNECTED_TOL, ChannelModel, batch_algebraic_connectivity, pairwise_distances
+from sim.radio import CONNECTED_TOL, ChannelModel, lambda2_of_adjacencies, pairwise_distances
 
 
 @dataclass(frozen=True)
@@ -43,14 +49,32 @@ class MotionConfig:
     # s; the barrier acts on h predicted this far ahead at the relays' *measured* velocities too:
     # a wheeled relay at 5 m/s needs ~2.5 s (max_speed / max_accel of the drive) to turn its motion around.
     momentum_s: float = 2.5
-    # Governor: the nominal velocities are scaled by the largest of `governor_scales` whose motion,
-    # extrapolated `governor_s` ahead (task robots on their routes), keeps λ2 at least
-    # min(λ2 now, governor_floor); relays that all drive off to a new plan at once otherwise
-    # outrun the barrier, which acts on velocities the wheels reach only seconds later.
-    governor_s: float = 3.0
-    governor_floor: float = 20 * CONNECTED_TOL
-    governor_scales: tuple[float, ...] = (1.0, 0.5, 0.25, 0.0)
+    # Task robots yield: their speed scales on their routes are variables of the same projection,
+    # at `task_weight` times a relay's cost per (m/s)² of deviation, so relays correct first and a
+    # task robot slows only where relays at their speed limit cannot hold λ2. A robot behind its
+    # timetable is nominally `1 + lag / catchup_s` times its route speed (at most `max_task_scale`);
+    # past `max_lag_s` it no longer yields (a route the relays cannot follow must not stall the patrol).
+    task_yield: bool = True
+    task_weight: float = 4.0
+    catchup_s: float = 20.0
+    max_task_scale: float = 1.25
+    max_lag_s: float = 30.0
+    # Guard (a backup-set check, see the module docstring): braking paths are checked with every
+    # distance `guard_margin_m` longer than it is (slack for wheel slip and turns a step cannot model).
+    guard: bool = True
+    guard_margin_m: float = 1.5
+    guard_decel: float = 1.6  # m/s^2 assumed when braking: below the drive's 2.0, for wheel slip
+    guard_samples: int = 8
     enabled: bool = True  # False: relays drive their nominal velocities (no connectivity guarantee)
+
+
+@dataclass(frozen=True)
+class Projection:
+    """Solution of `project_halfspace_balls`."""
+
+    u: np.ndarray  # (M, 2) relay velocities
+    s: np.ndarray  # (N,) task speed scales (empty without task variables)
+    feasible: bool  # the constraint is met within the bounds
 
 
 @dataclass(frozen=True)
@@ -58,21 +82,24 @@ class FilterResult:
     """One control step of the filter."""
 
     u: np.ndarray  # (M, 2) m/s commanded relay velocities
+    task_scale: np.ndarray  # (N,) speed scale of each task robot on its route (1: on schedule)
+    task_effect: np.ndarray  # (N,) dh/dt of each task robot's route motion at full speed (< 0: it stretches the team)
     h: float  # smooth lower bound of λ2 of the filtered team
     lambda2: float  # λ2 of the filtered team
     active: bool  # the barrier constraint changed the nominal command
     feasible: bool  # the constraint could be met within the speed bounds
 
 
-def smooth_lambda2(xy: np.ndarray, channel: ChannelModel, beta: float) -> tuple[float, float, np.ndarray]:
-    """(h, λ2, ∇h `(N, 2)`) for a team `(N, 2)`, N >= 2.
+def smooth_lambda2(xy: np.ndarray, channel: ChannelModel, beta: float, margin_m: float = 0.0
+                   ) -> tuple[float, float, np.ndarray]:
+    """(h, λ2, ∇h `(N, 2)`) for a team `(N, 2)`, N >= 2, every distance taken `margin_m` longer.
 
     h = λ2 - (1/β) log Σ_{j>=2} exp(-β (λ_j - λ2)) <= λ2, smooth in the positions. Its gradient
     is Σ_j w_j ∇λ_j with softmax weights w, and ∂λ_j/∂x_i = Σ_k (v_ji - v_jk)² ∂A_ik/∂x_i
     (first-order perturbation of L = diag(A1) - A, Eq. 3's rates).
     """
     _, dist = pairwise_distances(xy)  # (N, N)
-    a, slope = channel.rate_and_slope(dist)
+    a, slope = channel.rate_and_slope(dist + margin_m)
     np.fill_diagonal(a, 0.0)
     lap = np.diag(a.sum(axis=1)) - a
     lam, vec = np.linalg.eigh(lap)
@@ -125,94 +152,175 @@ def _ball(u: np.ndarray, r: float) -> np.ndarray:
     return u * np.minimum(1.0, r / np.maximum(n, 1e-12))[:, None]
 
 
-def project_halfspace_balls(u_nom: np.ndarray, a: np.ndarray, b: float, r: float, iters: int = 50
-                            ) -> tuple[np.ndarray, bool]:
-    """argmin Σ|u_i - u_nom,i|² s.t. Σ a_i·u_i >= b, |u_i| <= r; returns (u `(M, 2)`, feasible).
+def project_halfspace_balls(u_nom: np.ndarray, a: np.ndarray, b: float, r: float,
+                            c: np.ndarray | None = None, w: np.ndarray | None = None,
+                            s_nom: np.ndarray | None = None, s_lo: np.ndarray | None = None,
+                            s_hi: np.ndarray | None = None, iters: int = 60) -> Projection:
+    """argmin Σ|u_i - u_nom,i|² + Σ w_j (s_j - s_nom,j)²  s.t.  Σ a_i·u_i + Σ c_j s_j >= b,
+    |u_i| <= r, s_lo,j <= s_j <= s_hi,j.
 
-    KKT: u_i(μ) = Π_ball(u_nom,i + μ a_i), and Σ a_i·u_i(μ) rises with μ; bisection finds the
-    smallest μ >= 0 that meets b. If no μ does (b > r Σ|a_i|), the best effort u_i = r a_i/|a_i|
-    (the fastest ascent of h the speed bounds allow) is returned with feasible False.
+    u `(M, 2)` are relay velocities, s `(N,)` the task robots' speed scales on their routes
+    (c_j = ∇_task_j h · v_route,j, so c_j s_j is robot j's share of dh/dt). KKT: one scalar
+    multiplier μ >= 0 with u_i(μ) = Π_ball(u_nom,i + μ a_i), s_j(μ) = clip(s_nom,j + μ c_j / w_j),
+    and the constraint's left side rises with μ: closed form when no bound binds, else
+    bisection. If no μ meets b, the fastest ascent the bounds allow is returned with feasible False.
     """
-    u0 = _ball(u_nom, r)
-    if float(np.sum(a * u0)) >= b:
-        return u0, True
+    c = np.zeros(0) if c is None else np.asarray(c, dtype=float)
+    w = np.ones_like(c) if w is None else np.asarray(w, dtype=float)
+    s_nom = np.ones_like(c) if s_nom is None else np.asarray(s_nom, dtype=float)
+    s_lo = np.zeros_like(c) if s_lo is None else np.asarray(s_lo, dtype=float)
+    s_hi = np.maximum(s_nom, 1.0) if s_hi is None else np.asarray(s_hi, dtype=float)
     an = np.hypot(a[:, 0], a[:, 1])  # (M,)
-    mu = (b - float(np.sum(a * u_nom))) / max(float(np.sum(an * an)), 1e-300)  # no speed bound active
-    u = u_nom + mu * a
-    if mu >= 0 and np.all(np.einsum("mk,mk->m", u, u) <= r * r):
-        return u, True
-    if r * float(an.sum()) <= b:
-        return a * (r / np.maximum(an, 1e-12))[:, None] * (an > 0)[:, None], False
+
+    def at(mu: float) -> tuple[np.ndarray, np.ndarray, float]:
+        u = _ball(u_nom + mu * a, r)
+        sc = np.clip(s_nom + mu * c / w, s_lo, s_hi)
+        return u, sc, float(np.sum(a * u) + c @ sc)
+
+    u0, s0, g0 = at(0.0)
+    if g0 >= b:
+        return Projection(u0, s0, True)
+    mu = (b - float(np.sum(a * u_nom)) - float(c @ s_nom)) / max(float(an @ an + c @ (c / w)), 1e-300)
+    u, sc = u_nom + mu * a, s_nom + mu * c / w  # no bound active
+    if mu >= 0 and np.all(np.einsum("mk,mk->m", u, u) <= r * r) and np.all((sc >= s_lo) & (sc <= s_hi)):
+        return Projection(u, sc, True)
+    best = r * float(an.sum()) + float(c @ np.where(c > 0, s_hi, s_lo))  # sup of the left side
+    if best <= b:
+        u = a * (r / np.maximum(an, 1e-12))[:, None] * (an > 0)[:, None]
+        return Projection(u, np.where(c > 0, s_hi, np.where(c < 0, s_lo, s_nom)), False)
     lo, hi = 0.0, 1.0
-    while float(np.sum(a * _ball(u_nom + hi * a, r))) < b:
+    while at(hi)[2] < b:
         hi *= 4.0
         if hi > 1e30:
-            return a * (r / np.maximum(an, 1e-12))[:, None], False
+            u = a * (r / np.maximum(an, 1e-12))[:, None] * (an > 0)[:, None]
+            return Projection(u, np.where(c > 0, s_hi, np.where(c < 0, s_lo, s_nom)), False)
     for _ in range(iters):
         if hi - lo <= 1e-9 * hi:
             break
         mid = 0.5 * (lo + hi)
-        if float(np.sum(a * _ball(u_nom + mid * a, r))) >= b:
+        if at(mid)[2] >= b:
             hi = mid
         else:
             lo = mid
-    return _ball(u_nom + hi * a, r), True
+    u, sc, _ = at(hi)
+    return Projection(u, sc, True)
 
 
-def govern(xy: np.ndarray, n: int, task_vel: np.ndarray, u_nom: np.ndarray, relay_vel: np.ndarray | None,
-           lam2: float, channel: ChannelModel, cfg: MotionConfig) -> float:
-    """Scale in `governor_scales` for the nominal relay velocities (see `MotionConfig.governor_s`).
+def stopping_lambda2(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, channel: ChannelModel,
+                     cfg: MotionConfig) -> float:
+    """Least λ2 `float` of the team `(R, 2)` while every robot brakes to rest along its heading
+    `(R,)` rad from forward speed `(R,)` m/s at `guard_decel`, with distances `guard_margin_m` longer.
 
-    xy (N + M, 2) task robots then relays; each candidate's motion is extrapolated with the
-    relays moving at the mean of their measured and nominal velocities. The first scale is
-    tried alone (it usually passes), the others in one batched eigvalsh.
+    Braking is the backup every state must keep available: a team that stays connected while it
+    stops is connected at rest, and from rest braking is to stand still.
     """
-    scales = np.asarray(cfg.governor_scales, dtype=float)
-    v0 = np.zeros_like(u_nom) if relay_vel is None else relay_vel
-    floor = min(lam2, cfg.governor_floor)
+    if len(xy) < 2:
+        return 1.0
+    t_stop = np.abs(v) / cfg.guard_decel  # (R,)
+    tau = np.linspace(0.0, float(t_stop.max(initial=0.0)), cfg.guard_samples + 1)[:, None]  # (S, 1)
+    tt = np.minimum(tau, t_stop[None, :])  # (S, R)
+    along = v[None, :] * tt - np.sign(v)[None, :] * 0.5 * cfg.guard_decel * tt * tt  # (S, R) m
+    path = xy[None] + along[:, :, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)[None]  # (S, R, 2)
+    d = path[:, :, None, :] - path[:, None, :, :]
+    a = channel.rate(np.sqrt(np.einsum("sijk,sijk->sij", d, d)) + cfg.guard_margin_m)  # (S, R, R)
+    idx = np.arange(len(xy))
+    a[:, idx, idx] = 0.0
+    return float(lambda2_of_adjacencies(a).min())
 
-    def predicted(sc: np.ndarray) -> np.ndarray:
-        pred = np.broadcast_to(xy, (len(sc),) + xy.shape).copy()  # (S, N + M, 2)
-        pred[:, :n] += cfg.governor_s * task_vel
-        pred[:, n:] += cfg.governor_s * 0.5 * (v0[None] + sc[:, None, None] * _ball(u_nom, cfg.max_speed)[None])
-        return batch_algebraic_connectivity(pred, channel)  # (S,)
 
-    if predicted(scales[:1])[0] >= floor:
-        return float(scales[0])
-    lam = predicted(scales[1:])
-    ok = lam >= floor
-    return float(scales[1:][np.argmax(ok)] if ok.any() else scales[1:][int(np.argmax(lam))])
+def after_step(xy: np.ndarray, yaw: np.ndarray, v_cmd: np.ndarray, omega: np.ndarray, dt: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Positions `(R, 2)` and headings `(R,)` one control step `dt` on, driving (v_cmd, ω) `(R,)`
+    (unicycle, exact arcs)."""
+    turn = omega * dt
+    # chord of the arc: length v dt · sinc(turn / 2), along the mean heading
+    chord = v_cmd * dt * np.sinc(turn / (2.0 * np.pi))
+    mid = yaw + 0.5 * turn
+    return xy + chord[:, None] * np.stack([np.cos(mid), np.sin(mid)], axis=1), yaw + turn
+
+
+def guarded_choice(xy: np.ndarray, yaw: np.ndarray, candidates: list[tuple[np.ndarray, np.ndarray]],
+                   channel: ChannelModel, cfg: MotionConfig, dt: float, broken: int) -> int:
+    """Index of the first candidate command (v_cmd, ω) `(R,)` each, for the team `(R, 2)`, after
+    which braking keeps the team connected (`stopping_lambda2` >= 2x the connected tolerance).
+
+    If none passes with the distance margin, the one whose braking path keeps the most λ2; where
+    the margin leaves nothing (a team stretched to within `guard_margin_m` of range), the first
+    that passes without the margin; on a team that is broken anyway, `broken`, the candidate
+    that waits for the relays.
+    """
+    floor = 2 * CONNECTED_TOL
+    steps, lam = [], []
+    for k, (v_cmd, omega) in enumerate(candidates):
+        nxt, nyaw = after_step(xy, yaw, v_cmd, omega, dt)
+        steps.append((nxt, nyaw, v_cmd))
+        lam.append(stopping_lambda2(nxt, nyaw, v_cmd, channel, cfg))
+        if lam[-1] >= floor:
+            return k
+    bare = replace(cfg, guard_margin_m=0.0)
+    lam = np.array(lam)
+    if lam.max() > 0.1 * CONNECTED_TOL:
+        return int(np.argmax(lam))
+    for k, (nxt, nyaw, v) in enumerate(steps):
+        if stopping_lambda2(nxt, nyaw, v, channel, bare) >= floor:
+            return k
+    return broken
+
+
+def task_scale_bounds(task_lag: np.ndarray | None, n: int, cfg: MotionConfig
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(nominal, lowest, highest) speed scales `(N,)` of the task robots, given their lag `(N,)` s."""
+    lag = np.zeros(n) if task_lag is None else np.maximum(np.asarray(task_lag, dtype=float), 0.0)
+    s_nom = np.minimum(1.0 + lag / cfg.catchup_s, cfg.max_task_scale)
+    if not (cfg.enabled and cfg.task_yield):
+        return np.ones(n), np.ones(n), np.ones(n)
+    s_lo = np.where(lag > cfg.max_lag_s, s_nom, 0.0)
+    return s_nom, s_lo, np.full(n, cfg.max_task_scale)
 
 
 def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.ndarray, u_nom: np.ndarray,
                       channel: ChannelModel, cfg: MotionConfig = MotionConfig(),
-                      relay_vel: np.ndarray | None = None) -> FilterResult:
-    """Minimally corrected relay velocities `(M, 2)` that keep h(task ∪ relays) >= h_min.
+                      relay_vel: np.ndarray | None = None, task_vel_meas: np.ndarray | None = None,
+                      task_lag: np.ndarray | None = None, task_scale_max: np.ndarray | None = None
+                      ) -> FilterResult:
+    """Minimally corrected relay velocities `(M, 2)` and task speed scales `(N,)` that keep
+    h(task ∪ relays) >= h_min.
 
-    task_xy (N, 2), task_vel (N, 2) m/s (feed-forward), relay_xy (M, 2) the working relays,
-    u_nom (M, 2), relay_vel (M, 2) their measured velocities (None: at rest). The barrier uses
-    min(h, h predicted `momentum_s` ahead at the measured velocities), so that a relay already
-    driving the wrong way is turned before the slack is gone, not when it is. Where the team
-    is already below the floor the constraint asks h to climb back at rate α (h_min - h);
-    where λ2 has no gradient (components out of range) or the team has fewer than 2 members
-    the nominal command passes.
+    task_xy (N, 2); task_vel (N, 2) m/s the route velocities at full speed (feed-forward, scaled
+    by the result's task_scale); relay_xy (M, 2) the working relays; u_nom (M, 2); relay_vel and
+    task_vel_meas (M, 2) / (N, 2) measured velocities (None: relays at rest, tasks on their
+    routes); task_lag (N,) s behind the timetable; task_scale_max (N,) an upper bound from
+    elsewhere (e.g. headway to the robot ahead). The barrier uses min(h, h predicted
+    `momentum_s` ahead at the measured velocities), so that a robot already moving the wrong
+    way is turned before the slack is gone, not when it is. Where the team is below the floor
+    the constraint asks h to climb back at rate α (h_min - h); where λ2 has no gradient
+    (components out of range) the nominal command passes.
     """
+    n = len(task_xy)
     u_nom = np.asarray(u_nom, dtype=float).reshape(-1, 2)
-    if not cfg.enabled or len(relay_xy) == 0 or len(task_xy) + len(relay_xy) < 2:
-        return FilterResult(_ball(u_nom, cfg.max_speed), 1.0, 1.0, False, True)
+    s_nom, s_lo, s_hi = task_scale_bounds(task_lag, n, cfg)
+    if task_scale_max is not None:
+        s_hi = np.minimum(s_hi, task_scale_max)
+        s_lo, s_nom = np.minimum(s_lo, s_hi), np.minimum(s_nom, s_hi)
+    passthrough = FilterResult(_ball(u_nom, cfg.max_speed), s_nom, np.zeros(n), 1.0, 1.0, False, True)
+    if not cfg.enabled or n + len(relay_xy) < 2 or (len(relay_xy) == 0 and not cfg.task_yield):
+        return passthrough
     xy = np.vstack([task_xy, relay_xy])
     h, lam2, grad = smooth_lambda2(xy, channel, cfg.beta)
-    n = len(task_xy)
     a = grad[n:]  # (M, 2)
-    drift = float(np.sum(grad[:n] * task_vel))  # dh/dt from the task robots' motion
-    coast = drift + (float(np.sum(a * relay_vel)) if relay_vel is not None else 0.0)
+    effect = np.einsum("nk,nk->n", grad[:n], task_vel)  # (N,) dh/dt per unit scale
+    c = effect if cfg.task_yield else np.zeros(n)
+    v_meas = s_nom[:, None] * task_vel if task_vel_meas is None else task_vel_meas
+    coast = float(np.sum(grad[:n] * v_meas)) + (float(np.sum(a * relay_vel)) if relay_vel is not None else 0.0)
     h_ahead = min(h, h + cfg.momentum_s * coast)
-    b = -cfg.alpha * (h_ahead - cfg.h_min) - drift
-    if lam2 <= 0.1 * CONNECTED_TOL or not np.any(a):
+    b = -cfg.alpha * (h_ahead - cfg.h_min)
+    if lam2 <= 0.1 * CONNECTED_TOL or not (np.any(a) or np.any(c)):
         # disconnected: λ2 carries no direction that reconnects; the plan's waypoints do
-        return FilterResult(_ball(u_nom, cfg.max_speed), h, lam2, False, False)
-    if np.any(u_nom):  # relays at rest: nothing to govern
-        u_nom = u_nom * govern(xy, n, task_vel, u_nom, relay_vel, lam2, channel, cfg)
-    u, feasible = project_halfspace_balls(u_nom, a, b, cfg.max_speed)
-    changed = bool(np.max(np.abs(u - _ball(u_nom, cfg.max_speed))) > 1e-9)
-    return FilterResult(u, h, lam2, changed, feasible)
+        return FilterResult(passthrough.u, s_nom, effect, h, lam2, False, False)
+    if not cfg.task_yield:  # the task robots' motion is a fixed drift
+        b -= float(np.sum(grad[:n] * (s_nom[:, None] * task_vel)))
+    w = cfg.task_weight * np.einsum("nk,nk->n", task_vel, task_vel) + 1e-12
+    p = project_halfspace_balls(u_nom, a, b, cfg.max_speed, c=c, w=w, s_nom=s_nom, s_lo=s_lo, s_hi=s_hi)
+    changed = bool(np.max(np.abs(p.u - _ball(u_nom, cfg.max_speed)), initial=0.0) > 1e-9
+                   or np.max(np.abs(p.s - s_nom), initial=0.0) > 1e-9)
+    return FilterResult(p.u, p.s, effect, h, lam2, changed, p.feasible)

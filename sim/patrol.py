@@ -30,13 +30,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from controllers.drive import DriveConfig, brake, track, track_velocity
+from controllers.drive import DriveCommand, DriveConfig, brake, track, track_velocity
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
-from controllers.motion import MotionConfig, clearance_velocity, filter_velocities, nominal_velocity
+from controllers.motion import MotionConfig, clearance_velocity, filter_velocities, guarded_choice, nominal_velocity
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import open_recorders
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, laplacian, mst_relays
-from sim.world.routes import PATROL_SPEED, RouteSet, carrots, due_positions, off_street, routes_for
+from sim.world.routes import PATROL_SPEED, RouteProgress, due_positions, off_street, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, ROBOT_XML, SceneConfig, World, build_world
 
 
@@ -135,6 +135,8 @@ class PatrolResult:
     robot_contacts: int = 0  # record ticks with a robot-robot contact
     max_lateral: float = 0.0  # m/s^2, largest measured |v ω| of any robot at the record ticks
     building_contacts: int = 0  # record ticks with a robot-building contact
+    max_task_lag: float = 0.0  # s, the most any task robot ran behind its timetable (it yields to its relays)
+    final_task_lag: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) s behind at the end
 
     @property
     def connected_share(self) -> float:
@@ -224,13 +226,6 @@ def can_connect(task_xy: np.ndarray, n_relay: int, channel: ChannelModel) -> boo
     return mst_relays(task_xy, channel.cutoff_distance) <= n_relay
 
 
-def task_velocity(routes: RouteSet, t: float) -> np.ndarray:
-    """Velocities `(N, 2)` m/s the task robots' routes prescribe at time t (the filter's feed-forward)."""
-    s = routes.due_arc(t)
-    h = routes.heading_at(s)
-    return routes.speed[:, None] * np.stack([np.cos(h), np.sin(h)], axis=1)
-
-
 class _PatrolLoop:
     """State of one run between ticks: world, controllers, logs, timers.
 
@@ -238,8 +233,8 @@ class _PatrolLoop:
     (ctrl_dt, then ctrl_dt / sim_dt physics steps).
     """
 
-    def __init__(self, cfg: PatrolConfig, world: World, hl: HighLevelController, routes: RouteSet) -> None:
-        self.cfg, self.world, self.hl, self.routes = cfg, world, hl, routes
+    def __init__(self, cfg: PatrolConfig, world: World, hl: HighLevelController, progress: RouteProgress) -> None:
+        self.cfg, self.world, self.hl, self.progress = cfg, world, hl, progress
         self.channel = ChannelModel(cfg.power_dbm)
         n, m = cfg.n_task, cfg.n_relay
         self.per_ctrl = _ratio(cfg.ctrl_dt, cfg.sim_dt, "ctrl_dt")
@@ -262,11 +257,12 @@ class _PatrolLoop:
         self.ctrl_ok: list[bool] = []
         self.driven = 0.0  # m, all relays
         self._last_relay_xy: np.ndarray | None = None
+        self.max_lag = 0.0  # s, the most any task robot fell behind its timetable
 
     def start(self) -> None:
         """t = 0: task robots on their routes, first plan, relays teleported onto it."""
         n, m = self.cfg.n_task, self.cfg.n_relay
-        xy0, yaw0 = due_positions(self.routes, 0.0)
+        xy0, yaw0 = due_positions(self.progress.routes, 0.0)
         self.world.set_poses(xy0, yaw0, robots=np.arange(n))
         t0 = time.perf_counter()
         self.first, relay_start = self.hl.start(self.world.task_xy())
@@ -323,6 +319,7 @@ class _PatrolLoop:
         lam = float(np.linalg.eigvalsh(laplacian(adjacency(team, self.channel)))[1]) if len(team) > 1 else 1.0
         self.ctrl_t.append(t)
         self.ctrl_lam.append(lam)
+        self.progress.waiting = bool(lam <= CONNECTED_TOL) and self.cfg.motion.enabled and self.cfg.motion.task_yield
         self.ctrl_ok.append(can_connect(xy[:n], int(working.sum()), self.channel))
         if self._last_relay_xy is not None:
             d = xy[n:] - self._last_relay_xy
@@ -353,7 +350,10 @@ class _PatrolLoop:
     def control_step(self, t: float) -> None:
         """Drive commands for every robot, then physics until the next control tick."""
         tc = time.perf_counter()
-        self.world.set_wheel_speeds(_drive(self.world, self.hl, self.routes, t, self.cfg, self.channel))
+        wheel, scale = _drive(self.world, self.hl, self.progress, self.cfg, self.channel)
+        self.world.set_wheel_speeds(wheel)
+        self.progress.advance(self.cfg.ctrl_dt, scale)
+        self.max_lag = max(self.max_lag, float(np.max(self.progress.lag(), initial=0.0)))
         tp = time.perf_counter()
         self.timing.control += tp - tc
         self.world.step(self.per_ctrl)
@@ -372,7 +372,7 @@ class _PatrolLoop:
             relay_xy=np.array(self.relay_rec).reshape(len(self.relay_rec), m, 2),
             timing=self.timing, wall=wall, paths=paths, events=self.events, warnings=self.world.warnings(),
             min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1],
-            max_lateral=self.max_lat)
+            max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag())
 
 
 def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResult:
@@ -388,23 +388,25 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
         raise InputError(str(exc)) from None
     planner = planner if planner is not None else make_planner(cfg)
     routes = routes_for(cfg.n_task, cfg.seed, cfg.task_speed)
+    progress = RouteProgress.start(routes)
     hl = HighLevelController(planner, cfg.n_relay,
                              HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
                                              pipelined=cfg.pipelined, plan_margin_db=cfg.plan_margin_db,
                                              keep_clear=off_street, plan_lead_s=cfg.plan_lead_s,
-                                             task_forecast=lambda t: due_positions(routes, t)[0]))
+                                             task_forecast=progress.forecast))
     try:
-        return _run(cfg, world, hl, routes, t_setup)
+        return _run(cfg, world, hl, progress, t_setup)
     finally:
         hl.close()
 
 
-def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, routes: RouteSet, t_setup: float) -> PatrolResult:
+def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: RouteProgress, t_setup: float
+         ) -> PatrolResult:
     """The simulation loop of `run_patrol`: one control tick at a time, planning and recording at their rates."""
     per_plan = _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
     per_record = _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
     n_ctrl = int(math.ceil(cfg.duration / cfg.ctrl_dt - 1e-9))
-    loop = _PatrolLoop(cfg, world, hl, routes)
+    loop = _PatrolLoop(cfg, world, hl, progress)
     loop.start()
     failures = sorted((round(t / cfg.ctrl_dt), r) for r, t in cfg.failures)  # (control tick, relay)
     progress = _progress(cfg)
@@ -432,29 +434,80 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, routes: Route
     return loop.result(wall, paths)
 
 
-def _drive(world: World, hl: HighLevelController, routes: RouteSet, t: float, cfg: PatrolConfig,
-           channel: ChannelModel) -> np.ndarray:
-    """Wheel commands `(N + M, 2)`: task robots chase their route carrots; working relays drive the
-    velocities the connectivity filter lets through toward their waypoints; failed relays brake."""
+def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: PatrolConfig,
+           channel: ChannelModel) -> tuple[np.ndarray, np.ndarray]:
+    """Wheel commands `(N + M, 2)` and the task robots' speed scales `(N,)` for one control step.
+
+    The connectivity filter corrects the working relays' velocities toward their waypoints and
+    slows task robots whose motion the relays cannot follow; task robots then chase carrots on
+    their routes at the scaled speed, failed relays brake.
+    """
     n = world.n_task
     xy, yaw, v = world.state()
+    heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (N + M, 2)
     wheel = np.empty((world.n_robots, 2))
-    speed_ref = np.full(n, cfg.task_speed)
-    wheel[:n] = track(xy[:n], yaw[:n], v[:n], carrots(routes, t, cfg.lookahead), cfg.drive, cfg.ctrl_dt,
-                      speed_ref=speed_ref, standoff=np.full(n, cfg.lookahead)).wheel
     working = hl.available  # (M,)
     relays = n + np.flatnonzero(working)
+    u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], cfg.motion)
+    u_nom += clearance_velocity(xy[relays], xy[:n], cfg.motion)
+    lag = progress.lag()
+    f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, cfg.motion,
+                          relay_vel=v[relays, None] * heading[relays], task_vel_meas=v[:n, None] * heading[:n],
+                          task_lag=lag, task_scale_max=headway_scale(xy[:n], heading[:n]))
+    scale = f.task_scale
+    go = track(xy[:n], yaw[:n], v[:n], progress.points(cfg.lookahead), cfg.drive, cfg.ctrl_dt,
+               speed_ref=scale * progress.routes.speed, standoff=np.full(n, cfg.lookahead))
+    rel = track_velocity(yaw[relays], v[relays], f.u, cfg.drive, cfg.ctrl_dt)
+    if cfg.motion.enabled and cfg.motion.guard:
+        go, rel, scale = _guard(xy, yaw, v, relays, go, rel, scale, f.task_effect, lag, cfg, channel)
+    wheel[:n] = go.wheel
     if len(relays):
-        u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], cfg.motion)
-        u_nom += clearance_velocity(xy[relays], xy[:n], cfg.motion)
-        heading = np.stack([np.cos(yaw[relays]), np.sin(yaw[relays])], axis=1)
-        u = filter_velocities(xy[:n], task_velocity(routes, t), xy[relays], u_nom, channel, cfg.motion,
-                              relay_vel=v[relays, None] * heading).u
-        wheel[relays] = track_velocity(yaw[relays], v[relays], u, cfg.drive, cfg.ctrl_dt).wheel
+        wheel[relays] = rel.wheel
     failed = n + np.flatnonzero(~working)
     if len(failed):
         wheel[failed] = brake(v[failed], cfg.drive, cfg.ctrl_dt).wheel
-    return wheel
+    return wheel, scale
+
+
+def _guard(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, relays: np.ndarray, go: DriveCommand,
+           rel: DriveCommand, scale: np.ndarray, effect: np.ndarray, lag: np.ndarray, cfg: PatrolConfig,
+           channel: ChannelModel) -> tuple[DriveCommand, DriveCommand, np.ndarray]:
+    """The first of: the filtered commands; the task robots that stretch the team (`effect` < 0)
+    braking; every task robot braking; everyone braking, that keeps braking safe
+    (`controllers.motion.guarded_choice`). Returns (task command, relay command, task scales).
+    Task robots past the yield budget (`MotionConfig.max_lag_s`) never brake for it."""
+    n = len(scale)
+    may_wait = cfg.motion.task_yield & (lag <= cfg.motion.max_lag_s)  # (N,)
+    stop_t, stop_r = brake(v[:n], cfg.drive, cfg.ctrl_dt), brake(v[relays], cfg.drive, cfg.ctrl_dt)
+    waits = [may_wait & (effect < 0), may_wait]
+
+    def task_cmd(wait: np.ndarray) -> DriveCommand:
+        return DriveCommand(np.where(wait, stop_t.v, go.v), np.where(wait, stop_t.omega, go.omega),
+                            np.where(wait[:, None], stop_t.wheel, go.wheel))
+
+    options = [(go, rel)] + [(task_cmd(w), rel) for w in waits] + [(task_cmd(waits[1]), stop_r)]
+    team = np.concatenate([np.arange(n), relays])
+    k = guarded_choice(xy[team], yaw[team], [(np.concatenate([t.v, r.v]), np.concatenate([t.omega, r.omega]))
+                                             for t, r in options], channel, cfg.motion, cfg.ctrl_dt, broken=2)
+    if k == 0:
+        return go, rel, scale
+    wait = waits[min(k, 2) - 1]
+    return options[k][0], options[k][1], np.where(wait, 0.0, scale)
+
+
+def headway_scale(task_xy: np.ndarray, heading: np.ndarray, gap_m: float = 8.0, stop_m: float = 4.0) -> np.ndarray:
+    """Highest speed scale `(N,)` per task robot given the robots ahead of it: 1 beyond `gap_m`,
+    0 at `stop_m` or closer, linear between.
+
+    Robots sharing a lane keep their spacing on the timetable; once one yields to its relays,
+    the one behind must not drive into it. "Ahead" is within 30° of the robot's heading.
+    """
+    d = task_xy[None, :, :] - task_xy[:, None, :]  # (N, N, 2) from robot i to robot j
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (N, N)
+    np.fill_diagonal(dist, np.inf)
+    ahead = np.einsum("ijk,ik->ij", d, heading) > np.cos(np.pi / 6) * dist  # (N, N)
+    near = np.where(ahead, dist, np.inf).min(axis=1, initial=np.inf)  # (N,)
+    return np.clip((near - stop_m) / (gap_m - stop_m), 0.0, 1.0)
 
 
 class _NoBar:
@@ -617,6 +670,8 @@ def summary(res: PatrolResult) -> str:
         f"needs more relays than work) at {100 * res.infeasible_share:.1f}% of {len(res.ctrl_times)} steps",
         f"planning ticks: min λ2 {res.lambda2.min():.4g} at t = {res.times[i]:.1f} s; connected at "
         f"{100 * res.connected_share:.1f}% of {len(res.lambda2)}; relays drove {res.relay_distance / 1e3:.2f} km",
+        f"task robots yielded to their relays: at most {res.max_task_lag:.1f} s behind their timetable, "
+        f"{float(np.max(res.final_task_lag, initial=0.0)):.1f} s at the end",
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
         f"of {cfg.n_relay}; planner wanted more than were available at "
         f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()})",

@@ -6,8 +6,8 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, nominal_velocity,
-                                project_halfspace_balls, smooth_lambda2)
+from controllers.motion import (MotionConfig, after_step, clearance_velocity, filter_velocities, guarded_choice,
+                                nominal_velocity, project_halfspace_balls, smooth_lambda2, stopping_lambda2)
 from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity
 
 CH0 = ChannelModel(0.0)  # d_c = 29.8 m
@@ -63,7 +63,8 @@ def test_projection_matches_a_generic_qp_solver() -> None:
         a = rng.normal(0, 1, (m, 2))
         r = 5.0
         b = float(rng.uniform(-1, 1) * r * np.abs(a).sum())
-        u, feasible = project_halfspace_balls(u_nom, a, b, r)
+        p = project_halfspace_balls(u_nom, a, b, r)
+        u, feasible = p.u, p.feasible
         x = cp.Variable((m, 2))
         cons = [cp.sum(cp.multiply(a, x)) >= b] + [cp.norm(x[i]) <= r for i in range(m)]
         prob = cp.Problem(cp.Minimize(cp.sum_squares(x - u_nom)), cons)
@@ -97,7 +98,7 @@ def _pull_apart(filtered: bool, speed: float = 4.0, until_m: float = 55.0, dt: f
     """Two task robots driving apart at `speed` m/s (each half of it) with one relay between them
     whose waypoint is somewhere else; single-integrator relay at the filter's commands.
     Returns λ2 at every step and the relay's top speed."""
-    cfg = MotionConfig(enabled=filtered)
+    cfg = MotionConfig(enabled=filtered, task_yield=False)  # the relay alone holds the team
     task = np.array([[-10.0, 0.0], [10.0, 0.0]])
     vel = np.array([[-speed / 2, 0.0], [speed / 2, 0.0]])
     relay = np.array([[0.0, 2.0]])
@@ -129,3 +130,86 @@ def test_clearance_pushes_relays_off_task_robots_and_apart() -> None:
     assert np.allclose(push[2], 0.0)  # nobody near
     apart = clearance_velocity(np.array([[0.0, 0.0], [1.0, 0.0]]), np.zeros((0, 2)), cfg)
     assert apart[0, 0] < 0 < apart[1, 0]
+
+
+def test_projection_with_task_scales_matches_a_generic_qp_solver() -> None:
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        m, n = int(rng.integers(0, 5)), int(rng.integers(1, 5))
+        u_nom, a = rng.normal(0, 4, (m, 2)), rng.normal(0, 1, (m, 2))
+        c, w = rng.normal(0, 2, n), rng.uniform(0.5, 20, n)
+        s_nom = rng.uniform(1.0, 1.25, n)
+        r = 5.0
+        b = float(rng.uniform(-1, 1) * (r * np.abs(a).sum() + np.abs(c).sum()))
+        p = project_halfspace_balls(u_nom, a, b, r, c=c, w=w, s_nom=s_nom, s_lo=np.zeros(n), s_hi=np.full(n, 1.25))
+        x, sv = cp.Variable((max(m, 1), 2)), cp.Variable(n)
+        lhs = (cp.sum(cp.multiply(a, x[:m])) if m else 0) + c @ sv
+        cons = [lhs >= b, sv >= 0, sv <= 1.25] + [cp.norm(x[i]) <= r for i in range(m)]
+        obj = (cp.sum_squares(x[:m] - u_nom) if m else 0) + cp.sum(cp.multiply(w, cp.square(sv - s_nom)))
+        prob = cp.Problem(cp.Minimize(obj), cons)
+        prob.solve(solver=cp.CLARABEL)
+        assert np.all((p.s >= -1e-12) & (p.s <= 1.25 + 1e-12))
+        if prob.status == "optimal":
+            assert p.feasible
+            ours = np.sum((p.u - u_nom) ** 2) + np.sum(w * (p.s - s_nom) ** 2)
+            assert ours <= prob.value * (1 + 1e-6) + 1e-6
+            assert np.sum(a * p.u) + c @ p.s >= b - 1e-6
+
+
+def _diverge(yield_: bool, seconds: float = 20.0, dt: float = 0.1) -> tuple[np.ndarray, np.ndarray, float]:
+    """Two task robots on routes that drive them apart at 4 m/s each, no relays; single
+    integrators at the filter's scales. Returns λ2 and the scales at every step, and the final gap."""
+    cfg = MotionConfig(task_yield=yield_, guard=False)
+    task = np.array([[-2.0, 0.0], [2.0, 0.0]])
+    route_vel = np.array([[-4.0, 0.0], [4.0, 0.0]])
+    lam, scales, moving = [], [], route_vel
+    for _ in range(int(seconds / dt)):
+        f = filter_velocities(task, route_vel, np.zeros((0, 2)), np.zeros((0, 2)), CH0, cfg, task_vel_meas=moving)
+        moving = f.task_scale[:, None] * route_vel
+        task = task + dt * f.task_scale[:, None] * route_vel
+        lam.append(algebraic_connectivity(task, CH0))
+        scales.append(f.task_scale)
+    return np.array(lam), np.array(scales), float(task[1, 0] - task[0, 0])
+
+
+def test_task_robots_yield_only_when_their_motion_would_break_the_team() -> None:
+    lam_on, s_on, gap = _diverge(True)
+    lam_off, _, _ = _diverge(False)
+    assert np.all(lam_on > CONNECTED_TOL), lam_on.min()
+    assert np.any(lam_off <= CONNECTED_TOL)
+    assert gap > CH0.cutoff_distance - 2.0  # they use the range they have...
+    assert s_on[-1].max() < 0.05  # ...and wait at its edge
+
+
+def test_stopping_lambda2_follows_the_braking_distance() -> None:
+    cfg = MotionConfig(guard_margin_m=0.0, guard_samples=64)
+    dc = CH0.cutoff_distance
+    xy = np.array([[0.0, 0.0], [dc - 10.0, 0.0]])
+    # robot 1 drives away at 6 m/s: it stops 6² / (2 a) = 11.25 m on, past d_c
+    away = stopping_lambda2(xy, np.array([0.0, 0.0]), np.array([0.0, 6.0]), CH0, cfg)
+    slow = stopping_lambda2(xy, np.array([0.0, 0.0]), np.array([0.0, 5.0]), CH0, cfg)  # 7.8 m: inside
+    toward = stopping_lambda2(xy, np.array([0.0, np.pi]), np.array([0.0, 6.0]), CH0, cfg)
+    assert away <= CONNECTED_TOL < slow
+    assert toward > algebraic_connectivity(xy, CH0) * 0.999  # closing in only helps
+    assert stopping_lambda2(xy, np.zeros(2), np.zeros(2), CH0, cfg) == pytest.approx(
+        algebraic_connectivity(xy, CH0), rel=1e-9)
+
+
+def test_after_step_drives_exact_unicycle_arcs() -> None:
+    xy, yaw = np.zeros((2, 2)), np.zeros(2)
+    nxt, nyaw = after_step(xy, yaw, np.array([2.0, np.pi]), np.array([0.0, np.pi]), 1.0)
+    assert np.allclose(nxt[0], [2.0, 0.0])
+    assert np.allclose(nxt[1], [0.0, 2.0])  # half a circle of radius 1
+    assert nyaw[1] == pytest.approx(np.pi)
+
+
+def test_guard_picks_the_first_command_after_which_braking_stays_connected() -> None:
+    cfg = MotionConfig()
+    dc = CH0.cutoff_distance
+    xy, yaw = np.array([[0.0, 0.0], [dc - 6.0, 0.0]]), np.zeros(2)
+    run = (np.array([0.0, 6.0]), np.zeros(2))  # robot 1 races away
+    stop = (np.array([0.0, 0.0]), np.zeros(2))
+    assert guarded_choice(xy, yaw, [run, stop], CH0, cfg, 0.1, broken=1) == 1
+    assert guarded_choice(xy, yaw, [stop, run], CH0, cfg, 0.1, broken=1) == 0
+    far = np.array([[0.0, 0.0], [2 * dc, 0.0]])  # already broken: wait for the relays
+    assert guarded_choice(far, yaw, [run, stop], CH0, cfg, 0.1, broken=1) == 1

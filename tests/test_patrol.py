@@ -23,7 +23,7 @@ from controllers.assignment import assign_relays, crossing_pairs, total_travel
 from controllers.motion import MotionConfig
 from controllers.high_level import HighLevelConfig, HighLevelController, removal_lambda2, separate, spare_posts
 from sim import patrol
-from sim.radio import CONNECTED_TOL, ChannelModel
+from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity
 from sim.world.routes import (CORNER_RADIUS, CROSSING_CLEAR_M, GRID, KEEP_CLEAR_M, LANE, RING, default_routes,
                               due_positions, mst_relay_counts_along, off_street, seeded_routes)
 from sim.world.scene import DRIVABLE_BOX
@@ -148,7 +148,7 @@ def test_a_relay_the_plan_drops_stays_in_the_network_as_a_spare() -> None:
     """No relay is released out of the team: one the new plan leaves out becomes a spare, still
     active, waiting at a post that backs the new plan (the motion layer lets it leave only while
     the team stays connected)."""
-    tasks = np.array([[-150.0, 0.0], [150.0, 0.0], [0.0, 330.0]])
+    tasks = np.array([[-150.0, 0.0], [150.0, 0.0], [0.0, 190.0]])  # both plans connect it
     a = np.array([[0.0, 0.0], [100.0, 0.0]])
     b = np.array([[0.0, 0.0], [0.0, 165.0]])  # the second post moves to reach the third task robot
     hl = HighLevelController(_Scripted([a, b, b]), 3, HighLevelConfig(power_dbm=21.0))
@@ -274,10 +274,10 @@ def test_pipelined_ticks_act_on_the_plan_from_the_tick_before() -> None:
 
 def test_targets_are_clipped_into_the_drivable_box() -> None:
     """A planned post inside a building block is moved to the nearest point of the free district."""
-    plan = np.array([[0.0, 0.0], [260.0, -300.0]])
-    hl = HighLevelController(_Scripted([plan]), 2, HighLevelConfig(target_box=DRIVABLE_BOX))
-    res, start = hl.start(np.zeros((2, 2)))
-    np.testing.assert_allclose(res.target_xy, [[0.0, 0.0], [DRIVABLE_BOX[1], DRIVABLE_BOX[2]]])
+    plan = np.array([[0.0, 0.0], [100.0, -100.0], [260.0, -300.0]])
+    hl = HighLevelController(_Scripted([plan]), 3, HighLevelConfig(power_dbm=21.0, target_box=DRIVABLE_BOX))
+    res, start = hl.start(np.array([[0.0, 0.0], [200.0, -200.0]]))  # connected once clipped
+    np.testing.assert_allclose(res.target_xy, [[0.0, 0.0], [100.0, -100.0], [DRIVABLE_BOX[1], DRIVABLE_BOX[2]]])
     np.testing.assert_allclose(start, res.target_xy)
 
 
@@ -460,3 +460,33 @@ def test_world_imports_nothing_from_controllers() -> None:
         names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
         names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
         assert not [m for m in names if m.split(".")[0] == "controllers"], path.name
+
+
+def test_a_plan_that_does_not_connect_its_team_is_replaced_by_the_mst_seed() -> None:
+    """The motion layer can only hold a team its plan connects: a planner's disconnected plan
+    gives way to the MST seed when that fits the working relays."""
+    tasks = np.array([[0.0, 0.0], [400.0, 0.0]])  # 21 dBm: d_c ≈ 203 m, one relay needed
+    bad = np.array([[0.0, 300.0]])  # nowhere near the gap
+    hl = HighLevelController(_Scripted([bad, bad]), 2, HighLevelConfig(power_dbm=21.0))
+    try:
+        res, start = hl.start(tasks)
+        ch = ChannelModel(21.0)
+        assert algebraic_connectivity(np.vstack([tasks, res.target_xy]), ch) > CONNECTED_TOL
+        assert hl.seed_fallbacks == 1 and any("MST seed" in e for e in res.events)
+        assert algebraic_connectivity(np.vstack([tasks, bad]), ch) <= CONNECTED_TOL  # the plan really was bad
+    finally:
+        hl.close()
+
+
+def test_route_progress_runs_behind_the_timetable_while_robots_wait() -> None:
+    from sim.world.routes import RouteProgress, due_positions
+
+    routes = default_routes(3)
+    prog = RouteProgress.start(routes)
+    for _ in range(100):  # 10 s at half speed
+        prog.advance(0.1, np.full(3, 0.5))
+    np.testing.assert_allclose(prog.lag(), 5.0, atol=1e-9)
+    np.testing.assert_allclose(prog.points(), due_positions(routes, 5.0)[0], atol=1e-9)
+    np.testing.assert_allclose(prog.forecast(13.0), due_positions(routes, 8.0)[0], atol=1e-9)
+    prog.waiting = True  # a broken team is planned for where it stands
+    np.testing.assert_allclose(prog.forecast(13.0), prog.points())

@@ -163,6 +163,49 @@ class RouteSet:
         return np.arctan2(d[:, 1], d[:, 0])
 
 
+@dataclass
+class RouteProgress:
+    """Where each task robot is along its route: on its timetable (`RouteSet.due_arc`) unless it
+    yielded to its relays (`controllers.motion` slows a task robot whose motion would break the
+    team), in which case it runs `lag` seconds behind it and may catch up.
+    """
+
+    routes: RouteSet
+    arc: np.ndarray  # (N,) m, unwrapped arc length of each robot's reference point
+    t: float = 0.0  # s, simulated time of `arc`
+    waiting: bool = False  # the team is broken and the robots wait for their relays (see forecast)
+
+    @staticmethod
+    def start(routes: RouteSet, t: float = 0.0) -> "RouteProgress":
+        """Every robot on its timetable at time t."""
+        return RouteProgress(routes, routes.due_arc(t).astype(float).copy(), t)
+
+    def lag(self) -> np.ndarray:
+        """Seconds `(N,)` each robot runs behind its timetable (>= 0 up to rounding)."""
+        return (self.routes.due_arc(self.t) - self.arc) / np.maximum(self.routes.speed, 1e-9)
+
+    def advance(self, dt: float, scale: np.ndarray) -> None:
+        """Move every reference point `dt` seconds on at `scale` `(N,)` times its route speed."""
+        self.arc = self.arc + dt * self.routes.speed * scale
+        self.t += dt
+
+    def points(self, ahead_m: float = 0.0) -> np.ndarray:
+        """Reference points `(N, 2)`, or the carrots `ahead_m` metres of arc further on."""
+        return self.routes.point_at(self.arc + ahead_m)
+
+    def velocity(self) -> np.ndarray:
+        """Route velocities `(N, 2)` m/s at the reference points, at full route speed."""
+        h = self.routes.heading_at(self.arc)
+        return self.routes.speed[:, None] * np.stack([np.cos(h), np.sin(h)], axis=1)
+
+    def forecast(self, t: float) -> np.ndarray:
+        """Where the robots `(N, 2)` will be at time t >= self.t on their routes at full speed, or
+        where they stand while `waiting` (relays then reconnect the team where it is)."""
+        if self.waiting:
+            return self.points()
+        return self.routes.point_at(self.arc + self.routes.speed * (t - self.t))
+
+
 def default_routes(n_task: int, speed: float = PATROL_SPEED) -> RouteSet:
     """Fig. 8 patrol: `n_task` robots evenly spaced, counter-clockwise, around the ring road."""
     loop = street_loop(-RING, RING, -RING, RING, clockwise=False)
