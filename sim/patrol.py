@@ -10,9 +10,11 @@ Three rates, as in mujoco_playground: physics every `sim_dt`, drive control ever
 Data flows one way: world (measured state) → planner → controllers → world (wheel
 commands); recorders only watch.
 
-Between plans the motion layer (`controllers.motion`) filters the relays' velocities at
-every control step so that the actual team stays connected while it moves; λ2 of the team
-is measured at every control step and recorded (`/team/poses`).
+Between plans the motion layer (`controllers.motion`) corrects the relays' velocities and
+the task robots' speeds on their routes at every control step, and a braking guard checks
+the wheel commands, so that the actual team stays connected while it moves (task robots
+that wait run behind their timetable, `sim.world.routes.RouteProgress`); λ2 of the team is
+measured at every control step and recorded (`/team/poses`).
 
 Exit status: 0 success; 1 `--assert-connected` saw λ2 <= 5e-4 at a control step where the
 working relays could connect the team; 2 bad input (one line on stderr).
@@ -586,7 +588,8 @@ def build_parser() -> argparse.ArgumentParser:
                         f"are on their way before a link runs out (default {PatrolConfig.plan_lead_s:g}; 0: plan "
                         "for where they are)")
     p.add_argument("--no-filter", action="store_true",
-                   help="drive relays straight to their waypoints, without the connectivity filter (for comparison)")
+                   help="without the motion layer: relays drive straight to their waypoints and task robots keep "
+                        "their timetable (no connectivity filter, no braking guard; for comparison)")
     p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: assets/models/convae.pt)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
     p.add_argument("--name", default=None, help="recording base name (default from the settings)")
