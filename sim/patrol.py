@@ -587,6 +587,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plan for where the task robots will be S seconds later, from their routes, so that relays "
                         f"are on their way before a link runs out (default {PatrolConfig.plan_lead_s:g}; 0: plan "
                         "for where they are)")
+    p.add_argument("--max-wait", type=float, default=MotionConfig.max_lag_s, metavar="S",
+                   help="the most a task robot waits for its relays, in seconds behind its timetable, before it "
+                        f"drives on regardless (default {MotionConfig.max_lag_s:g}; 0: never waits)")
     p.add_argument("--no-filter", action="store_true",
                    help="without the motion layer: relays drive straight to their waypoints and task robots keep "
                         "their timetable (no connectivity filter, no braking guard; for comparison)")
@@ -618,6 +621,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(str(exc)) from None
     if not math.isfinite(a.plan_lead) or not 0.0 <= a.plan_lead <= 30.0:
         raise InputError(f"--plan-lead must be between 0 and 30 s, got {a.plan_lead:g}")
+    if not math.isfinite(a.max_wait) or not 0.0 <= a.max_wait <= 3600.0:
+        raise InputError(f"--max-wait must be between 0 and 3600 s, got {a.max_wait:g}")
     if not math.isfinite(a.plan_margin) or not 0.0 <= a.plan_margin <= 10.0:
         raise InputError(f"--plan-margin must be between 0 and 10 dB, got {a.plan_margin:g}")
     for rid, _ in a.fail_relay:
@@ -633,7 +638,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
     return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
                         planner=a.planner, raw=a.raw, refine_iters=a.refine_iters,
                         refine_ascent=a.refine_ascent, pipelined=a.pipelined, plan_margin_db=a.plan_margin,
-                        plan_lead_s=a.plan_lead, motion=MotionConfig(enabled=not a.no_filter),
+                        plan_lead_s=a.plan_lead, motion=MotionConfig(enabled=not a.no_filter, task_yield=a.max_wait > 0,
+                                                                     max_lag_s=a.max_wait),
                         weights=a.weights, out_dir=a.out,
                         name=a.name,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),

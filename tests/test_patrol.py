@@ -416,6 +416,8 @@ def test_same_seed_same_trajectory(tmp_path: Path, pipelined: bool) -> None:
     ["--fail-relay", "x@y"],
     ["--agents", "five"],
     ["--plan-margin", "-1"],
+    ["--max-wait", "-1"],
+    ["--max-wait", "nan"],
 ])
 def test_bad_input_exits_2_with_one_line(args: list[str], tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
@@ -490,3 +492,10 @@ def test_route_progress_runs_behind_the_timetable_while_robots_wait() -> None:
     np.testing.assert_allclose(prog.forecast(13.0), due_positions(routes, 8.0)[0], atol=1e-9)
     prog.waiting = True  # a broken team is planned for where it stands
     np.testing.assert_allclose(prog.forecast(13.0), prog.points())
+
+
+def test_max_wait_sets_the_yield_budget(tmp_path: Path) -> None:
+    cfg = patrol.config_from_args(["--max-wait", "12", "--out", str(tmp_path)])
+    assert cfg.motion.max_lag_s == 12.0 and cfg.motion.task_yield
+    never = patrol.config_from_args(["--max-wait", "0", "--out", str(tmp_path)])
+    assert not never.motion.task_yield  # task robots keep their timetable; relays still filtered
