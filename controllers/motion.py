@@ -216,6 +216,16 @@ def stopping_lambda2(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, channel: Ch
     """
     if len(xy) < 2:
         return 1.0
+    # A lower bound first: no pair ends farther apart than d_ij + D_i + D_j (D: braking distance),
+    # rates fall with distance and λ2 rises with every edge weight, so one eigvalsh at those
+    # distances bounds λ2 along the whole braking path; the common case needs no more.
+    reach = v * v / (2.0 * cfg.guard_decel)  # (R,) m
+    _, dist = pairwise_distances(xy)
+    a0 = channel.rate(dist + reach[:, None] + reach[None, :] + cfg.guard_margin_m)
+    np.fill_diagonal(a0, 0.0)
+    bound = float(lambda2_of_adjacencies(a0[None])[0])
+    if bound >= 2 * CONNECTED_TOL or not np.any(reach > 0):
+        return bound
     t_stop = np.abs(v) / cfg.guard_decel  # (R,)
     tau = np.linspace(0.0, float(t_stop.max(initial=0.0)), cfg.guard_samples + 1)[:, None]  # (S, 1)
     tt = np.minimum(tau, t_stop[None, :])  # (S, R)

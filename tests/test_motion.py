@@ -213,3 +213,21 @@ def test_guard_picks_the_first_command_after_which_braking_stays_connected() -> 
     assert guarded_choice(xy, yaw, [stop, run], CH0, cfg, 0.1, broken=1) == 0
     far = np.array([[0.0, 0.0], [2 * dc, 0.0]])  # already broken: wait for the relays
     assert guarded_choice(far, yaw, [run, stop], CH0, cfg, 0.1, broken=1) == 1
+
+
+def test_stopping_lambda2_never_passes_a_path_that_the_dense_samples_fail() -> None:
+    """The one-eigvalsh lower bound it tries first must never pass a braking path that breaks."""
+    rng = np.random.default_rng(21)
+    cfg = MotionConfig(guard_margin_m=0.0)
+    for _ in range(200):
+        xy = _team(rng, n=6, half=15.0)
+        yaw, v = rng.uniform(-np.pi, np.pi, 6), rng.uniform(0, 6, 6)
+        fast = stopping_lambda2(xy, yaw, v, CH0, cfg)
+        if fast >= 2 * CONNECTED_TOL:
+            # the exact paths, sampled 200 times
+            t = np.linspace(0, v.max() / cfg.guard_decel, 200)[:, None]
+            tt = np.minimum(t, v / cfg.guard_decel)
+            along = v * tt - 0.5 * cfg.guard_decel * tt * tt
+            path = xy[None] + along[:, :, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)[None]
+            lows = [algebraic_connectivity(p, CH0) for p in path]
+            assert min(lows) >= 2 * CONNECTED_TOL * 0.999, (fast, min(lows))
