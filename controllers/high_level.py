@@ -202,7 +202,6 @@ class HighLevelController:
         self._events: list[str] = []  # for the next TickResult
         self._next_for = np.zeros((0, 2))  # (N, 2) task positions the plan in flight is for
         self.seed_fallbacks = 0  # plans replaced by the MST seed because they did not connect
-        self._planned_for = np.zeros((0, 2))  # (N, 2) task positions this tick's plan is for
 
     @property
     def available(self) -> np.ndarray:
@@ -248,9 +247,10 @@ class HighLevelController:
         self._next = self._pool.submit(_timed_plan, self.planner, self._next_for,
                                        self.planning_power_dbm, self.cfg.power_dbm, int(self.available.sum()))
 
-    def _planned(self, t: float, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float]:
-        """This tick's (plan, targets, ms): computed now, or (pipelined) the one started last tick,
-        capped at the relays available now (one may have failed since)."""
+    def _planned(self, t: float, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float, np.ndarray]:
+        """This tick's (plan, targets, ms, task positions `(N, 2)` it was made for): computed now, or
+        (pipelined) the one started last tick, capped at the relays available now (one may have
+        failed since)."""
         if self._pool is None:
             return self._plan(t, task_xy)
         plan, ms, spare = self._next.result()
@@ -258,18 +258,20 @@ class HighLevelController:
             self._check_margin(spare)
         planned_for = self._next_for
         self._plan_ahead(t, task_xy)
-        return plan, self._targets(plan, int(self.available.sum()), planned_for), ms
+        return plan, self._targets(plan, int(self.available.sum()), planned_for), ms, planned_for
 
-    def _plan(self, t: float, task_xy: np.ndarray, forecast: bool = True) -> tuple[PlanLike, np.ndarray, float]:
+    def _plan(self, t: float, task_xy: np.ndarray, forecast: bool = True
+              ) -> tuple[PlanLike, np.ndarray, float, np.ndarray]:
         """Call the planner capped at the available count (for the forecast positions, or with
-        `forecast` False for `task_xy` itself); return plan, targets (K, 2), ms."""
+        `forecast` False for `task_xy` itself); return plan, targets (K, 2), ms, and the task
+        positions `(N, 2)` it was made for."""
         n_avail = int(self.available.sum())
         check, self._check_pending = self._check_pending, False
         planned_for = self._plan_input(t, task_xy) if forecast else np.array(task_xy, dtype=float)
         plan, ms, spare = _timed_plan(self.planner, planned_for, self.planning_power_dbm, self.cfg.power_dbm, n_avail)
         if check:
             self._check_margin(spare)
-        return plan, self._targets(plan, n_avail, planned_for), ms
+        return plan, self._targets(plan, n_avail, planned_for), ms, planned_for
 
     def _clear(self, xy: np.ndarray) -> np.ndarray:
         """Points `(K, 2)` clipped into the target box and moved clear (`keep_clear`)."""
@@ -287,7 +289,6 @@ class HighLevelController:
         by the MST seed (`controllers.expert.mst_seed`, connected by construction) where that fits
         the working relays and connects: the motion layer can only hold a team its plan connects.
         """
-        self._planned_for = task_xy
         targets = self._clear(check_positions(plan.relay_xy, "planner relay_xy")[:n_avail])
         if len(task_xy) + len(targets) < 2 or algebraic_connectivity(np.vstack([task_xy, targets]),
                                                                      self._channel) > CONNECTED_TOL:
@@ -352,7 +353,7 @@ class HighLevelController:
         Returns the tick and the start positions `(M, 2)`.
         """
         task_xy = check_positions(task_xy, "task_xy")
-        plan, targets, ms = self._plan(0.0, task_xy, forecast=False)
+        plan, targets, ms, _ = self._plan(0.0, task_xy, forecast=False)
         target_relay = np.flatnonzero(self.available)[: len(targets)]
         res = self._finish(plan, task_xy, targets, target_relay, ms)
         if self._pool is not None:
@@ -362,9 +363,9 @@ class HighLevelController:
     def tick(self, t: float, task_xy: np.ndarray, relay_xy: np.ndarray) -> TickResult:
         """A planning tick at time t (s) from measured task `(N, 2)` and relay `(M, 2)` positions."""
         task_xy = check_positions(task_xy, "task_xy")
-        plan, targets, ms = self._planned(t, task_xy)
+        plan, targets, ms, planned_for = self._planned(t, task_xy)
         relay_xy = check_positions(relay_xy, "relay_xy")
-        kept = self._keep_previous(self._planned_for, targets)
+        kept = self._keep_previous(planned_for, targets)
         if kept is not None:
             targets, target_relay = kept
         else:

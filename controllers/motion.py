@@ -21,7 +21,7 @@ the resulting wheel commands: one control step of them, then every robot braking
 must keep the team connected (`stopping_lambda2`). Braking is always available and, from a
 state the previous step proved safe, safe, so the first command that passes of (filtered;
 stretching task robots wait; all task robots wait; everyone brakes) is applied
-(`guarded_choice`; the candidates are built in `sim.patrol`).
+(`guarded_choice`, `guard_commands`).
 """
 
 from __future__ import annotations
@@ -30,7 +30,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from sim.radio import CONNECTED_TOL, ChannelModel, lambda2_of_adjacencies, pairwise_distances
+from controllers.drive import DriveCommand, DriveConfig, brake
+from sim.radio import (CONNECTED_TOL, ChannelModel, batch_algebraic_connectivity, lambda2_of_adjacencies,
+                       pairwise_distances)
 
 
 @dataclass(frozen=True)
@@ -90,16 +92,15 @@ class FilterResult:
     feasible: bool  # the constraint could be met within the speed bounds
 
 
-def smooth_lambda2(xy: np.ndarray, channel: ChannelModel, beta: float, margin_m: float = 0.0
-                   ) -> tuple[float, float, np.ndarray]:
-    """(h, λ2, ∇h `(N, 2)`) for a team `(N, 2)`, N >= 2, every distance taken `margin_m` longer.
+def smooth_lambda2(xy: np.ndarray, channel: ChannelModel, beta: float) -> tuple[float, float, np.ndarray]:
+    """(h, λ2, ∇h `(N, 2)`) for a team `(N, 2)`, N >= 2.
 
     h = λ2 - (1/β) log Σ_{j>=2} exp(-β (λ_j - λ2)) <= λ2, smooth in the positions. Its gradient
     is Σ_j w_j ∇λ_j with softmax weights w, and ∂λ_j/∂x_i = Σ_k (v_ji - v_jk)² ∂A_ik/∂x_i
     (first-order perturbation of L = diag(A1) - A, Eq. 3's rates).
     """
     _, dist = pairwise_distances(xy)  # (N, N)
-    a, slope = channel.rate_and_slope(dist + margin_m)
+    a, slope = channel.rate_and_slope(dist)
     np.fill_diagonal(a, 0.0)
     lap = np.diag(a.sum(axis=1)) - a
     lam, vec = np.linalg.eigh(lap)
@@ -131,7 +132,7 @@ def clearance_velocity(relay_xy: np.ndarray, task_xy: np.ndarray, cfg: MotionCon
     """Push `(M, 2)` m/s that moves relays `(M, 2)` out of the task robots' `(N, 2)` way and apart
     from each other: k_clear (1 - d / clearance) along the line between them, summed.
 
-    Task robots follow their routes and never yield, so relays keep clear of them.
+    Task robots do not steer around relays (they only slow down on their routes), so relays keep clear of them.
     """
     push = np.zeros_like(relay_xy)
     for others, clear, own in ((task_xy, cfg.clear_task_m, False), (relay_xy, cfg.clear_relay_m, True)):
@@ -184,16 +185,16 @@ def project_halfspace_balls(u_nom: np.ndarray, a: np.ndarray, b: float, r: float
     u, sc = u_nom + mu * a, s_nom + mu * c / w  # no bound active
     if mu >= 0 and np.all(np.einsum("mk,mk->m", u, u) <= r * r) and np.all((sc >= s_lo) & (sc <= s_hi)):
         return Projection(u, sc, True)
-    best = r * float(an.sum()) + float(c @ np.where(c > 0, s_hi, s_lo))  # sup of the left side
-    if best <= b:
-        u = a * (r / np.maximum(an, 1e-12))[:, None] * (an > 0)[:, None]
-        return Projection(u, np.where(c > 0, s_hi, np.where(c < 0, s_lo, s_nom)), False)
+    # the fastest ascent the bounds allow (the limit μ -> ∞), returned where nothing meets b
+    steepest = Projection(a * (r / np.maximum(an, 1e-12))[:, None] * (an > 0)[:, None],
+                          np.where(c > 0, s_hi, np.where(c < 0, s_lo, s_nom)), False)
+    if r * float(an.sum()) + float(c @ steepest.s) <= b:
+        return steepest
     lo, hi = 0.0, 1.0
     while at(hi)[2] < b:
         hi *= 4.0
         if hi > 1e30:
-            u = a * (r / np.maximum(an, 1e-12))[:, None] * (an > 0)[:, None]
-            return Projection(u, np.where(c > 0, s_hi, np.where(c < 0, s_lo, s_nom)), False)
+            return steepest
     for _ in range(iters):
         if hi - lo <= 1e-9 * hi:
             break
@@ -222,7 +223,7 @@ def stopping_lambda2(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, channel: Ch
     reach = v * v / (2.0 * cfg.guard_decel)  # (R,) m
     _, dist = pairwise_distances(xy)
     a0 = channel.rate(dist + reach[:, None] + reach[None, :] + cfg.guard_margin_m)
-    np.fill_diagonal(a0, 0.0)
+    np.fill_diagonal(a0, 0.0)  # (R, R)
     bound = float(lambda2_of_adjacencies(a0[None])[0])
     if bound >= 2 * CONNECTED_TOL or not np.any(reach > 0):
         return bound
@@ -231,11 +232,7 @@ def stopping_lambda2(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, channel: Ch
     tt = np.minimum(tau, t_stop[None, :])  # (S, R)
     along = v[None, :] * tt - np.sign(v)[None, :] * 0.5 * cfg.guard_decel * tt * tt  # (S, R) m
     path = xy[None] + along[:, :, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)[None]  # (S, R, 2)
-    d = path[:, :, None, :] - path[:, None, :, :]
-    a = channel.rate(np.sqrt(np.einsum("sijk,sijk->sij", d, d)) + cfg.guard_margin_m)  # (S, R, R)
-    idx = np.arange(len(xy))
-    a[:, idx, idx] = 0.0
-    return float(lambda2_of_adjacencies(a).min())
+    return float(batch_algebraic_connectivity(path, channel, cfg.guard_margin_m).min())
 
 
 def after_step(xy: np.ndarray, yaw: np.ndarray, v_cmd: np.ndarray, omega: np.ndarray, dt: float
@@ -275,6 +272,50 @@ def guarded_choice(xy: np.ndarray, yaw: np.ndarray, candidates: list[tuple[np.nd
         if stopping_lambda2(nxt, nyaw, v, channel, bare) >= floor:
             return k
     return broken
+
+
+def guard_commands(team_xy: np.ndarray, team_yaw: np.ndarray, v_task: np.ndarray, v_relay: np.ndarray,
+                   go: DriveCommand, rel: DriveCommand, scale: np.ndarray, effect: np.ndarray, lag: np.ndarray,
+                   channel: ChannelModel, cfg: MotionConfig, drive: DriveConfig, dt: float
+                   ) -> tuple[DriveCommand, DriveCommand, np.ndarray]:
+    """The first of: the filtered commands (`go` for the N task robots, `rel` for the M working
+    relays); the task robots that stretch the team (`effect` `(N,)` < 0) braking; every task
+    robot braking; everyone braking, after which braking keeps the team connected
+    (`guarded_choice`). team_xy / team_yaw `(N + M, ...)` are the task robots then the relays,
+    v_task / v_relay their measured forward speeds. Returns (task command, relay command, task
+    speed scales `(N,)`, 0 where a robot waits). Task robots more than `max_lag_s` behind their
+    timetable (`lag` `(N,)` s) never brake for it.
+    """
+    may_wait = cfg.task_yield & (lag <= cfg.max_lag_s)  # (N,)
+    stop_t, stop_r = brake(v_task, drive, dt), brake(v_relay, drive, dt)
+    waits = [may_wait & (effect < 0), may_wait]
+
+    def task_cmd(wait: np.ndarray) -> DriveCommand:
+        return DriveCommand(np.where(wait, stop_t.v, go.v), np.where(wait, stop_t.omega, go.omega),
+                            np.where(wait[:, None], stop_t.wheel, go.wheel))
+
+    some, every = task_cmd(waits[0]), task_cmd(waits[1])
+    options = [(go, rel), (some, rel), (every, rel), (every, stop_r)]
+    k = guarded_choice(team_xy, team_yaw, [(np.concatenate([t.v, r.v]), np.concatenate([t.omega, r.omega]))
+                                           for t, r in options], channel, cfg, dt, broken=2)
+    if k == 0:
+        return go, rel, scale
+    return options[k][0], options[k][1], np.where(waits[min(k, 2) - 1], 0.0, scale)
+
+
+def headway_scale(task_xy: np.ndarray, heading: np.ndarray, gap_m: float = 8.0, stop_m: float = 4.0) -> np.ndarray:
+    """Highest speed scale `(N,)` per task robot `(N, 2)` with unit headings `(N, 2)`, given the
+    robots ahead of it: 1 beyond `gap_m`, 0 at `stop_m` or closer, linear between.
+
+    Robots sharing a lane keep their spacing on the timetable; once one yields to its relays,
+    the one behind must not drive into it. "Ahead" is within 30° of the robot's heading.
+    """
+    d = task_xy[None, :, :] - task_xy[:, None, :]  # (N, N, 2) from robot i to robot j
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (N, N)
+    np.fill_diagonal(dist, np.inf)
+    ahead = np.einsum("ijk,ik->ij", d, heading) > np.cos(np.pi / 6) * dist  # (N, N)
+    near = np.where(ahead, dist, np.inf).min(axis=1, initial=np.inf)  # (N,)
+    return np.clip((near - stop_m) / (gap_m - stop_m), 0.0, 1.0)
 
 
 def task_scale_bounds(task_lag: np.ndarray | None, n: int, cfg: MotionConfig

@@ -32,9 +32,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from controllers.drive import DriveCommand, DriveConfig, brake, track, track_velocity
+from controllers.drive import DriveConfig, brake, track, track_velocity
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
-from controllers.motion import MotionConfig, clearance_velocity, filter_velocities, guarded_choice, nominal_velocity
+from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands, headway_scale,
+                               nominal_velocity)
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import open_recorders
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, laplacian, mst_relays
@@ -461,7 +462,9 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
                speed_ref=scale * progress.routes.speed, standoff=np.full(n, cfg.lookahead))
     rel = track_velocity(yaw[relays], v[relays], f.u, cfg.drive, cfg.ctrl_dt)
     if cfg.motion.enabled and cfg.motion.guard:
-        go, rel, scale = _guard(xy, yaw, v, relays, go, rel, scale, f.task_effect, lag, cfg, channel)
+        team = np.concatenate([np.arange(n), relays])
+        go, rel, scale = guard_commands(xy[team], yaw[team], v[:n], v[relays], go, rel, scale, f.task_effect, lag,
+                                        channel, cfg.motion, cfg.drive, cfg.ctrl_dt)
     wheel[:n] = go.wheel
     if len(relays):
         wheel[relays] = rel.wheel
@@ -469,47 +472,6 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     if len(failed):
         wheel[failed] = brake(v[failed], cfg.drive, cfg.ctrl_dt).wheel
     return wheel, scale
-
-
-def _guard(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, relays: np.ndarray, go: DriveCommand,
-           rel: DriveCommand, scale: np.ndarray, effect: np.ndarray, lag: np.ndarray, cfg: PatrolConfig,
-           channel: ChannelModel) -> tuple[DriveCommand, DriveCommand, np.ndarray]:
-    """The first of: the filtered commands; the task robots that stretch the team (`effect` < 0)
-    braking; every task robot braking; everyone braking, that keeps braking safe
-    (`controllers.motion.guarded_choice`). Returns (task command, relay command, task scales).
-    Task robots past the yield budget (`MotionConfig.max_lag_s`) never brake for it."""
-    n = len(scale)
-    may_wait = cfg.motion.task_yield & (lag <= cfg.motion.max_lag_s)  # (N,)
-    stop_t, stop_r = brake(v[:n], cfg.drive, cfg.ctrl_dt), brake(v[relays], cfg.drive, cfg.ctrl_dt)
-    waits = [may_wait & (effect < 0), may_wait]
-
-    def task_cmd(wait: np.ndarray) -> DriveCommand:
-        return DriveCommand(np.where(wait, stop_t.v, go.v), np.where(wait, stop_t.omega, go.omega),
-                            np.where(wait[:, None], stop_t.wheel, go.wheel))
-
-    options = [(go, rel)] + [(task_cmd(w), rel) for w in waits] + [(task_cmd(waits[1]), stop_r)]
-    team = np.concatenate([np.arange(n), relays])
-    k = guarded_choice(xy[team], yaw[team], [(np.concatenate([t.v, r.v]), np.concatenate([t.omega, r.omega]))
-                                             for t, r in options], channel, cfg.motion, cfg.ctrl_dt, broken=2)
-    if k == 0:
-        return go, rel, scale
-    wait = waits[min(k, 2) - 1]
-    return options[k][0], options[k][1], np.where(wait, 0.0, scale)
-
-
-def headway_scale(task_xy: np.ndarray, heading: np.ndarray, gap_m: float = 8.0, stop_m: float = 4.0) -> np.ndarray:
-    """Highest speed scale `(N,)` per task robot given the robots ahead of it: 1 beyond `gap_m`,
-    0 at `stop_m` or closer, linear between.
-
-    Robots sharing a lane keep their spacing on the timetable; once one yields to its relays,
-    the one behind must not drive into it. "Ahead" is within 30° of the robot's heading.
-    """
-    d = task_xy[None, :, :] - task_xy[:, None, :]  # (N, N, 2) from robot i to robot j
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (N, N)
-    np.fill_diagonal(dist, np.inf)
-    ahead = np.einsum("ijk,ik->ij", d, heading) > np.cos(np.pi / 6) * dist  # (N, N)
-    near = np.where(ahead, dist, np.inf).min(axis=1, initial=np.inf)  # (N,)
-    return np.clip((near - stop_m) / (gap_m - stop_m), 0.0, 1.0)
 
 
 class _NoBar:

@@ -279,10 +279,11 @@ def lambda2_of_adjacencies(a: np.ndarray) -> np.ndarray:
     return np.linalg.eigvalsh(lap)[:, 1]
 
 
-def batch_algebraic_connectivity(xy: np.ndarray, channel: ChannelModel) -> np.ndarray:
-    """λ2 of each team in a batch of same-size teams `(C, P, 2)` -> `(C,)`, P >= 2."""
+def batch_algebraic_connectivity(xy: np.ndarray, channel: ChannelModel, margin_m: float = 0.0) -> np.ndarray:
+    """λ2 of each team in a batch of same-size teams `(C, P, 2)` -> `(C,)`, P >= 2, with every
+    distance taken `margin_m` longer (a range margin; 0: the teams as they are)."""
     d = xy[:, :, None, :] - xy[:, None, :, :]
-    a = channel.rate(np.sqrt(np.einsum("cijk,cijk->cij", d, d)))  # (C, P, P)
+    a = channel.rate(np.sqrt(np.einsum("cijk,cijk->cij", d, d)) + margin_m)  # (C, P, P)
     idx = np.arange(xy.shape[1])
     a[:, idx, idx] = 0.0
     return lambda2_of_adjacencies(a)
