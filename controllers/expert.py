@@ -26,9 +26,11 @@ import cvxpy as cp
 import numpy as np
 from scipy.linalg import null_space
 
+from controllers.limits import MAX_AGENTS, check_team_size
 from sim.radio import (
     ChannelModel,
     algebraic_connectivity,
+    check_channel,
     check_positions,
     lambda2_gradient_unchecked,
     mst_edges,
@@ -38,6 +40,11 @@ from sim.radio import (
 )
 
 Method = Literal["sdp", "gradient", "hybrid"]
+
+
+class DisconnectedPlanWarning(RuntimeWarning):
+    """A plan with as many relays as it asked for still leaves the team disconnected."""
+
 DISCONNECTED_LAMBDA2 = 1e-9
 """A seed whose λ2 is below this has a link past d_c: no gradient can repair it."""
 
@@ -152,7 +159,9 @@ class SdpStep:
             with warnings.catch_warnings():
                 # "inaccurate" near the optimum is harmless: the exact λ2 judges every step
                 warnings.simplefilter("ignore", UserWarning)
-                self.problem.solve(solver=cp.CLARABEL)
+                # no warm start: the cached problem would carry the previous solve's iterate, so a
+                # result would depend on what this process solved before (data sets differed by workers)
+                self.problem.solve(solver=cp.CLARABEL, warm_start=False)
         except cp.error.SolverError:
             return None
         if self.delta.value is None:
@@ -290,7 +299,11 @@ def optimize(task_xy: np.ndarray, relay_xy: np.ndarray | None = None, channel: C
     if method not in ("sdp", "gradient", "hybrid"):
         raise ValueError(f"unknown expert method {method!r}; use 'sdp', 'gradient' or 'hybrid'")
     task_xy = check_positions(task_xy, "task_xy", min_agents=1)
+    check_channel(channel)
+    check_team_size(task_xy, channel)
     seed = mst_seed(task_xy, channel) if relay_xy is None else check_positions(relay_xy, "relay_xy")
+    if len(task_xy) + len(seed) > MAX_AGENTS:
+        raise ValueError(f"{len(task_xy)} task + {len(seed)} relays is over the limit of {MAX_AGENTS} agents in all")
     if len(task_xy) + len(seed) < 2:
         raise ValueError("a team needs at least 2 agents (task + relay) to have a connectivity")
     lam0 = algebraic_connectivity(np.vstack([task_xy, seed]), channel)

@@ -13,19 +13,22 @@ convolutional) instead of failing.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+import assets
 from controllers.convae.extract import ExtractConfig, extract_relays, prune
 from controllers.convae.images import render, size_for_extent
 from controllers.convae.model import ConvAE, cpu_has_bf16, load_model
-from controllers.expert import ExpertConfig, mst_seed, optimize
-from sim.radio import ChannelModel, algebraic_connectivity, check_positions, check_power, connected, pairwise_distances
+from controllers.expert import DisconnectedPlanWarning, ExpertConfig, mst_seed, optimize
+from controllers.limits import check_image_size, check_team_size
+from sim.radio import ChannelModel, algebraic_connectivity, check_positions, check_power, connected, mst_edges
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "models" / "convae.pt"
+DEFAULT_WEIGHTS = assets.path("models", "convae.pt")
 REFERENCE = ChannelModel(0.0)  # the power the ConvAE was trained at
 
 
@@ -63,16 +66,14 @@ def allocate_relays(task_xy: np.ndarray, channel: ChannelModel, budget: int) -> 
     full = mst_seed(task_xy, channel)
     if len(full) <= budget or len(task_xy) < 2:
         return full
-    from scipy.sparse.csgraph import minimum_spanning_tree
-
-    tree = minimum_spanning_tree(pairwise_distances(task_xy)[1]).tocoo()
-    count = np.zeros(len(tree.data), int)
+    i, j, length = mst_edges(task_xy)  # (E,); coincident agents stay edges of length 0
+    count = np.zeros(len(length), int)
     for _ in range(budget):
-        count[np.argmax(tree.data / (count + 1))] += 1
+        count[np.argmax(length / (count + 1))] += 1
     edge = np.repeat(np.arange(len(count)), count)
     rank = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
     frac = (rank + 1) / (count[edge] + 1)
-    a, b = task_xy[tree.row[edge]], task_xy[tree.col[edge]]
+    a, b = task_xy[i[edge]], task_xy[j[edge]]
     return a + frac[:, None] * (b - a)
 
 
@@ -94,6 +95,7 @@ class ExpertPlanner:
     def plan_detailed(self, task_xy: np.ndarray, power_dbm: float = 0.0, max_relays: int | None = None) -> Plan:
         task_xy = _check_team(task_xy)
         channel = ChannelModel(check_power(power_dbm))
+        check_team_size(task_xy, channel)
         needed = len(mst_seed(task_xy, channel))
         seed = allocate_relays(task_xy, channel, needed if max_relays is None else max_relays)
         team = np.vstack([task_xy, seed])
@@ -101,7 +103,23 @@ class ExpertPlanner:
             relays = optimize(task_xy, seed, channel, self.config, self.method).relay_xy
         else:  # too few relays to connect: the even split is the best a local method can do
             relays = seed
-        return _finish(task_xy, relays, needed, channel)
+        plan = _finish(task_xy, relays, needed, channel)
+        _warn_if_disconnected(plan, max_relays, channel)
+        return plan
+
+
+def _warn_if_disconnected(plan: Plan, max_relays: int | None, channel: ChannelModel) -> None:
+    """Say so when an uncapped plan does not connect its team (a capped one may not be able to)."""
+    if not plan.connected and (max_relays is None or plan.relays_needed <= max_relays):
+        warnings.warn(f"the plan ({len(plan.relay_xy)} relays) leaves the team disconnected at "
+                      f"{channel.power_dbm:g} dBm (λ2 = {plan.lambda2:.1e}); Plan.connected is False",
+                      DisconnectedPlanWarning, stacklevel=3)
+
+
+def _connects(task_xy: np.ndarray, relay_xy: np.ndarray) -> bool:
+    """True when [task; relay] is connected at the reference power (model space)."""
+    team = np.vstack([task_xy, relay_xy])
+    return len(team) >= 2 and connected(team, REFERENCE)
 
 
 def _finish(task_xy: np.ndarray, relay_xy: np.ndarray, needed: int, channel: ChannelModel,
@@ -216,19 +234,30 @@ class ConvAEPlanner:
     def plan_detailed(self, task_xy: np.ndarray, power_dbm: float = 0.0, max_relays: int | None = None) -> Plan:
         task_xy = _check_team(task_xy)
         channel = ChannelModel(check_power(power_dbm))
+        check_team_size(task_xy, channel)
         centre, s = _team_frame(task_xy, power_dbm)
         s *= 10.0 ** (self.margin_db / (10.0 * REFERENCE.decay))
         q = (task_xy - centre) * s  # model space: 0 dBm (less the margin), centred
         size = size_for_extent(float(np.abs(q).max()), minimum=self.min_size)
+        check_image_size(size, channel.power_dbm)
         inp = render(q, size)
         out = self.infer(inp[None])[0]
         relays = extract_relays(out, q, REFERENCE, self.extract)
         if self.refine:
-            relays = self._refine(q, relays, max_relays)
+            refined = self._refine(q, relays, max_relays)
+            if not _connects(q, refined) and self.extract.connect is False:
+                # the refinement starts from the peak count; where its repair falls short, the
+                # adaptive count's plan (the raw CNN's) may still connect: never return worse
+                adaptive = extract_relays(out, q, REFERENCE, ExtractConfig(connect=True))
+                if _connects(q, adaptive):
+                    refined = adaptive
+            relays = refined
         needed = len(relays)  # before capping at max_relays
         if max_relays is not None and len(relays) > max_relays:
             relays = relays[:max_relays]  # brightest peaks first
-        return _finish(task_xy, relays / s + centre, needed, channel, (inp, out))
+        plan = _finish(task_xy, relays / s + centre, needed, channel, (inp, out))
+        _warn_if_disconnected(plan, max_relays, channel)
+        return plan
 
     def _refine(self, q: np.ndarray, relays: np.ndarray, max_relays: int | None) -> np.ndarray:
         """A few expert steps from the CNN's proposal (model space, 0 dBm).
@@ -259,4 +288,4 @@ class ConvAEPlanner:
         return optimize(q, relays, REFERENCE, self.refine_config, "gradient").relay_xy
 
 
-__all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]
+__all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "DisconnectedPlanWarning", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]

@@ -11,6 +11,7 @@ elementwise; transmit power is in dBm.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,7 +42,9 @@ def check_positions(xy: np.ndarray, name: str = "xy", min_agents: int = 0) -> np
 
 
 def check_power(power_dbm: float) -> float:
-    """Validate a transmit power in dBm."""
+    """Validate a transmit power in dBm: a real number in `POWER_RANGE_DBM`."""
+    if isinstance(power_dbm, (str, bytes, bool)) or not isinstance(power_dbm, numbers.Real):
+        raise ValueError(f"transmit power must be a number in dBm, got {power_dbm!r} ({type(power_dbm).__name__})")
     p = float(power_dbm)
     lo, hi = POWER_RANGE_DBM
     if not np.isfinite(p) or not lo <= p <= hi:
@@ -69,7 +72,7 @@ class ChannelModel:
     _dc: float = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        check_power(self.power_dbm)
+        object.__setattr__(self, "power_dbm", check_power(self.power_dbm))
         snr_1m = 10.0 ** ((self.power_dbm + self.path_loss_db - self.noise_dbm) / 10.0)
         c = np.sqrt(snr_1m)
         dt = (snr_1m / erfinv(self.cutoff_rate) ** 2) ** (1.0 / self.decay)
@@ -139,6 +142,14 @@ class ChannelModel:
         return ChannelModel(power_dbm, self.path_loss_db, self.noise_dbm, self.decay, self.cutoff_rate)
 
 
+def check_channel(channel: object) -> "ChannelModel":
+    """`channel` if it is a ChannelModel, else a one-line TypeError saying how to make one."""
+    if not isinstance(channel, ChannelModel):
+        raise TypeError(f"channel must be a ChannelModel (e.g. ChannelModel(power_dbm=0.0)), "
+                        f"got {type(channel).__name__}")
+    return channel
+
+
 def pairwise_distances(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Return (diff: (N, N, 2) with diff[i, j] = x_i - x_j, dist: (N, N))."""
     diff = xy[:, None, :] - xy[None, :, :]
@@ -148,6 +159,7 @@ def pairwise_distances(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def adjacency(xy: np.ndarray, channel: ChannelModel) -> np.ndarray:
     """Weighted adjacency A_ij = R(|x_i - x_j|), A_ii = 0; `(N, N)`."""
     xy = check_positions(xy)
+    check_channel(channel)
     _, dist = pairwise_distances(xy)
     a = channel.rate(dist)
     np.fill_diagonal(a, 0.0)
@@ -220,12 +232,14 @@ def power_to_connect(xy: np.ndarray, channel: ChannelModel | None = None, step_d
     Returns `inf` if even `max_dbm` does not connect it. Powers below the one whose d_c
     spans the longest minimum-spanning-tree edge cannot connect, so the search starts there.
     """
-    from scipy.sparse.csgraph import minimum_spanning_tree
-
-    base = channel or ChannelModel()
+    base = ChannelModel() if channel is None else check_channel(channel)
     xy = check_positions(xy, min_agents=2)
-    _, dist = pairwise_distances(xy)
-    bottleneck = float(minimum_spanning_tree(dist).toarray().max()) if len(xy) > 1 else 0.0
+    if not (np.isfinite(step_db) and step_db > 0):
+        raise ValueError(f"step_db must be a positive number of dB, got {step_db!r}")
+    start_dbm, max_dbm = check_power(start_dbm), check_power(max_dbm)
+    if start_dbm > max_dbm:
+        raise ValueError(f"start_dbm ({start_dbm:g}) is above max_dbm ({max_dbm:g})")
+    bottleneck = float(mst_edges(xy)[2].max(initial=0.0))  # coincident agents are edges of length 0
     dc0 = base.with_power(start_dbm).cutoff_distance
     # d_c(P) = d_c(start) 10^((P - start) / (10 n)); first step whose d_c exceeds the bottleneck
     need_db = 10.0 * base.decay * np.log10(max(bottleneck, 1e-9) / dc0)

@@ -26,11 +26,14 @@ import os
 import subprocess
 import sys
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from sim.version import add_version_flag
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -145,13 +148,16 @@ def score_planner(planner, ds, rows: np.ndarray) -> dict:
     """
     from controllers.evaluation.common import score
     from controllers.evaluation.teams import team, variant_stats
+    from controllers.planner import DisconnectedPlanWarning
 
     a: dict[str, list] = {f"{k}_{q}": [] for k in ("expert", "cnn") for q in ("relays", "lambda2", "power")}
     refine, planner.refine = planner.refine, False
     margin_db = planner.margin_db  # the raw CNN's
     try:
-        plans = [(task_xy, expert_xy, planner.plan_detailed(task_xy, 0.0).relay_xy)
-                 for task_xy, expert_xy in (team(ds, int(r)) for r in rows)]
+        with warnings.catch_warnings():  # disconnected plans are what this scores
+            warnings.simplefilter("ignore", DisconnectedPlanWarning)
+            plans = [(task_xy, expert_xy, planner.plan_detailed(task_xy, 0.0).relay_xy)
+                     for task_xy, expert_xy in (team(ds, int(r)) for r in rows)]
     finally:
         planner.refine = refine
     for task_xy, expert_xy, relays in plans:
@@ -365,6 +371,7 @@ def run_study(names: list[str], cfg: StudyConfig) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m controllers.convae.study", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    add_version_flag(ap)
     sub = ap.add_subparsers(dest="cmd", required=True)
     sub.add_parser("list", help="the registered variants")
     r = sub.add_parser("run", help="train and score variants (skips finished ones)")

@@ -16,6 +16,7 @@ import platform
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 
 from controllers.convae.model import RETRAIN_HINT
-from controllers.planner import DEFAULT_WEIGHTS, ConvAEPlanner, Plan
+from controllers.planner import DEFAULT_WEIGHTS, ConvAEPlanner, DisconnectedPlanWarning, Plan
 from sim.radio import ChannelModel, algebraic_connectivity, power_to_connect
 
 REFERENCE = ChannelModel(0.0)  # the paper scores every configuration at 0 dBm
@@ -106,6 +107,12 @@ class EvalPlanner(ConvAEPlanner):
         out = super().infer(images)
         self._last = (np.array(images, copy=True), out.copy())
         return out
+
+    def plan_detailed(self, *args, **kwargs) -> Plan:  # noqa: ANN002, ANN003
+        """As the planner's, without its DisconnectedPlanWarning: the evaluation scores those plans."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DisconnectedPlanWarning)
+            return super().plan_detailed(*args, **kwargs)
 
     def forget(self) -> None:
         """Drop the remembered inference (timings must include the net every call)."""
