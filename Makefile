@@ -17,7 +17,7 @@ $(BIN)/.installed: pyproject.toml
 setup: $(BIN)/.installed
 
 run: setup  ## the main job: a 5-robot patrol at 21 dBm, recorded under recordings/
-	$(BIN)/python -m sim.patrol --agents 5 --power 21
+	$(BIN)/python -m sim.patrol --agents 5 --power 21 --overwrite
 
 test: setup  ## the default test run (what CI runs)
 	$(BIN)/python -m pytest -q

@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         makers = {
             "rrd": lambda: RerunRecorder(out / "bench.rrd", buildings=sp.buildings),
             "mcap": lambda: McapRecorder(out / "bench.mcap", buildings=sp.buildings),
-            "both": lambda: open_recorders(out / "both", "bench", sp.buildings, args.agents, args.relays),
+            "both": lambda: open_recorders(out / "both", "bench", sp.buildings, args.agents, args.relays, overwrite=True),
         }
         walls: dict[str, list[float]] = {k: [] for k in makers}
         cpus: dict[str, list[float]] = {k: [] for k in makers}

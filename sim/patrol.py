@@ -23,24 +23,29 @@ working relays could connect the team; 2 bad input (one line on stderr).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import math
+import signal
 import sys
 import time
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 from controllers.drive import DriveConfig, brake, track, track_velocity
+from controllers.expert import DisconnectedPlanWarning
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
 from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands, headway_scale,
                                nominal_velocity)
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import open_recorders
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, laplacian, mst_relays
-from sim.world.routes import PATROL_SPEED, RouteProgress, due_positions, off_street, routes_for
+from sim.world.routes import PATROL_SPEED, RouteProgress, RouteSet, due_positions, off_street, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, ROBOT_XML, SceneConfig, World, build_world
+from sim.version import add_version_flag
 
 
 MAX_EVENT_LINES = 12
@@ -71,6 +76,7 @@ class PatrolConfig:
     weights: Path | None = None  # ConvAE weights; None: the shipped model
     out_dir: Path = Path("recordings")
     name: str | None = None  # recording base name; default from the settings
+    overwrite: bool = False  # replace existing recordings of the same name
     assert_connected: bool = False
     failures: tuple[tuple[int, float], ...] = ()  # (relay id, time s)
     sim_dt: float = 0.01  # s, physics timestep
@@ -87,13 +93,29 @@ class PatrolConfig:
     robot_xml: Path = ROBOT_XML
 
     def run_name(self) -> str:
-        """Recording base name, e.g. `patrol-5task-5relay-21dBm-convae`."""
+        """Recording base name carrying every setting that changes the run, e.g.
+        `patrol-5task-5relay-21dBm-convae-180s`; settings off their defaults that the name does not
+        spell out add a short digest of them (`-x1a2b3c`)."""
         if self.name:
             return self.name
         planner = self.planner + ("-raw" if self.raw and self.planner == "convae" else "")
         seed = "" if self.seed is None else f"-seed{self.seed}"
         fails = "".join(f"-fail{r}at{t:g}s" for r, t in self.failures)
-        return f"patrol-{self.n_task}task-{self.n_relay}relay-{self.power_dbm:g}dBm-{planner}{seed}{fails}"
+        other = self.other_settings()
+        digest = f"-x{hashlib.sha1(repr(sorted(other.items())).encode()).hexdigest()[:6]}" if other else ""
+        return (f"patrol-{self.n_task}task-{self.n_relay}relay-{self.power_dbm:g}dBm-{planner}-{self.duration:g}s"
+                f"{seed}{fails}{digest}")
+
+    def other_settings(self) -> dict[str, str]:
+        """Settings off their defaults that `run_name` does not spell out (field -> repr)."""
+        default = PatrolConfig()
+        return {f.name: repr(getattr(self, f.name)) for f in fields(self)
+                if f.name not in _NAMED_OR_INERT and getattr(self, f.name) != getattr(default, f.name)}
+
+
+# in the name already, or not changing what the run does
+_NAMED_OR_INERT = frozenset({"n_task", "n_relay", "power_dbm", "duration", "seed", "planner", "raw", "failures",
+                             "out_dir", "name", "overwrite", "assert_connected", "progress", "torch_threads"})
 
 
 @dataclass
@@ -140,6 +162,12 @@ class PatrolResult:
     building_contacts: int = 0  # record ticks with a robot-building contact
     max_task_lag: float = 0.0  # s, the most any task robot ran behind its timetable (it yields to its relays)
     final_task_lag: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) s behind at the end
+    interrupted: str = ""  # "SIGINT" / "SIGTERM" when a signal ended the run early (the files are complete)
+
+    @property
+    def sim_time(self) -> float:
+        """Simulated seconds the run covered (less than the duration when interrupted)."""
+        return float(self.ctrl_times[-1]) if len(self.ctrl_times) else 0.0
 
     @property
     def connected_share(self) -> float:
@@ -170,7 +198,7 @@ class PatrolResult:
     @property
     def real_time_factor(self) -> float:
         """Simulated seconds per wall-clock second of the loop."""
-        return self.config.duration / max(self.wall, 1e-9)
+        return (self.sim_time if self.interrupted else self.config.duration) / max(self.wall, 1e-9)
 
 
 # ---- planner and recorders ------------------------------------------------------------------
@@ -378,6 +406,24 @@ class _PatrolLoop:
             max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag())
 
 
+def check_plan_limits(routes: RouteSet, cfg: PatrolConfig) -> None:
+    """InputError, before anything runs, when the routes at this power could ask a plan past the
+    planners' size limits (`controllers.limits`): the ConvAE's image for a team as wide as the
+    routes' bounding box, and the relays the team's MST needs where it starts."""
+    from controllers.convae.images import size_for_extent
+    from controllers.limits import check_image_size, check_team_size
+
+    channel = ChannelModel(cfg.power_dbm)
+    pts = routes.points.reshape(-1, 2)
+    try:
+        check_team_size(routes.point_at(routes.due_arc(0.0)), channel)
+        if cfg.planner == "convae":
+            half = 0.5 * float(np.ptp(pts, axis=0).max()) * channel.distance_scale(ChannelModel(0.0))
+            check_image_size(size_for_extent(half), cfg.power_dbm)
+    except ValueError as exc:
+        raise InputError(f"--power {cfg.power_dbm:g}: {exc}") from None
+
+
 def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResult:
     """Simulate one patrol and record it; raises InputError on bad settings."""
     t_setup = time.perf_counter()
@@ -390,7 +436,10 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     except (FileNotFoundError, ValueError) as exc:
         raise InputError(str(exc)) from None
     planner = planner if planner is not None else make_planner(cfg)
+    # the high-level controller replaces a plan that does not connect (and counts it): no warning each tick
+    warnings.filterwarnings("ignore", category=DisconnectedPlanWarning)
     routes = routes_for(cfg.n_task, cfg.seed, cfg.task_speed)
+    check_plan_limits(routes, cfg)
     progress = RouteProgress.start(routes)
     hl = HighLevelController(planner, cfg.n_relay,
                              HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
@@ -413,28 +462,41 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
     loop.start()
     failures = sorted((round(t / cfg.ctrl_dt), r) for r, t in cfg.failures)  # (control tick, relay)
     progress = _progress(cfg)
-    with open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=cfg.n_task,
-                        n_relay=cfg.n_relay) as rec:
+    try:
+        rec = open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=cfg.n_task,
+                             n_relay=cfg.n_relay, overwrite=cfg.overwrite)
+    except (OSError, ValueError) as exc:
+        raise InputError(str(exc)) from None
+    with rec:
         rec.log_event(0.0, f"patrol start: {cfg.n_task} task + {cfg.n_relay} relay robots, {cfg.power_dbm:g} dBm, "
                            f"planner {cfg.planner}, filter {'on' if cfg.motion.enabled else 'off'}")
         loop.timing.setup = time.perf_counter() - t_setup
         wall0 = time.perf_counter()
-        for k in range(n_ctrl + 1):
-            t = k * cfg.ctrl_dt
-            while failures and failures[0][0] <= k:
-                loop.fail(t, failures.pop(0)[1], rec)
-            loop.measure(t)
-            if k % per_plan == 0:
-                loop.plan_tick(t, rec)
-                progress.update(cfg.plan_dt if k > 0 else 0.0)
-            if k % per_record == 0:
-                loop.record_tick(t, rec)
-            if k < n_ctrl:
-                loop.control_step(t)
+        interrupted = ""
+        try:
+            for k in range(n_ctrl + 1):
+                t = k * cfg.ctrl_dt
+                while failures and failures[0][0] <= k:
+                    loop.fail(t, failures.pop(0)[1], rec)
+                loop.measure(t)
+                if k % per_plan == 0:
+                    loop.plan_tick(t, rec)
+                    progress.update(cfg.plan_dt if k > 0 else 0.0)
+                if k % per_record == 0:
+                    loop.record_tick(t, rec)
+                if k < n_ctrl:
+                    loop.control_step(t)
+        except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM through main's handler: finish the files
+            interrupted = str(exc) or "SIGINT"
+            t_end = loop.ctrl_t[-1] if loop.ctrl_t else 0.0
+            loop.events.append((t_end, f"interrupted by {interrupted}"))
+            rec.log_event(t_end, f"interrupted by {interrupted}")
         wall = time.perf_counter() - wall0
         paths = dict(getattr(rec, "paths", {}) or {})
     progress.close()
-    return loop.result(wall, paths)
+    res = loop.result(wall, paths)
+    res.interrupted = interrupted
+    return res
 
 
 def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: PatrolConfig,
@@ -525,6 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
                 epilog="exit status: 0 ok, 1 --assert-connected saw λ2 <= 5e-4 at a control step where the working relays "
                        "could connect the team (the task team's MST needs no more relays than work), 2 bad input. "
                        "example: python -m sim.patrol --agents 5 --power 21 --planner expert --assert-connected")
+    add_version_flag(p)
     p.add_argument("--agents", type=int, default=5, help="task robots (default 5)")
     p.add_argument("--power", type=float, default=21.0, help="transmit power in dBm (default 21)")
     p.add_argument("--relays", type=int, default=5, help="relay robots available (default 5)")
@@ -557,7 +620,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "their timetable (no connectivity filter, no braking guard; for comparison)")
     p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: assets/models/convae.pt)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
-    p.add_argument("--name", default=None, help="recording base name (default from the settings)")
+    p.add_argument("--name", default=None, help="recording base name (default from the settings, e.g. "
+                                                 "patrol-5task-5relay-21dBm-convae-180s)")
+    p.add_argument("--overwrite", action="store_true", help="replace recordings of the same name (default: refuse)")
     p.add_argument("--assert-connected", action="store_true", help="exit 1 if λ2 <= 5e-4 at any control step where the working relays can connect the team "
                         "(moments where the task team's MST needs more relays than work are reported, not failed)")
     p.add_argument("--fail-relay", type=_failure, action="append", default=[], metavar="ID@T",
@@ -575,6 +640,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--refine-iters must be at least 1, got {a.refine_iters}")
     if a.relays < 0:
         raise InputError(f"--relays must be >= 0, got {a.relays}")
+    if a.seed is not None and not 0 <= a.seed < 2**32:
+        raise InputError(f"--seed must be between 0 and 2**32 - 1, got {a.seed}")
     if not math.isfinite(a.duration) or a.duration <= 0:
         raise InputError(f"--duration must be a positive number of seconds, got {a.duration:g}")
     try:
@@ -603,7 +670,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
                         plan_lead_s=a.plan_lead, motion=MotionConfig(enabled=not a.no_filter, task_yield=a.max_wait > 0,
                                                                      max_lag_s=a.max_wait),
                         weights=a.weights, out_dir=a.out,
-                        name=a.name,
+                        name=a.name, overwrite=a.overwrite,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
                         progress=not a.no_progress)
 
@@ -631,11 +698,15 @@ def summary(res: PatrolResult) -> str:
     lines = []
     for kind, path in res.paths.items():
         lines.append(f"recording ({kind}): {path}")
-    i = int(np.argmin(res.lambda2)) if len(res.lambda2) else 0
+    if not len(res.lambda2):
+        return "\n".join(lines + [f"no planning tick ran ({res.interrupted or 'empty run'})"])
+    i = int(np.argmin(res.lambda2))
     lines += [
         f"planner {cfg.planner}{' raw' if cfg.raw else ''}, {cfg.n_task} task + {cfg.n_relay} relay robots, "
         f"{cfg.power_dbm:g} dBm (d_c {ChannelModel(cfg.power_dbm).cutoff_distance:.0f} m; planned with a "
-        f"{cfg.plan_margin_db:g} dB margin), {cfg.duration:g} s simulated",
+        f"{cfg.plan_margin_db:g} dB margin), "
+        + (f"{res.sim_time:.1f} of {cfg.duration:g} s simulated (interrupted by {res.interrupted})"
+           if res.interrupted else f"{cfg.duration:g} s simulated"),
         f"connected at {100 * res.feasible_connected_share:.2f}% of {int(res.ctrl_feasible.sum())} feasible "
         f"control steps ({1 / cfg.ctrl_dt:g} Hz; min λ2 {_min_feasible(res):.4g}); infeasible (the task team's MST "
         f"needs more relays than work) at {100 * res.infeasible_share:.1f}% of {len(res.ctrl_times)} steps",
@@ -646,7 +717,8 @@ def summary(res: PatrolResult) -> str:
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
         f"of {cfg.n_relay}; planner wanted more than were available at "
         f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()})",
-        f"real-time factor {res.real_time_factor:.1f}x ({res.wall:.1f} s wall for {cfg.duration:g} s); "
+        f"real-time factor {res.real_time_factor:.1f}x ({res.wall:.1f} s wall for "
+        f"{res.sim_time if res.interrupted else cfg.duration:g} s); "
         f"physics {tm.physics:.1f} s, planning {tm.planning:.1f} s, recording {tm.recording:.1f} s, "
         f"control {tm.control:.1f} s; setup {tm.setup:.1f} s",
     ]
@@ -666,15 +738,39 @@ def summary(res: PatrolResult) -> str:
     return "\n".join(lines)
 
 
+def _one_line(exc: BaseException) -> str:
+    """The message of `exc` without its chain, on one line."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return text if getattr(exc, "strerror", None) is None or exc.strerror in text else f"{text}: {exc.strerror}"
+
+
+def _sigterm(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt("SIGTERM")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit status."""
+    """Entry point; returns the exit status (0 ok, 1 not connected or a write failed, 2 bad input,
+    130 / 143 stopped by SIGINT / SIGTERM after finishing the recordings)."""
+    old = signal.signal(signal.SIGTERM, _sigterm)
     try:
         cfg = config_from_args(argv)
         res = run_patrol(cfg)
     except InputError as exc:
         print(f"sim.patrol: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:  # before the loop began: nothing was recorded
+        print(f"sim.patrol: interrupted by {exc or 'SIGINT'} before the patrol started", file=sys.stderr)
+        return 143 if str(exc) == "SIGTERM" else 130
+    except OSError as exc:  # a recording could not be written (a full disk, a folder removed)
+        print(f"sim.patrol: error: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, old)
     print(summary(res))
+    if res.interrupted:
+        print(f"sim.patrol: interrupted by {res.interrupted} at t = {res.sim_time:.1f} s of {cfg.duration:g} s; "
+              f"the recordings are complete up to there", file=sys.stderr)
+        return 143 if res.interrupted == "SIGTERM" else 130
     if cfg.assert_connected and not res.always_connected:
         bad = res.breaks
         print(f"sim.patrol: NOT CONNECTED at {len(bad)} feasible control steps (first t = {bad[0]:.1f} s)",

@@ -313,7 +313,7 @@ def test_default_planner_patrol_stays_connected(tmp_path: Path, capsys: pytest.C
     assert code == 0, out
     assert "connected at 100.00% of" in out and "MuJoCo warnings 0" in out
     if not mode:
-        _check_patrol_recordings(tmp_path / "patrol-5task-5relay-21dBm-convae", duration=120.0)
+        _check_patrol_recordings(tmp_path / "patrol-5task-5relay-21dBm-convae-120s", duration=120.0)
 
 
 def _check_patrol_recordings(base: Path, duration: float) -> None:

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from sim.recorders.readback import rerun_cli
+from sim.version import add_version_flag
 
 SIZE = (1280, 800)
 
@@ -129,7 +130,8 @@ def synthetic_recording(out_dir: str | Path, duration_s: float = 60.0) -> Path:
     from sim.recorders.synthetic import SyntheticPatrol
 
     sp = SyntheticPatrol(duration_s=duration_s)
-    with open_recorders(out_dir, "synthetic_patrol", sp.buildings, sp.n_task, sp.n_relay, mcap=False) as rec:
+    with open_recorders(out_dir, "synthetic_patrol", sp.buildings, sp.n_task, sp.n_relay, mcap=False,
+                        overwrite=True) as rec:
         for f in sp.frames():
             (rec.log_plan if isinstance(f, PlanFrame) else rec.log_poses)(f)
         rec.log_event(duration_s, "patrol finished")
@@ -148,6 +150,7 @@ def _downscale(png: Path, width: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Screenshot a recording in the rerun viewer, headless.")
+    add_version_flag(p)
     p.add_argument("png", type=Path, help="where to write the PNG")
     p.add_argument("--rrd", type=Path, help="recording to show (default: a synthetic 60 s patrol)")
     p.add_argument("--size", default="1280x800", help="viewer window size in points, WxH")
