@@ -41,6 +41,9 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from sim.workers import die_with_parent
+from sim.version import add_version_flag
+
 DEFAULT_SCENARIOS = Path(__file__).resolve().parent / "scenarios" / "battery.toml"
 
 
@@ -190,7 +193,7 @@ def _run_local(todo: list[Scenario], workers: int, record_dir: str | None) -> It
         for sc in todo:
             yield run_scenario(sc, record_dir)
         return
-    pool = ProcessPoolExecutor(max_workers=workers)
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=die_with_parent)
     try:  # run_scenario reports its own errors; what reaches here is an interrupt or a dead worker
         yield from (fut.result() for fut in as_completed([pool.submit(run_scenario, sc, record_dir) for sc in todo]))
     finally:
@@ -306,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim.battery", description=__doc__.split("\n\n")[0],
                                 epilog="exit status: 0 every scenario connected at 100 % of its feasible control "
                                        "steps, 1 some were not, 2 bad input")
+    add_version_flag(p)
     p.add_argument("--scenarios", type=Path, default=DEFAULT_SCENARIOS,
                    help="TOML file of [[scenario]] tables (default: the project's battery, sim/scenarios/battery.toml)")
     p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run only these scenarios")

@@ -23,6 +23,7 @@ import json
 import os
 import sys
 import time
+import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,6 +34,8 @@ import numpy as np
 from controllers.convae.images import usable_half_extent
 from controllers.expert import mst_seed, optimize
 from sim.radio import ChannelModel
+from sim.workers import die_with_parent
+from sim.version import add_version_flag
 
 FORMAT_VERSION = 1
 
@@ -147,6 +150,47 @@ def write_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
     os.replace(tmp, path)
 
 
+def read_manifest(path: Path) -> dict:
+    """The manifest's settings, or a one-line ValueError naming the file."""
+    try:
+        have = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path} is unreadable ({type(exc).__name__}); delete it and its shards, or "
+                         f"regenerate into a new --out") from None
+    if not isinstance(have, dict) or not {"samples", "shard_size"} <= set(have):
+        raise ValueError(f"{path} is not a data set manifest (no samples / shard_size)")
+    return have
+
+
+SHARD_KEYS = ("index", "task_xy", "relay_xy", "n_task", "n_relay", "lambda2")
+
+
+def read_shard(path: Path) -> dict[str, np.ndarray]:
+    """One shard's arrays, or a one-line ValueError saying that it is torn and how to redo it."""
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise ValueError(f"{path} is torn or not a shard ({type(exc).__name__}); rerun `generate` with the "
+                         f"same arguments: it redoes torn shards") from None
+    missing = [k for k in SHARD_KEYS if k not in arrays]
+    if missing or len({len(arrays[k]) for k in SHARD_KEYS if k in arrays}) > 1:
+        raise ValueError(f"{path} is torn or not a shard (missing {missing or 'nothing'}, or rows disagree); "
+                         f"rerun `generate` with the same arguments: it redoes torn shards")
+    return arrays
+
+
+def shard_ok(path: Path, cfg: "GenerateConfig", shard: int) -> bool:
+    """True when the shard file exists, reads back whole and holds the samples it should."""
+    if not path.exists():
+        return False
+    try:
+        arrays = read_shard(path)
+    except ValueError:
+        return False
+    return np.array_equal(arrays["index"], np.asarray(_shard_indices(shard, cfg)))
+
+
 def _check_manifest(out: Path, cfg: GenerateConfig) -> None:
     """Create or update the manifest; refuse to mix shards made with other arguments.
 
@@ -157,7 +201,7 @@ def _check_manifest(out: Path, cfg: GenerateConfig) -> None:
     want = asdict(cfg)
     want["task_agents"] = list(cfg.task_agents)
     if manifest.exists():
-        have = json.loads(manifest.read_text())
+        have = read_manifest(manifest)
         diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v and k != "samples"}
         if diff:
             raise ValueError(f"{out} holds a data set made with other arguments {diff}; "
@@ -174,7 +218,7 @@ def _results_local(todo: list[int], cfg: GenerateConfig, workers: int) -> Iterat
         for s in todo:
             yield s, generate_shard(s, cfg)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with ProcessPoolExecutor(max_workers=workers, initializer=die_with_parent) as pool:
         futures = {pool.submit(generate_shard, s, cfg): s for s in todo}
         try:
             for fut in as_completed(futures):
@@ -218,7 +262,7 @@ def generate(out: Path, cfg: GenerateConfig, workers: int = 2, ray_address: str 
     except OSError as exc:
         raise ValueError(f"cannot write to output folder {out}: {exc.strerror}") from None
     _check_manifest(out, cfg)
-    todo = [s for s in range(cfg.n_shards) if not shard_path(out, s).exists()]
+    todo = [s for s in range(cfg.n_shards) if not shard_ok(shard_path(out, s), cfg, s)]  # missing or torn
     done_samples = cfg.samples - sum(len(_shard_indices(s, cfg)) for s in todo)
     from tqdm import tqdm
 
@@ -267,9 +311,9 @@ def load(path: Path) -> TeamDataset:
                          f"`python -m controllers.convae.dataset generate --out {path}`")
     manifest = path / "manifest.json"
     if manifest.exists():  # a data set may have been declared shorter than what lies on disk
-        cfg = json.loads(manifest.read_text())
+        cfg = read_manifest(manifest)
         files = [f for f in files if int(f.stem.split("_")[1]) * cfg["shard_size"] < cfg["samples"]]
-    parts = [dict(np.load(f)) for f in files]
+    parts = [read_shard(f) for f in files]
     kt = max(p["task_xy"].shape[1] for p in parts)
     kr = max(p["relay_xy"].shape[1] for p in parts)
 
@@ -319,21 +363,23 @@ def _parse_range(text: str) -> tuple[int, int]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m controllers.convae.dataset", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_version_flag(ap)
     sub = ap.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("generate", help="solve random teams with the expert (resumable)")
     g.add_argument("--task-agents", type=_parse_range, default=(2, 6), help="team sizes, e.g. 2-6 (default)")
-    g.add_argument("--samples", type=int, default=10_000)
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--samples", type=int, default=10_000, help="teams to solve (default %(default)s)")
+    g.add_argument("--seed", type=int, default=0, help="data set seed: sample i is drawn from (seed, i) (default %(default)s)")
     g.add_argument("--image-size", type=int, default=256, help="px; teams fit this image (default 256 = 320 m)")
-    g.add_argument("--shard-size", type=int, default=500)
+    g.add_argument("--shard-size", type=int, default=500, help="samples per shard file (default %(default)s)")
     g.add_argument("--method", choices=["hybrid", "sdp", "gradient"], default="hybrid",
                    help="expert method (default hybrid: quasi-Newton + SDP where λ2 is repeated)")
-    g.add_argument("--out", type=Path, required=True)
+    g.add_argument("--out", type=Path, required=True, help="output folder (shards and manifest.json)")
     g.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="local worker processes")
     g.add_argument("--ray", action="store_true", help="run on a local Ray instance")
     g.add_argument("--ray-address", default=None, help="run on the Ray cluster at ADDR (e.g. auto)")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
     i = sub.add_parser("info", help="summarize a data set")
-    i.add_argument("path", type=Path)
+    i.add_argument("path", type=Path, help="data set folder")
     args = ap.parse_args(argv)
     try:
         if args.cmd == "generate":
@@ -344,7 +390,10 @@ def main(argv: list[str] | None = None) -> int:
             cfg = GenerateConfig(tuple(args.task_agents), args.samples, args.seed, args.image_size, args.shard_size,
                                  args.method)
             t0 = time.perf_counter()
-            generate(args.out, cfg, workers=args.workers, ray_address=args.ray_address, use_ray=args.ray)
+            if args.workers < 1 or args.seed < 0:
+                raise ValueError("--workers must be at least 1 and --seed >= 0")
+            generate(args.out, cfg, workers=args.workers, ray_address=args.ray_address, use_ray=args.ray,
+                     progress=not args.no_progress)
             print(f"wrote {cfg.samples} samples in {cfg.n_shards} shards to {args.out} "
                   f"({time.perf_counter() - t0:.0f} s this run)")
         else:

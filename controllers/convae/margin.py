@@ -25,6 +25,7 @@ from controllers.convae.dataset import load
 from controllers.convae.model import load_model, save_model
 from controllers.convae.study import score_planner
 from controllers.planner import ConvAEPlanner
+from sim.version import add_version_flag
 
 
 def choose(rows: list[dict], tolerance: float, max_extra_relays: float = float("inf")) -> dict:
@@ -37,6 +38,7 @@ def choose(rows: list[dict], tolerance: float, max_extra_relays: float = float("
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m controllers.convae.margin", description=__doc__.split("\n\n")[0])
+    add_version_flag(ap)
     ap.add_argument("--model", type=Path, required=True)
     ap.add_argument("--val", type=Path, required=True, help="validation data set (not the test set)")
     ap.add_argument("--margins", default="0,0.25,0.5,0.75", help="comma-separated margins in dB")
@@ -48,11 +50,21 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     try:
+        if args.teams < 1:
+            raise ValueError(f"--teams must be at least 1, got {args.teams}")
+        try:
+            margins = [float(x) for x in args.margins.split(",")]
+        except ValueError:
+            raise ValueError(f"--margins must be comma-separated numbers of dB, got {args.margins!r}") from None
+        if not margins or not all(np.isfinite(m) and 0.0 <= m <= 10.0 for m in margins):
+            raise ValueError(f"--margins must lie between 0 and 10 dB, got {args.margins!r}")
+        if not (np.isfinite(args.tolerance) and args.tolerance >= 0):
+            raise ValueError(f"--tolerance must be >= 0, got {args.tolerance}")
         model, meta = load_model(args.model)
         ds = load(args.val)
         n = min(args.teams, len(ds))
         rows = []
-        for m in tqdm([float(x) for x in args.margins.split(",")], desc="margins", unit="margin"):
+        for m in tqdm(margins, desc="margins", unit="margin"):
             rows.append(score_planner(ConvAEPlanner(model, meta, margin_db=m), ds, np.arange(n)))
             tqdm.write(f"margin {m:.2f} dB: connected {100 * rows[-1]['connected']:.1f} %, "
                        f"relays vs expert {rows[-1]['relay_diff_mean']:+.3f}")

@@ -39,6 +39,7 @@ from torch import nn
 from controllers.convae.dataset import TeamDataset, load_many
 from controllers.convae.images import render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, cpu_has_bf16, load_model, save_model
+from sim.version import add_version_flag
 
 # the 8 symmetries of the square as 2x2 matrices acting on row vectors (x, y)
 DIHEDRAL = np.array([[[c * a, -s * b], [s * a, c * b]] for a, b in ((1, 1), (1, -1))
@@ -52,6 +53,8 @@ class TrainConfig:
     image_size: int = 128
     width: int = 64
     skip: bool = True
+    widths: tuple[int, ...] = ()  # per level (ConvAEConfig.widths); fine-tuning takes the init model's
+    kernels: tuple[int, ...] = ()
     batch: int = 16
     lr: float = 5e-4
     warmup_steps: int = 200
@@ -78,6 +81,23 @@ class TrainConfig:
     # `long_chain_factor` times as often (0 / 1: uniform). The raw CNN's failures are long chains.
     long_chain_relays: int = 0
     long_chain_factor: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "widths", tuple(self.widths))
+        object.__setattr__(self, "kernels", tuple(self.kernels))
+        positive = {"batch": self.batch, "lr": self.lr, "epochs": self.epochs, "width": self.width,
+                    "checkpoint_minutes": self.checkpoint_minutes, "eval_every": self.eval_every,
+                    "budget_minutes": self.budget_minutes or 1, "budget_cpu_minutes": self.budget_cpu_minutes or 1,
+                    "max_samples": self.max_samples or 1, "fresh_pool": self.fresh_pool}
+        bad = [f"{k} = {v}" for k, v in positive.items() if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0)]
+        if bad:
+            raise ValueError(f"training settings must be positive: {', '.join(bad)}")
+        if self.image_size % 64 or self.image_size < 128:
+            raise ValueError(f"image size must be a multiple of 64 and at least 128, got {self.image_size}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
+        if self.peak_weight < 0 or self.warmup_steps < 0 or self.fresh_workers < 0 or self.snapshots < 0:
+            raise ValueError("peak_weight, warmup_steps, fresh_workers and snapshots must be >= 0")
 
     @property
     def oversampled(self) -> bool:
@@ -320,7 +340,11 @@ def train(data: Path | Sequence[Path], run: Path, cfg: TrainConfig, resume: bool
     bucket_p = np.array([len(buckets[b]) for b in bucket_sizes], float)
     bucket_p /= bucket_p.sum()
     cdfs = row_sampler(train_ds, buckets, cfg) or {}
-    model = ConvAE(ConvAEConfig(cfg.width, cfg.skip, cfg.coord)).to(memory_format=torch.channels_last)
+    if init is not None and ck is None:  # fine-tuning keeps the architecture of the model it starts from
+        a = load_model(init)[0].cfg
+        cfg = replace(cfg, width=a.width, skip=a.skip, coord=a.coord, widths=a.widths, kernels=a.kernels)
+    model = ConvAE(ConvAEConfig(cfg.width, cfg.skip, cfg.coord, tuple(cfg.widths), tuple(cfg.kernels))
+                   ).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, history, elapsed, cpu_elapsed = 0, [], 0.0, 0.0
     init_from: dict | None = None
@@ -331,8 +355,6 @@ def train(data: Path | Sequence[Path], run: Path, cfg: TrainConfig, resume: bool
         init_from = parent_record(init, load_model(init)[1])
     if init is not None and ck is None:
         start, start_meta = load_model(init)  # fine-tuning: same architecture, weights from a model file
-        if start.cfg != model.cfg:
-            raise ValueError(f"--init {init} is a {start.cfg}, this run trains a {model.cfg}")
         model.load_state_dict(start.state_dict())
         init_from = parent_record(init, start_meta)
     if ck is not None:
@@ -463,19 +485,23 @@ def build_parser() -> argparse.ArgumentParser:
     d = TrainConfig()
     ap = argparse.ArgumentParser(prog="python -m controllers.convae.train", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_version_flag(ap)
     ap.add_argument("--data", type=Path, nargs="+", required=True,
                     help="data set folder(s) (controllers.convae.dataset); several are trained on as one")
     ap.add_argument("--run", type=Path, required=True, help="run folder: checkpoints and the final model.pt")
     ap.add_argument("--resume", action="store_true", help="continue the run in --run from its checkpoint")
     ap.add_argument("--export", type=Path, default=None, help="also write the final model here")
-    ap.add_argument("--init", type=Path, default=None, help="start from this model file's weights (fine-tuning)")
+    ap.add_argument("--init", type=Path, default=None, help="start from this model file's weights and architecture (fine-tuning)")
     ap.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this wall time")
-    ap.add_argument("--image-size", type=int, default=d.image_size)
-    ap.add_argument("--width", type=int, default=d.width)
-    ap.add_argument("--topology", choices=["skip", "paper"], default="skip")
-    ap.add_argument("--batch", type=int, default=d.batch)
-    ap.add_argument("--lr", type=float, default=d.lr)
-    ap.add_argument("--epochs", type=float, default=d.epochs)
+    ap.add_argument("--image-size", type=int, default=d.image_size,
+                    help="px, a multiple of 64; the largest image with --size-buckets (default %(default)s)")
+    ap.add_argument("--width", type=int, default=d.width, help="channels of every hidden layer (default %(default)s)")
+    ap.add_argument("--topology", choices=["skip", "paper"], default="skip",
+                    help="skip: additive U-Net skips (default); paper: Table I as published")
+    ap.add_argument("--batch", type=int, default=d.batch, help="samples per step (default %(default)s)")
+    ap.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (default %(default)s)")
+    ap.add_argument("--epochs", type=float, default=d.epochs,
+                    help="passes over the data, unless a budget ends the run first (default %(default)s)")
     ap.add_argument("--budget-minutes", type=float, default=None,
                     help="train for this wall time, the LR schedule following the clock")
     ap.add_argument("--budget-cpu-minutes", type=float, default=None,
@@ -484,8 +510,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--coord", action="store_true", help="add CoordConv coordinate input channels")
     ap.add_argument("--loss", choices=["mse", "peak"], default=d.loss,
                     help="peak: squared error weighted by 1 + --peak-weight * target")
-    ap.add_argument("--peak-weight", type=float, default=d.peak_weight)
-    ap.add_argument("--schedule", choices=["cosine", "constant"], default=d.schedule)
+    ap.add_argument("--peak-weight", type=float, default=d.peak_weight,
+                    help="w of --loss peak (default %(default)s)")
+    ap.add_argument("--schedule", choices=["cosine", "constant"], default=d.schedule,
+                    help="learning rate after the warm-up (default %(default)s)")
     ap.add_argument("--max-samples", type=int, default=None, help="train on a random subset of this many samples")
     ap.add_argument("--fresh-workers", type=int, default=d.fresh_workers,
                     help="expert processes that keep feeding new samples (drawn like --data's) into the pool")
@@ -496,13 +524,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="oversample teams the expert serves with at least this many relays (0: off)")
     ap.add_argument("--long-chain-factor", type=float, default=d.long_chain_factor,
                     help="how many times as often those teams are drawn")
-    ap.add_argument("--no-augment", action="store_true")
+    ap.add_argument("--no-augment", action="store_true", help="no random square symmetries of the samples")
     ap.add_argument("--size-buckets", action="store_true",
                     help="centre teams and render each batch at the smallest image size that fits (as the planner)")
-    ap.add_argument("--seed", type=int, default=d.seed)
-    ap.add_argument("--bf16", choices=["auto", "on", "off"], default=d.bf16)
-    ap.add_argument("--checkpoint-minutes", type=float, default=d.checkpoint_minutes)
-    ap.add_argument("--eval-every", type=int, default=d.eval_every)
+    ap.add_argument("--seed", type=int, default=d.seed, help="split, sampling and init seed (default %(default)s)")
+    ap.add_argument("--bf16", choices=["auto", "on", "off"], default=d.bf16,
+                    help="bf16 autocast (auto: where the CPU has bf16 units; default %(default)s)")
+    ap.add_argument("--checkpoint-minutes", type=float, default=d.checkpoint_minutes,
+                    help="wall minutes between checkpoints (default %(default)s)")
+    ap.add_argument("--eval-every", type=int, default=d.eval_every,
+                    help="steps between validation passes (default %(default)s)")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch threads (default: all cores; 1 keeps its speed when other processes share the cores)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar (logs)")
@@ -523,10 +554,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = config_from_args(args)
     try:
-        if cfg.image_size % 64 or cfg.image_size < 64:
-            raise ValueError("--image-size must be a multiple of 64")
+        cfg = config_from_args(args)
         train(args.data, args.run, cfg, resume=args.resume, export=args.export, max_minutes=args.max_minutes,
               threads=args.threads, init=args.init, progress=not args.no_progress,
               budget_minutes=args.budget_minutes if args.resume else None,

@@ -30,6 +30,7 @@ from controllers.evaluation.plots import (SnapshotPanel, diff_hist_counts, histo
 from controllers.evaluation.snapshots import plan_background
 from controllers.expert import optimize
 from sim.radio import CONNECTED_TOL
+from sim.workers import die_with_parent
 
 
 
@@ -71,6 +72,7 @@ _WORKER: dict[str, EvalPlanner] = {}  # the planner of a worker process
 
 
 def _init_worker(model_path: str, threads: int) -> None:
+    die_with_parent()
     torch.set_num_threads(threads)
     _WORKER["planner"] = load_planner(Path(model_path)).planner
 
