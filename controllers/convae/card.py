@@ -15,6 +15,7 @@ from pathlib import Path
 
 from controllers.convae.model import load_model
 from controllers.planner import DEFAULT_WEIGHTS
+from sim.version import add_version_flag
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = {"testset": (95.2, 0.05, "0.031 ± 0.344"), "generalization": (None, None, None)}
@@ -233,6 +234,7 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m controllers.convae.card", description=__doc__.split("\n\n")[0])
+    add_version_flag(ap)
     ap.add_argument("--model", type=Path, default=DEFAULT_WEIGHTS)
     ap.add_argument("--results", type=Path, default=ROOT / "docs" / "results")
     ap.add_argument("--out", type=Path, default=ROOT / "assets" / "models" / "README.md")

@@ -17,6 +17,7 @@ from controllers.evaluation.report import render
 from controllers.evaluation.snapshots import run_snapshots
 from controllers.evaluation.teams import run_generalization, run_testset
 from controllers.evaluation.timing import run_timing
+from sim.version import add_version_flag
 
 RUNNERS = {
     "line": lambda cfg, model: run_snapshots("line", cfg, model),
@@ -57,6 +58,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         epilog="quick: minutes (2,000 test teams, 200 + 100 large teams, 3 timing repeats); full: the paper's "
                "sizes (105,000 + 3,000 + 1,500 teams, 10 repeats), hours, resumable. Missing data sets are "
                "generated from their seeds under --data-root; per-case results are cached under --cache.")
+    add_version_flag(ap)
     ap.add_argument("suite", choices=[*SUITES, "all", "report"], help="what to run ('report': only re-render RESULTS.md)")
     size = ap.add_mutually_exclusive_group()
     size.add_argument("--quick", dest="mode", action="store_const", const="quick", help="small sizes (default)")

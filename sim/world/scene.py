@@ -20,9 +20,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+import assets
 from sim.frames import Buildings
 
-ASSETS = Path(__file__).resolve().parents[2] / "assets"
+ASSETS = assets.path()
 CITY_XML = ASSETS / "city" / "city.xml"
 ROBOT_XML = ASSETS / "robots" / "diffbot" / "diffbot.xml"
 
