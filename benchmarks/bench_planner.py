@@ -1,18 +1,27 @@
 """Latency of the ConvAE planner (image, inference, extraction) vs the expert, side by side.
 
 Teams are drawn as the paper's test set with enough task agents that the plan has about
-`--total` agents in all; prints median and p90 per stage.
+`--total` agents in all; prints median and p90 per stage for every model given, at the
+precision asked (fp32 is what a CPU without bf16 units runs), on one torch thread, and
+which CPU features ran.
 
-    python benchmarks/bench_planner.py [--total 20] [--teams 30] [--weights PATH]
+    python benchmarks/bench_planner.py [--total 20] [--teams 30] [--weights PATH ...] [--precision fp32]
+    python benchmarks/bench_planner.py --total 10 --weights assets/models/convae.pt assets/models/student.pt
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_patrol import cpu_features  # noqa: E402
 from controllers.convae.dataset import draw_team
 from controllers.convae.extract import extract_relays
 from controllers.convae.images import render, size_for_extent
@@ -33,19 +42,12 @@ def teams_with_total(total: int, count: int, rng: np.random.Generator) -> list[n
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--total", type=int, default=20)
-    ap.add_argument("--teams", type=int, default=30)
-    ap.add_argument("--weights", default=None)
-    args = ap.parse_args()
-    rng = np.random.default_rng(0)
-    teams = teams_with_total(args.total, args.teams, rng)
-    raw = ConvAEPlanner.load(args.weights)
-    refined = ConvAEPlanner.load(args.weights, refine=True)
-    expert = ExpertPlanner()
-    stages: dict[str, list[float]] = {k: [] for k in ("render", "inference", "extraction", "plan (raw)",
-                                                       "plan (refine)", "expert (hybrid)")}
+def bench_model(weights: str | None, precision: str, teams: list[np.ndarray], expert: bool) -> dict[str, list[float]]:
+    """Seconds per team of each stage for one model file."""
+    raw = ConvAEPlanner.load(weights, precision=precision)
+    refined = ConvAEPlanner.load(weights, refine=True, precision=precision)
+    names = ["render", "inference", "extraction", "plan (raw)", "plan (refine)"] + (["expert (hybrid)"] if expert else [])
+    stages: dict[str, list[float]] = {k: [] for k in names}
     raw.plan(teams[0])  # warm-up
     for team in teams:
         q = team - 0.5 * (team.min(0) + team.max(0))
@@ -60,15 +62,35 @@ def main() -> None:
         stages["render"].append(t1 - t0)
         stages["inference"].append(t2 - t1)
         stages["extraction"].append(t3 - t2)
-        for name, planner in (("plan (raw)", raw), ("plan (refine)", refined), ("expert (hybrid)", expert)):
+        planners = [("plan (raw)", raw), ("plan (refine)", refined)] + ([("expert (hybrid)", ExpertPlanner())] if expert else [])
+        for name, planner in planners:
             t0 = time.perf_counter()
             planner.plan(team)
             stages[name].append(time.perf_counter() - t0)
-    print(f"{args.teams} teams of ~{args.total} total agents (task + expert relays), 256-px test distribution")
-    print(f"{'stage':>16} {'median':>10} {'p90':>10}")
-    for name, t in stages.items():
-        print(f"{name:>16} {np.median(t) * 1e3:>7.1f} ms {np.percentile(t, 90) * 1e3:>7.1f} ms")
+    return stages
 
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--total", type=int, default=20, help="agents in all (task + expert relays) per team, ±2")
+    ap.add_argument("--teams", type=int, default=30)
+    ap.add_argument("--weights", nargs="+", default=[None], help="model files, side by side (default: the shipped model)")
+    ap.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="fp32",
+                    help="ConvAE inference precision (default fp32: the common CPU's path)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--no-expert", action="store_true", help="skip the expert's column")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(0)
+    teams = teams_with_total(args.total, args.teams, rng)
+    print(f"{args.teams} teams of ~{args.total} total agents (task + expert relays), 256-px test distribution; "
+          f"precision {args.precision}, {args.threads} torch thread(s); {cpu_features()}")
+    for k, weights in enumerate(args.weights):
+        stages = bench_model(weights, args.precision, teams, expert=k == 0 and not args.no_expert)
+        print(f"\n{weights or 'shipped model'}")
+        print(f"{'stage':>16} {'median':>10} {'p90':>10}")
+        for name, t in stages.items():
+            print(f"{name:>16} {np.median(t) * 1e3:>7.1f} ms {np.percentile(t, 90) * 1e3:>7.1f} ms")
 
 if __name__ == "__main__":
     main()

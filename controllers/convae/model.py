@@ -3,7 +3,8 @@
 Paper topology (width 128): encoder 2 Conv2d 8×8 + 4 Conv2d 4×4, stride 2, padded,
 LeakyReLU(0.2); decoder 4 ConvTranspose2d 4×4 + 2 ConvTranspose2d 8×8, stride 2, ReLU
 between. Every layer halves or doubles the resolution, so any image whose side is a
-multiple of 64 runs through the same weights.
+multiple of 64 runs through the same weights. `ConvAEConfig.widths` / `kernels` give each
+level its own channels and kernel (the distilled student, `controllers.convae.distill`).
 
 `skip=True` adds U-Net style skip connections (encoder features *added* to the decoder
 features of the same resolution). They cost nothing in speed and let the decoder place
@@ -35,9 +36,38 @@ RETRAIN_HINT = "retrain with `python -m controllers.convae.train` (see assets/mo
 class ConvAEConfig:
     """Architecture of a ConvAE (stored with its weights)."""
 
-    width: int = 64  # channels of every hidden layer (the paper: 128)
+    width: int = 64  # channels of every hidden layer (the paper: 128), unless `widths` is set
     skip: bool = True  # U-Net style additive skips (the paper: False)
     coord: bool = False  # two coordinate input channels (CoordConv; the paper: False)
+    # Per encoder level (6 each; the decoder mirrors them). Empty: `width` everywhere and the
+    # paper's kernels (8, 8, 4, 4, 4, 4). A distilled student is narrow and small-kerneled at
+    # the high-resolution levels, where the paper's layers spend most of their multiply-adds.
+    widths: tuple[int, ...] = ()
+    kernels: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        # stored configs come back from torch.load / JSON with lists
+        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        object.__setattr__(self, "kernels", tuple(int(k) for k in self.kernels))
+        for name, v in (("widths", self.widths), ("kernels", self.kernels)):
+            if v and len(v) != LEVELS:
+                raise ValueError(f"ConvAEConfig.{name} needs {LEVELS} entries, got {len(v)}")
+        if any(k % 2 or k < 2 for k in self.kernels):
+            raise ValueError(f"ConvAEConfig.kernels must be even and >= 2 (stride-2 halving), got {self.kernels}")
+
+    @property
+    def level_widths(self) -> tuple[int, ...]:
+        """Channels after each encoder level, `(LEVELS,)`."""
+        return self.widths or (self.width,) * LEVELS
+
+    @property
+    def level_kernels(self) -> tuple[int, ...]:
+        """Kernel side of each encoder level (the decoder uses them in reverse)."""
+        return self.kernels or PAPER_KERNELS
+
+
+LEVELS = 6  # stride-2 levels: image sides are multiples of 2**6
+PAPER_KERNELS = (8, 8, 4, 4, 4, 4)
 
 
 class ConvAE(nn.Module):
@@ -46,10 +76,13 @@ class ConvAE(nn.Module):
     def __init__(self, cfg: ConvAEConfig = ConvAEConfig()) -> None:
         super().__init__()
         self.cfg = cfg
-        w = cfg.width
-        enc = [nn.Conv2d(3 if cfg.coord else 1, w, 8, 2, 3), nn.Conv2d(w, w, 8, 2, 3)] + [nn.Conv2d(w, w, 4, 2, 1) for _ in range(4)]
-        dec = [nn.ConvTranspose2d(w, w, 4, 2, 1) for _ in range(4)] + [
-            nn.ConvTranspose2d(w, w, 8, 2, 3), nn.ConvTranspose2d(w, 1, 8, 2, 3)]
+        widths, kernels = cfg.level_widths, cfg.level_kernels
+        enc_in = (3 if cfg.coord else 1,) + widths[:-1]
+        # kernel k, stride 2, padding (k - 2) / 2 halves (and transposed, doubles) any even side
+        enc = [nn.Conv2d(a, b, k, 2, (k - 2) // 2) for a, b, k in zip(enc_in, widths, kernels)]
+        dec_out = widths[::-1][1:] + (1,)
+        dec = [nn.ConvTranspose2d(a, b, k, 2, (k - 2) // 2)
+               for a, b, k in zip(widths[::-1], dec_out, kernels[::-1])]
         self.encoder = nn.ModuleList(enc)
         self.decoder = nn.ModuleList(dec)
         self.enc_act = nn.LeakyReLU(0.2)
