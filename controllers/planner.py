@@ -134,8 +134,7 @@ def _bf16_copy(model: ConvAE) -> ConvAE:
     """The net with bf16, channels-last weights, for inference.
 
     Autocast computes the same thing (the outputs agree bit for bit) but casts every weight
-    again on each call, because its cast cache lives only as long as one autocast block:
-    casting once here takes 128-px inference from 9.5 to 7.5 ms on one core (shipped weights).
+    again on each call, because its cast cache lives only as long as one autocast block.
     """
     import copy
 
@@ -148,11 +147,10 @@ def min_image_size(meta: dict) -> int:
 
     The net is fully convolutional but not size-invariant: its six stride-2 layers and zero
     padding make the output depend on where in the frame, and in how large a frame, a team
-    sits. Rendering a small team in a larger image than training used breaks it (measured on
-    150 validation teams: a model trained on 128-px images connects 19 % of them rendered at
-    256 px against 63 % at the smallest size that holds them). So a team is drawn in the
-    smallest image that holds it, and never smaller than the smallest training size: the
-    training size, or 128 px for runs trained in per-team frames (`size_buckets`).
+    sits, and rendering a small team in a larger image than training used breaks it. So a
+    team is drawn in the smallest image that holds it, and never smaller than the smallest
+    training size: the training size, or 128 px for runs trained in per-team frames
+    (`size_buckets`).
     """
     tc = meta.get("train_config", {})
     return 128 if tc.get("size_buckets") else int(tc.get("image_size", 128))
@@ -188,10 +186,8 @@ class ConvAEPlanner:
         closer together than the range needs and sub-metre placement errors still connect).
 
         Default: the margin stored with the weights (chosen on a validation set) for the raw CNN,
-        0 with `refine`, whose repair step supplies connectivity: on 300 validation teams the
-        refined plans then use +0.44 relays vs the expert instead of +0.81 (both 100 % connected,
-        median λ2 ratio 1.000 vs 0.9995), and the Fig. 8 patrol's min λ2 is 0.025 instead of 0.019.
-        Read at plan time, so toggling `refine` on a planner switches the default with it.
+        0 with `refine`, whose repair step supplies connectivity. Read at plan time, so toggling
+        `refine` on a planner switches the default with it.
         """
         if self._margin_db is not None:
             return self._margin_db
@@ -203,9 +199,8 @@ class ConvAEPlanner:
 
         Default: the adaptive count (admit dimmer peaks and more Lloyd centres until the team
         connects) for the raw CNN; the paper's peak count with `refine`, whose repair supplies
-        connectivity. On the Fig. 8 patrol (120 s, refined, shipped weights) the adaptive count's
-        lean, just-connected proposals left the team connected at 92.9 % of ticks (93.4 % with
-        `ascent="always"`), the peak count at 100 %. Read at plan time, like `margin_db`.
+        connectivity (the adaptive count's lean, just-connected proposals leave the refinement
+        less slack). Read at plan time, like `margin_db`.
         """
         return self._extract if self._extract is not None else ExtractConfig(connect=not self.refine)
 
@@ -267,10 +262,8 @@ class ConvAEPlanner:
         survivors climb λ2 (an ascent from a connected start stays connected). With
         `ascent="repair"` a proposal that was connected as it came is only pruned.
 
-        Pruning before the ascent rather than after (then ascending again) costs one ascent
-        instead of two: on the Fig. 8 patrol (600 s, 1,201 ticks) planning fell from 29.3 to
-        22.8 ms per tick and the minimum λ2 rose from 0.026 to 0.031, both 100% connected; on
-        300 validation teams both connect all and use the same relays (median λ2 ratio 0.9995).
+        Pruning comes before the ascent, not after it (then ascending again): one ascent instead
+        of two, for the same relays.
         """
         if len(q) + len(relays) < 2:
             return relays

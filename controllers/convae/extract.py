@@ -27,22 +27,7 @@
    leaves the highest λ2) with the adaptive count and up to `best_first_max` relays, else
    dimmest first.
 
-On 500 validation teams (stage-5 weights, `python -m controllers.convae.study score`): the
-adaptive count connects 98.8 % at 0 dBm where the peaks alone connect 84.2 %; the shrinking
-step takes the relays over the expert's from +0.32 to +0.12 at the same connectivity (+0.16
-with 2 tries per step instead of 6; the budget of 8 re-runs bounds the cost for large
-teams), best-first pruning to +0.10. With the shipped stage-6 weights: 87.4 % peaks alone,
-99.0 % adaptive, relays +0.085. Median raw plan at ~20 agents in all: 27 ms
-(`benchmarks/bench_planner.py`, 30 teams).
-
-Bridging, on the 2,000 quick test teams: with the stage-5 weights the counts left 47 teams
-disconnected, mostly 10+-relay chains needing 3-12 dBm; bridging connects 42 of them (the
-rest have a dark gap: no lit pixel brings the pieces closer) with 1.4 relays more than the
-expert each (starting from the dimmest threshold's centres instead of the peaks' connected
-23). With the stage-6 weights (`benchmarks/bench_bridging.py --data data/test256`): 98.5 %
-connected, 0.043 dBm, relays +0.092 without it; 99.9 %, 0.009 dBm, relays +0.104 with it.
-It is off by default because the relay count is one of the model study's bars (within ±0.1
-of the expert).
+What each step buys, measured: docs/DESIGN.md ("Reading relays off the image").
 """
 
 from __future__ import annotations
