@@ -28,7 +28,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from controllers.assignment import assign_relays
-from controllers.expert import mst_seed
+from controllers.expert import ExpertConfig, mst_seed, optimize
 from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, adjacency, algebraic_connectivity,
                        batch_algebraic_connectivity, check_positions, lambda2_of_adjacencies, mst_edges)
 
@@ -57,6 +57,7 @@ class HighLevelConfig:
     plan_dt: float = 0.5  # s of simulated time between planning ticks (2 Hz, paper §V-D)
     target_box: tuple[float, float, float, float] | None = None  # (xmin, xmax, ymin, ymax) m waypoints stay in
     keep_ratio: float = 0.95  # keep the previous targets while they give this share of the new plan's λ2 (0: off)
+    carry_iters: int = 20  # quasi-Newton steps that carry the previous targets to the new positions (0: as they were)
     pipelined: bool = False  # plan in a background thread, one tick behind (the tick waits: deterministic)
     # Points where relays will stop `(K, 2)` -> where they block nobody `(K, 2)` (the patrol's:
     # `sim.world.routes.off_street`); None: as planned.
@@ -126,8 +127,9 @@ def spare_posts(task_xy: np.ndarray, target_xy: np.ndarray, n_spare: int, channe
         lam = removal_lambda2(np.vstack([task_xy, target_xy]), len(task_xy) + np.arange(len(target_xy)), channel)
         critical = np.argsort(lam, kind="stable")[: int(np.sum(lam < floor))]
         n_shadow = min(len(critical), (n_spare + 1) // 2)
-        ring = np.arange(n_shadow)
-        angle = np.pi / 4 + 2.0 * np.pi * ring / max(n_shadow, 1)
+        # the side is the shadowed target's own (by its index), not its rank: ranks reorder from
+        # tick to tick and would swing a shadow post across its target
+        angle = np.pi / 4 + 2.0 * np.pi * critical[:n_shadow] / len(target_xy)
         posts += list(target_xy[critical[:n_shadow]] + radius * np.stack([np.cos(angle), np.sin(angle)], axis=1))
     team = np.vstack([task_xy, target_xy, *(p[None] for p in posts)]) if posts else np.vstack([task_xy, target_xy])
     while len(posts) < n_spare:
@@ -373,12 +375,27 @@ class HighLevelController:
         return self._finish(plan, task_xy, targets, target_relay, ms, relay_xy)
 
     def _keep_previous(self, task_xy: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """The previous (targets, target_relay) if they are still nearly as good as the new plan, else None."""
+        """The previous (targets, target_relay), carried along to the team `task_xy` `(N, 2)` by a short
+        λ2 ascent, if they are still nearly as good as the new plan, else None.
+
+        Why carried: consecutive plans of a moving team can differ by hundreds of metres (the
+        ConvAE's posts jump between equally good configurations), and relays that chase them
+        never arrive. Previous targets ascended for the new positions move continuously and
+        keep each relay's assignment, so the relays track one configuration until a new plan is
+        clearly better or the old one no longer connects.
+        """
         if self._prev is None or self.cfg.keep_ratio <= 0:
             return None
         prev_xy, prev_relay = self._prev
         if self.failed[prev_relay].any() or len(task_xy) + len(prev_xy) < 2 or len(task_xy) + len(targets) < 2:
             return None
+        planning = ChannelModel(self.planning_power_dbm)
+        if (len(prev_xy) and self.cfg.carry_iters > 0
+                and algebraic_connectivity(np.vstack([task_xy, prev_xy]), planning) > CONNECTED_TOL):
+            cfg = ExpertConfig(max_iters=self.cfg.carry_iters, polish_iters=0)
+            carried = optimize(task_xy, prev_xy, planning, cfg, "gradient").relay_xy
+            # λ2 rewards stacking relays (two at one spot double a link's rate): keep them apart
+            prev_xy = self._clear(separate(carried, np.zeros((0, 2)), 2.0 * self.cfg.min_sep_m))
         lam_old = algebraic_connectivity(np.vstack([task_xy, prev_xy]), self._channel)
         lam_new = algebraic_connectivity(np.vstack([task_xy, targets]), self._channel)
         if lam_old > CONNECTED_TOL and lam_old >= self.cfg.keep_ratio * lam_new:

@@ -144,6 +144,48 @@ def test_failure_caps_the_plan_and_records_the_shortfall() -> None:
     assert any("needs 3 relays, 2 available" in e for e in res.events)
 
 
+class _Rotating:
+    """The expert's plan for a triangle team, turned a third of a turn more at every call: each
+    plan is as good as the last (the team is symmetric), but the posts jump by tens of metres."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def plan_detailed(self, task_xy, power_dbm=0.0, max_relays=None):
+        from controllers.expert import optimize
+
+        relays = optimize(task_xy, channel=ChannelModel(power_dbm), method="gradient").relay_xy
+        c = task_xy.mean(axis=0)
+        a = 2 * np.pi / 3 * self.calls
+        self.calls += 1
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        return SimpleNamespace(relay_xy=((relays - c) @ rot.T + c)[:max_relays], relays_needed=len(relays),
+                               input_image=None, output_image=None)
+
+
+@pytest.mark.parametrize("carry", [20, 0])
+def test_previous_targets_are_carried_along_instead_of_chasing_jumping_plans(carry: int) -> None:
+    """A drifting team whose planner's equally good plans jump: carried targets move a few metres
+    per tick; without the carry the raw previous targets fall behind and the posts jump."""
+    angles = np.pi / 2 + 2 * np.pi / 3 * np.arange(3)
+    tri = 45.0 * np.stack([np.cos(angles), np.sin(angles)], axis=1)  # (3, 2), relays needed at 0 dBm
+    hl = HighLevelController(_Rotating(), 4, HighLevelConfig(power_dbm=0.0, plan_margin_db=0.0,
+                                                              carry_iters=carry))
+    _, relay_xy = hl.start(tri)
+    moves = []
+    for k in range(1, 9):
+        task = tri + np.array([2.0 * k, 0.0])  # 4 m/s for 0.5 s
+        before = hl.goal_xy.copy()
+        res = hl.tick(0.5 * k, task, relay_xy)
+        relay_xy = hl.goal_xy.copy()  # the relays arrive
+        moves.append(np.linalg.norm(hl.goal_xy[res.target_relay] - before[res.target_relay], axis=1).max())
+        assert algebraic_connectivity(np.vstack([task, res.target_xy]), ChannelModel(0.0)) > CONNECTED_TOL
+    if carry:
+        assert max(moves) < 6.0, moves
+    else:
+        assert max(moves) > 20.0, moves  # the behaviour the carry removes
+
+
 def test_a_relay_the_plan_drops_stays_in_the_network_as_a_spare() -> None:
     """No relay is released out of the team: one the new plan leaves out becomes a spare, still
     active, waiting at a post that backs the new plan (the motion layer lets it leave only while
