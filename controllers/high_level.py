@@ -203,6 +203,8 @@ class HighLevelController:
         self._check_next = False  # the plan in flight decides it
         self._events: list[str] = []  # for the next TickResult
         self._next_for = np.zeros((0, 2))  # (N, 2) task positions the plan in flight is for
+        # pipelined: (for (N, 2), previous targets (K, 2), future of them carried there)
+        self._carry_next: tuple[np.ndarray, np.ndarray, Future] | None = None
         self.seed_fallbacks = 0  # plans replaced by the MST seed because they did not connect
 
     @property
@@ -360,6 +362,7 @@ class HighLevelController:
         res = self._finish(plan, task_xy, targets, target_relay, ms)
         if self._pool is not None:
             self._plan_ahead(0.0, task_xy)
+            self._carry_ahead()
         return res, self.goal_xy.copy()
 
     def tick(self, t: float, task_xy: np.ndarray, relay_xy: np.ndarray) -> TickResult:
@@ -372,7 +375,31 @@ class HighLevelController:
             targets, target_relay = kept
         else:
             target_relay = assign_relays(relay_xy, self.available, targets)
-        return self._finish(plan, task_xy, targets, target_relay, ms, relay_xy)
+        res = self._finish(plan, task_xy, targets, target_relay, ms, relay_xy)
+        self._carry_ahead()
+        return res
+
+    def _carry(self, prev_xy: np.ndarray, task_xy: np.ndarray, power_dbm: float) -> np.ndarray:
+        """Targets `prev_xy` `(K, 2)` after `carry_iters` quasi-Newton steps of λ2 for the task robots
+        at `task_xy` `(N, 2)` (at `power_dbm`), kept apart and clear; as they were where they do not
+        connect that team (a link past d_c carries no gradient)."""
+        planning = ChannelModel(power_dbm)
+        if (not len(prev_xy) or self.cfg.carry_iters <= 0 or len(task_xy) + len(prev_xy) < 2
+                or algebraic_connectivity(np.vstack([task_xy, prev_xy]), planning) <= CONNECTED_TOL):
+            return prev_xy
+        cfg = ExpertConfig(max_iters=self.cfg.carry_iters, polish_iters=0)
+        carried = optimize(task_xy, prev_xy, planning, cfg, "gradient").relay_xy
+        # λ2 rewards stacking relays (two at one spot double a link's rate): keep them apart
+        return self._clear(separate(carried, np.zeros((0, 2)), 2.0 * self.cfg.min_sep_m))
+
+    def _carry_ahead(self) -> None:
+        """Pipelined: carry this tick's targets to the positions the plan in flight is for, in the
+        planning thread, so that the next tick finds both ready."""
+        if self._pool is None or self._prev is None or self.cfg.carry_iters <= 0:
+            return
+        prev_xy, for_xy = self._prev[0].copy(), self._next_for.copy()
+        self._carry_next = (for_xy, prev_xy, self._pool.submit(self._carry, prev_xy, for_xy,
+                                                               self.planning_power_dbm))
 
     def _keep_previous(self, task_xy: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The previous (targets, target_relay), carried along to the team `task_xy` `(N, 2)` by a short
@@ -389,13 +416,11 @@ class HighLevelController:
         prev_xy, prev_relay = self._prev
         if self.failed[prev_relay].any() or len(task_xy) + len(prev_xy) < 2 or len(task_xy) + len(targets) < 2:
             return None
-        planning = ChannelModel(self.planning_power_dbm)
-        if (len(prev_xy) and self.cfg.carry_iters > 0
-                and algebraic_connectivity(np.vstack([task_xy, prev_xy]), planning) > CONNECTED_TOL):
-            cfg = ExpertConfig(max_iters=self.cfg.carry_iters, polish_iters=0)
-            carried = optimize(task_xy, prev_xy, planning, cfg, "gradient").relay_xy
-            # λ2 rewards stacking relays (two at one spot double a link's rate): keep them apart
-            prev_xy = self._clear(separate(carried, np.zeros((0, 2)), 2.0 * self.cfg.min_sep_m))
+        pending, self._carry_next = self._carry_next, None
+        if (pending is not None and np.array_equal(pending[0], task_xy) and np.array_equal(pending[1], prev_xy)):
+            prev_xy = pending[2].result()  # carried in the planning thread while the physics ran
+        else:
+            prev_xy = self._carry(prev_xy, task_xy, self.planning_power_dbm)
         lam_old = algebraic_connectivity(np.vstack([task_xy, prev_xy]), self._channel)
         lam_new = algebraic_connectivity(np.vstack([task_xy, targets]), self._channel)
         if lam_old > CONNECTED_TOL and lam_old >= self.cfg.keep_ratio * lam_new:
