@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
+import os
 import math
 import signal
 import sys
@@ -45,7 +47,7 @@ from sim.recorders import open_recorders
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, laplacian, mst_relays
 from sim.world.routes import PATROL_SPEED, RouteProgress, RouteSet, due_positions, off_street, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, ROBOT_XML, SceneConfig, World, build_world
-from sim.version import add_version_flag
+from sim.version import VERSION, add_version_flag
 
 
 MAX_EVENT_LINES = 12
@@ -627,8 +629,21 @@ def build_parser() -> argparse.ArgumentParser:
                         "(moments where the task team's MST needs more relays than work are reported, not failed)")
     p.add_argument("--fail-relay", type=_failure, action="append", default=[], metavar="ID@T",
                    help="relay ID stops working at T seconds (repeatable)")
+    p.add_argument("--summary-json", type=Path, default=None, metavar="PATH",
+                   help="also write the summary (connectivity, min λ2, relays, task delay, events, real-time "
+                        "factor, recordings) as JSON to PATH, for CI and scripts")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
+
+
+def _summary_json_path(argv: Sequence[str] | None) -> Path | None:
+    """`--summary-json PATH`, checked writable before the run (InputError otherwise)."""
+    path = build_parser().parse_args(argv).summary_json
+    if path is None:
+        return None
+    if path.is_dir() or not path.parent.is_dir() or not os.access(path.parent, os.W_OK):
+        raise InputError(f"--summary-json {path}: not a writable file path (its folder must exist)")
+    return path
 
 
 def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
@@ -744,6 +759,45 @@ def _one_line(exc: BaseException) -> str:
     return text if getattr(exc, "strerror", None) is None or exc.strerror in text else f"{text}: {exc.strerror}"
 
 
+def summary_record(res: PatrolResult) -> dict:
+    """The summary as plain JSON types (`--summary-json`): what CI and scripts check."""
+    cfg = res.config
+    lam = res.ctrl_lambda2[res.ctrl_feasible]
+    return {
+        "version": VERSION,
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in (
+            ("n_task", cfg.n_task), ("n_relay", cfg.n_relay), ("power_dbm", cfg.power_dbm), ("duration_s", cfg.duration),
+            ("seed", cfg.seed), ("planner", cfg.planner), ("raw", cfg.raw), ("weights", cfg.weights),
+            ("failures", [list(f) for f in cfg.failures]), ("plan_margin_db", cfg.plan_margin_db),
+            ("plan_lead_s", cfg.plan_lead_s), ("max_wait_s", cfg.motion.max_lag_s), ("filter", cfg.motion.enabled),
+            ("precision", cfg.precision), ("name", cfg.run_name()))},
+        "simulated_s": res.sim_time, "interrupted": res.interrupted or None,
+        "control_steps": int(len(res.ctrl_times)), "feasible_steps": int(res.ctrl_feasible.sum()),
+        "connected_share_feasible": res.feasible_connected_share, "infeasible_share": res.infeasible_share,
+        "always_connected": res.always_connected, "first_break_s": float(res.breaks[0]) if len(res.breaks) else None,
+        "min_lambda2_feasible": float(lam.min()) if len(lam) else None,
+        "planning_ticks": int(len(res.lambda2)), "connected_share_ticks": res.connected_share,
+        "relays_in_use": ({"min": int(res.relays_in_use.min()), "max": int(res.relays_in_use.max()),
+                           "mean": float(res.relays_in_use.mean())} if len(res.relays_in_use)
+                          else {"min": 0, "max": 0, "mean": 0.0}),
+        "relay_km": res.relay_distance / 1e3,
+        "task_delay_s": {"max": res.max_task_lag, "end": float(np.max(res.final_task_lag, initial=0.0))},
+        "real_time_factor": res.real_time_factor, "wall_s": res.wall,
+        "timing_s": {k: getattr(res.timing, k) for k in ("physics", "control", "planning", "recording", "setup")},
+        "robot_contacts": int(res.robot_contacts), "building_contacts": int(res.building_contacts),
+        "mujoco_warnings": int(np.sum(res.warnings)), "min_upright": res.min_upright,
+        "events": [{"t": t, "text": e} for t, e in res.events],
+        "recordings": {k: str(v) for k, v in res.paths.items()},
+    }
+
+
+def write_summary_json(res: PatrolResult, path: Path) -> None:
+    """Write `summary_record(res)` to `path` atomically (a temporary file, then rename)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(summary_record(res), indent=2))
+    tmp.replace(path)
+
+
 def _sigterm(signum: int, frame: object) -> None:
     raise KeyboardInterrupt("SIGTERM")
 
@@ -752,8 +806,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 1 not connected or a write failed, 2 bad input,
     130 / 143 stopped by SIGINT / SIGTERM after finishing the recordings)."""
     old = signal.signal(signal.SIGTERM, _sigterm)
+    summary_json = None
     try:
         cfg = config_from_args(argv)
+        summary_json = _summary_json_path(argv)
         res = run_patrol(cfg)
     except InputError as exc:
         print(f"sim.patrol: error: {exc}", file=sys.stderr)
@@ -767,6 +823,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         signal.signal(signal.SIGTERM, old)
     print(summary(res))
+    if summary_json is not None:
+        try:
+            write_summary_json(res, summary_json)
+            print(f"summary: {summary_json}")
+        except OSError as exc:
+            print(f"sim.patrol: error: cannot write --summary-json {summary_json}: {exc.strerror or exc}",
+                  file=sys.stderr)
+            return 1
     if res.interrupted:
         print(f"sim.patrol: interrupted by {res.interrupted} at t = {res.sim_time:.1f} s of {cfg.duration:g} s; "
               f"the recordings are complete up to there", file=sys.stderr)

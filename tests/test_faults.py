@@ -411,3 +411,16 @@ def test_recover_names_what_it_cannot_read(tmp_path: Path, name: str) -> None:
 
 def test_check_positions_accepts_an_empty_list() -> None:
     assert check_positions([]).shape == (0, 2)
+
+
+def test_summary_json_is_written_for_scripts(tmp_path: Path) -> None:
+    import json
+
+    proc = run(*SHORT, "--out", str(tmp_path), "--summary-json", str(tmp_path / "s.json"))
+    assert proc.returncode == 0, proc.stderr
+    rec = json.loads((tmp_path / "s.json").read_text())
+    assert rec["always_connected"] is True and rec["connected_share_feasible"] == 1.0
+    assert rec["control_steps"] == 21 and rec["config"]["planner"] == "expert"
+    assert set(rec["recordings"]) == {"rrd", "mcap"} and rec["real_time_factor"] > 0
+    one_line_error(run(*SHORT, "--out", str(tmp_path), "--overwrite", "--summary-json", str(tmp_path / "no" / "s.json")),
+                   2, "--summary-json")
