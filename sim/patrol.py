@@ -408,6 +408,39 @@ class _PatrolLoop:
             max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag())
 
 
+def run_metadata(cfg: PatrolConfig) -> dict[str, str]:
+    """What a recording records about its run: every setting, the code version and the model's checksum."""
+    meta = {f.name: repr(getattr(cfg, f.name)) for f in fields(cfg) if f.name not in ("progress",)}
+    meta.update(name=cfg.run_name(), relaynet_version=VERSION, git_commit=_git_commit())
+    if cfg.planner == "convae":
+        from controllers.planner import DEFAULT_WEIGHTS
+
+        weights = Path(cfg.weights) if cfg.weights is not None else DEFAULT_WEIGHTS
+        try:
+            meta["model_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()
+            meta["model_file"] = weights.name
+        except OSError:
+            meta["model_sha256"] = "unreadable"
+    return meta
+
+
+def _git_commit() -> str:
+    """The checkout's commit (with "+dirty" when files changed), or "" outside a git checkout."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=5)
+        if head.returncode != 0:
+            return ""
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return head.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.TimeoutExpired):
+        return ""
+
+
 def check_plan_limits(routes: RouteSet, cfg: PatrolConfig) -> None:
     """InputError, before anything runs, when the routes at this power could ask a plan past the
     planners' size limits (`controllers.limits`): the ConvAE's image for a team as wide as the
@@ -466,7 +499,7 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
     progress = _progress(cfg)
     try:
         rec = open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=cfg.n_task,
-                             n_relay=cfg.n_relay, overwrite=cfg.overwrite)
+                             n_relay=cfg.n_relay, overwrite=cfg.overwrite, metadata=run_metadata(cfg))
     except (OSError, ValueError) as exc:
         raise InputError(str(exc)) from None
     with rec:

@@ -424,3 +424,21 @@ def test_summary_json_is_written_for_scripts(tmp_path: Path) -> None:
     assert set(rec["recordings"]) == {"rrd", "mcap"} and rec["real_time_factor"] > 0
     one_line_error(run(*SHORT, "--out", str(tmp_path), "--overwrite", "--summary-json", str(tmp_path / "no" / "s.json")),
                    2, "--summary-json")
+
+
+def test_mcap_says_what_run_it_is(tmp_path: Path) -> None:
+    """The MCAP carries the run's settings, version and commit in a metadata record, and every
+    channel numbers its messages 1, 2, 3, ..."""
+    from mcap.reader import make_reader
+
+    assert run(*SHORT, "--out", str(tmp_path), "--name", "m", "--relays", "4").returncode == 0
+    with open(tmp_path / "m.mcap", "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["relaynet.run"]
+        seqs: dict[str, list[int]] = {}
+        for _, ch, msg in reader.iter_messages():
+            seqs.setdefault(ch.topic, []).append(msg.sequence)
+    assert meta["n_relay"] == "4" and meta["planner"] == "'expert'" and meta["name"] == "m"
+    assert meta["relaynet_version"] and "duration" in meta
+    for topic, seq in seqs.items():
+        assert seq == list(range(1, len(seq) + 1)), topic

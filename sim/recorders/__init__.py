@@ -162,12 +162,14 @@ def open_recorders(
     flush_sim_s: float = 5.0,
     flush_wall_s: float = 1.0,
     overwrite: bool = False,
+    metadata: dict[str, str] | None = None,
 ) -> Recorders:
     """Open `<out_dir>/<name>.rrd` and/or `<out_dir>/<name>.mcap`; use as a context manager.
 
     Existing recordings of that name are replaced only with `overwrite`; a run holding the
     name's lock (`RunLock`) makes a second one fail; every output is checked before any is
-    created.
+    created. `metadata` (the run's settings) goes into the MCAP's metadata record and the
+    rerun recording's properties.
 
     n_task and n_relay are the team sizes the patrol starts with (checked, and used for
     nothing else: the recorders follow whatever sizes the frames carry).
@@ -191,14 +193,16 @@ def open_recorders(
 
             paths["rrd"] = folder / f"{name}.rrd"
             recorders["rrd"] = RerunRecorder(
-                paths["rrd"], buildings=buildings, flush_sim_s=flush_sim_s, flush_wall_s=flush_wall_s
+                paths["rrd"], buildings=buildings, flush_sim_s=flush_sim_s, flush_wall_s=flush_wall_s,
+                metadata=metadata,
             )
         if mcap:
             from sim.recorders.mcap_recorder import McapRecorder
 
             paths["mcap"] = folder / f"{name}.mcap"
             recorders["mcap"] = McapRecorder(
-                paths["mcap"], buildings=buildings, flush_sim_s=flush_sim_s, flush_wall_s=flush_wall_s
+                paths["mcap"], buildings=buildings, flush_sim_s=flush_sim_s, flush_wall_s=flush_wall_s,
+                metadata=metadata,
             )
     except BaseException:
         Recorders(recorders, paths, lock).close()

@@ -250,6 +250,7 @@ class McapRecorder:
         flush_sim_s: float = 5.0,
         flush_wall_s: float = 1.0,
         image_max_px: int | None = pal.IMAGE_MAX_PX,
+        metadata: dict[str, str] | None = None,
     ) -> None:
         self.path = Path(path)
         self._image_max_px = image_max_px
@@ -261,7 +262,10 @@ class McapRecorder:
             raise OSError(f"cannot write MCAP recording {self.path}: {exc.strerror or exc}") from None
         self._writer = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="relaynet")
+        if metadata:  # the run's settings, code version, model checksum: the file explains itself
+            self._writer.add_metadata("relaynet.run", {str(k): str(v) for k, v in metadata.items()})
         self._channels: dict[str, int] = {}
+        self._sequence: dict[str, int] = {}  # per channel: 1, 2, 3, ... (Foxglove shows gaps and order)
         self._register_channels()
         self._closed = False
         self._chunk_t0: float | None = None
@@ -301,7 +305,9 @@ class McapRecorder:
 
     def _write(self, topic: str, t: float, data: bytes) -> None:
         ns = _ns(t)
-        self._writer.add_message(self._channels[topic], log_time=ns, data=data, publish_time=ns)
+        seq = self._sequence.get(topic, 0) + 1
+        self._sequence[topic] = seq
+        self._writer.add_message(self._channels[topic], log_time=ns, data=data, publish_time=ns, sequence=seq)
 
     # ---- content --------------------------------------------------------------------
 

@@ -196,6 +196,7 @@ class RerunRecorder:
         recording_id: str | None = None,
         image_max_px: int | None = pal.IMAGE_MAX_PX,
         compact: bool = True,
+        metadata: dict[str, str] | None = None,
     ) -> None:
         self.path = Path(path)
         self._compact = compact
@@ -211,6 +212,9 @@ class RerunRecorder:
             self._rec.save(self.path, default_blueprint=make_blueprint(buildings))
         except RuntimeError as exc:  # rerun reports an unwritable path as RuntimeError
             raise OSError(f"cannot write rerun recording {self.path}: {str(exc).split(',')[0]}") from None
+        if metadata:  # the viewer shows these as the recording's properties
+            self._rec.send_recording_name(str(metadata.get("name", self.path.stem)))
+            self._rec.send_property("run", rr.AnyValues(**{str(k): str(v) for k, v in metadata.items()}))
         self._poses = _PoseBuffer()
         self._plans = _PlanBuffer()
         self._buffer_t0: float | None = None  # sim time of the oldest buffered row
