@@ -172,10 +172,11 @@ def _raise_stop(signum: int, frame: object) -> None:
 
 def distill(run: Path, cfg: DistillConfig, teacher_path: Path, resume: bool = False,
             export: Path | None = None, max_minutes: float | None = None, progress: bool = True,
-            threads: int | None = 1) -> Path | None:
+            threads: int | None = 1, init: Path | None = None) -> Path | None:
     """Train (or continue) a student in `run`; returns its model file, or None when stopped early.
 
-    `max_minutes` ends this session (resumably) before the budget is spent."""
+    `max_minutes` ends this session (resumably) before the budget is spent; `init` starts from a
+    model file's weights and architecture (a further stage, e.g. on larger teams)."""
     if threads:
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
@@ -192,7 +193,12 @@ def distill(run: Path, cfg: DistillConfig, teacher_path: Path, resume: bool = Fa
         state = _State(**ck["state"])
     teacher = Teacher(teacher_path)
     torch.manual_seed(cfg.seed + state.step)
+    start, start_meta = load_model(init) if init is not None and ck is None else (None, {})
+    if start is not None:
+        cfg = DistillConfig(**{**asdict(cfg), "widths": start.cfg.level_widths, "kernels": start.cfg.level_kernels})
     model = ConvAE(ConvAEConfig(widths=cfg.widths, kernels=cfg.kernels))
+    if start is not None:
+        model.load_state_dict(start.state_dict())
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     if ck is not None:
         model.load_state_dict(ck["model"])
@@ -260,6 +266,9 @@ def distill(run: Path, cfg: DistillConfig, teacher_path: Path, resume: bool = Fa
     meta = {
         "train_config": {"size_buckets": True, "image_size": cfg.max_image},  # planner frames
         "distilled_from": {"file": teacher.path.name, "sha256": teacher.sha256},
+        # the parent's own record, nested (a clone has no runs/ folder to read it from)
+        "init_from": ({"path": str(init), **{k: v for k, v in start_meta.items() if k != "history"}}
+                      if init is not None else None),
         "margin_db": float(teacher.planner.meta.get("margin_db", 0.0)),
         "distill_config": asdict(cfg),
         "samples_seen": state.samples,
@@ -287,6 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--run", type=Path, required=True, help="run folder: last.pt checkpoint and the final model.pt")
     ap.add_argument("--teacher", type=Path, default=DEFAULT_WEIGHTS, help="teacher weights (default: the shipped model)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --run from its checkpoint")
+    ap.add_argument("--init", type=Path, default=None, help="start from this model file's weights and architecture")
     ap.add_argument("--export", type=Path, default=None, help="also write the final model here")
     ap.add_argument("--budget-minutes", type=float, default=d.budget_minutes,
                     help=f"wall-time budget the schedule runs over (default {d.budget_minutes:g})")
@@ -323,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
                             budget_minutes=args.budget_minutes, seed=args.seed, bf16=args.bf16)
         ConvAEConfig(widths=cfg.widths, kernels=cfg.kernels)  # validates the architecture
         distill(args.run, cfg, args.teacher, resume=args.resume, export=args.export,
-                max_minutes=args.max_minutes, progress=not args.no_progress, threads=args.threads)
+                max_minutes=args.max_minutes, progress=not args.no_progress, threads=args.threads, init=args.init)
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
