@@ -16,14 +16,16 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 import assets
+
+if TYPE_CHECKING:  # torch loads only with the ConvAE: the expert planner does not pay for it
+    from controllers.convae.model import ConvAE
 from controllers.convae.extract import ExtractConfig, extract_relays, prune
 from controllers.convae.images import render, size_for_extent
-from controllers.convae.model import ConvAE, cpu_has_bf16, load_model
 from controllers.expert import DisconnectedPlanWarning, ExpertConfig, mst_seed, optimize
 from controllers.limits import check_image_size, check_team_size
 from sim.radio import ChannelModel, algebraic_connectivity, check_positions, check_power, connected, mst_edges
@@ -130,13 +132,15 @@ def _finish(task_xy: np.ndarray, relay_xy: np.ndarray, needed: int, channel: Cha
     return Plan(relay_xy, needed, inp, out, lam, len(team) >= 2 and connected(team, channel))
 
 
-def _bf16_copy(model: ConvAE) -> ConvAE:
+def _bf16_copy(model: "ConvAE") -> "ConvAE":
     """The net with bf16, channels-last weights, for inference.
 
     Autocast computes the same thing (the outputs agree bit for bit) but casts every weight
     again on each call, because its cast cache lives only as long as one autocast block.
     """
     import copy
+
+    import torch
 
     net = copy.deepcopy(model).to(dtype=torch.bfloat16, memory_format=torch.channels_last)
     return net.requires_grad_(False).eval()
@@ -159,7 +163,7 @@ def min_image_size(meta: dict) -> int:
 class ConvAEPlanner:
     """The ConvAE pipeline: render, infer, extract (paper §III), optionally refine."""
 
-    def __init__(self, model: ConvAE, meta: dict | None = None, refine: bool = False,
+    def __init__(self, model: "ConvAE", meta: dict | None = None, refine: bool = False,
                  extract: ExtractConfig | None = None, refine_iters: int = 30,
                  margin_db: float | None = None, precision: str = "auto", ascent: str = "always") -> None:
         if precision not in ("auto", "fp32", "bf16"):
@@ -167,6 +171,8 @@ class ConvAEPlanner:
         if ascent not in ("always", "repair"):
             raise ValueError(f"ascent must be 'always' or 'repair', got {ascent!r}")
         # bf16 with channels_last runs ~3x faster where the CPU has bf16 units (AMX / AVX512-BF16)
+        from controllers.convae.model import cpu_has_bf16
+
         self.bf16 = precision == "bf16" or (precision == "auto" and cpu_has_bf16())
         self.model = model.eval()
         self._net = _bf16_copy(model) if self.bf16 else self.model
@@ -211,17 +217,21 @@ class ConvAEPlanner:
     @classmethod
     def load(cls, path: Path | str | None = None, refine: bool = False, **kwargs) -> "ConvAEPlanner":
         """Load weights (default: the shipped `assets/models/convae.pt`)."""
+        from controllers.convae.model import load_model  # torch: loaded by the ConvAE alone
+
         model, meta = load_model(Path(path) if path is not None else DEFAULT_WEIGHTS)
         return cls(model, meta, refine=refine, **kwargs)
 
-    @torch.inference_mode()
     def infer(self, images: np.ndarray) -> np.ndarray:
         """Batch of task images `(B, S, S)` -> relay images `(B, S, S)`."""
+        import torch  # loaded once: this planner's weights already needed it
+
         x = torch.from_numpy(np.ascontiguousarray(images, np.float32))[:, None]
-        if not self.bf16:
-            return self._net(x)[:, 0].clamp_(0.0, 1.0).numpy()
-        y = self._net(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last))
-        return y[:, 0].float().clamp_(0.0, 1.0).numpy()
+        with torch.inference_mode():
+            if not self.bf16:
+                return self._net(x)[:, 0].clamp_(0.0, 1.0).numpy()
+            y = self._net(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last))
+            return y[:, 0].float().clamp_(0.0, 1.0).numpy()
 
     def plan(self, task_xy: np.ndarray, power_dbm: float = 0.0) -> np.ndarray:
         return self.plan_detailed(task_xy, power_dbm).relay_xy

@@ -442,3 +442,10 @@ def test_mcap_says_what_run_it_is(tmp_path: Path) -> None:
     assert meta["relaynet_version"] and "duration" in meta
     for topic, seq in seqs.items():
         assert seq == list(range(1, len(seq) + 1)), topic
+
+
+def test_the_expert_planner_does_not_load_torch() -> None:
+    code = ("import sys, numpy as np; from controllers.planner import ExpertPlanner; import sim.patrol; "
+            "ExpertPlanner().plan(np.array([[0.0, 0.0], [100.0, 0.0]])); print('torch' in sys.modules)")
+    proc = run("-c", code)
+    assert proc.returncode == 0 and proc.stdout.strip() == "False", proc.stderr
