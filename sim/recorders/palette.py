@@ -20,8 +20,11 @@ HEADING_RGBA = (250, 250, 250, 255)
 BUILDING_RGBA = (168, 160, 148, 150)  # translucent: robots behind buildings stay visible
 GROUND_RGBA = (52, 55, 60, 255)  # asphalt: everything that is not a building is street
 
-# Link rate colormap anchors, rate 0 -> 1: red, amber, yellow-green, green.
-_RATE_STOPS = np.array([0.0, 0.35, 0.7, 1.0])
+# Link rate colormap anchors: red at 0, amber at 0.1, yellow-green at 0.3, green from 0.6. The
+# radio gives rate 1 only within ~5 % of the range, and a patrol's links mostly carry 0.1-0.6,
+# which an even 0-1 scale drew all red and orange.
+_RATE_STOPS = np.array([0.0, 0.1, 0.3, 0.6])
+RATE_KEY = "links by rate: red 0, amber 0.1, yellow-green 0.3, green ≥ 0.6"
 _RATE_RGB = np.array([[220, 40, 40], [245, 170, 30], [200, 230, 60], [40, 200, 90]], dtype=float)
 
 LAMBDA2_THRESHOLD = 5e-4  # the team counts as connected when λ2 exceeds this

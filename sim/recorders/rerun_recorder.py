@@ -143,7 +143,7 @@ def make_blueprint(buildings: Buildings | None, images: bool = True) -> rrb.Blue
         eye_up=[0.0, 0.0, 1.0],
     )
     city = rrb.Spatial3DView(
-        name="city: task robots magenta, relays blue (grey: failed), links red→green by rate",
+        name=f"city: task robots magenta, relays blue (grey: failed), targets white; {pal.RATE_KEY}",
         origin="/world",
         eye_controls=eye,
         background=rrb.Background(color=[24, 26, 30]),
