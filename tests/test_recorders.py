@@ -400,3 +400,23 @@ def test_truncated_mcap_recovers_every_completed_chunk(recorded: dict, tmp_path:
         s = readback.mcap_summary(torn)
         assert not s["complete"]
         assert s["messages"] == sum(per_chunk[:k])
+
+
+def test_mcap_frame_tree_places_every_robot(recorded: dict) -> None:
+    """`/tf` (foxglove.FrameTransforms) at every pose sample: world -> task_i / relay_j at the robot's
+    position and heading, so a 3D panel can follow a robot."""
+    poses = recorded["poses"]
+    with open(recorded["paths"]["mcap"], "rb") as f:
+        msgs = [dec for _, _, _, dec in make_reader(f, decoder_factories=[DecoderFactory()])
+                .iter_decoded_messages(topics=["/tf"])]
+    assert len(msgs) == len(poses)
+    for frame, msg in zip(poses[::50], msgs[::50]):
+        xy = np.vstack([frame.task_xy, frame.relay_xy])
+        yaw = np.concatenate([frame.task_yaw, frame.relay_yaw])
+        assert [t.child_frame_id for t in msg.transforms] == (
+            [f"task_{i}" for i in range(len(frame.task_xy))] + [f"relay_{j}" for j in range(len(frame.relay_xy))])
+        assert all(t.parent_frame_id == "world" for t in msg.transforms)
+        got = np.array([[t.translation.x, t.translation.y] for t in msg.transforms])
+        np.testing.assert_allclose(got, xy, atol=1e-9)
+        q = np.array([[t.rotation.z, t.rotation.w] for t in msg.transforms])
+        np.testing.assert_allclose(2 * np.arctan2(q[:, 0], q[:, 1]), np.angle(np.exp(1j * yaw)), atol=1e-9)

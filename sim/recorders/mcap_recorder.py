@@ -36,6 +36,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
@@ -62,6 +63,7 @@ T_POSES = "/team/poses"
 T_IMG_IN = "/planner/input_image"
 T_IMG_OUT = "/planner/output_image"
 T_EVENTS = "/events"
+T_TF = "/tf"  # foxglove.FrameTransforms: world -> task_<i> / relay_<j> at every pose sample
 FRAME = "world"
 
 _XY_LIST = {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}
@@ -238,6 +240,22 @@ class _RobotsTemplate:
         return self.buf.tobytes()
 
 
+def robot_transforms(f: PoseFrame) -> bytes:
+    """foxglove.FrameTransforms, parent `world`, child `task_<i>` / `relay_<j>` for every robot: the
+    frame tree a 3D panel needs to follow one robot or draw in its frame."""
+    msg = FrameTransforms()
+    xy = np.vstack([f.task_xy, f.relay_xy])  # (R, 2)
+    quat = pal.yaw_quat_xyzw(np.concatenate([f.task_yaw, f.relay_yaw]))  # (R, 4)
+    names = [f"task_{i}" for i in range(len(f.task_xy))] + [f"relay_{j}" for j in range(len(f.relay_xy))]
+    ns = _ns(f.t)
+    for k, child in enumerate(names):
+        tf = msg.transforms.add(parent_frame_id=FRAME, child_frame_id=child)
+        tf.timestamp.FromNanoseconds(ns)
+        tf.translation.x, tf.translation.y, tf.translation.z = float(xy[k, 0]), float(xy[k, 1]), 0.0
+        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in quat[k])
+    return msg.SerializeToString()
+
+
 class McapRecorder:
     """Writes a patrol to `path` (.mcap). Call `close()` (or use `with`) to write the summary."""
 
@@ -291,6 +309,7 @@ class McapRecorder:
         proto = {
             T_BUILDINGS: SceneUpdate, T_ROBOTS: SceneUpdate, T_ROBOT_POINTS: PointCloud, T_LINKS: SceneUpdate,
             T_METRICS: TeamMetrics, T_IMG_IN: RawImage, T_IMG_OUT: RawImage, T_EVENTS: Log,
+            T_TF: FrameTransforms,
         }  # fmt: skip
         schema_ids: dict[str, int] = {}
         for topic, cls in proto.items():
@@ -342,6 +361,7 @@ class McapRecorder:
             r = self._robots = _RobotsTemplate(n, m, self._marker, frame.relay_active)
         self._write(T_ROBOTS, frame.t, r.fill(frame))
         self._write(T_ROBOT_POINTS, frame.t, self._robot_points(frame))
+        self._write(T_TF, frame.t, robot_transforms(frame))
         if np.isfinite(frame.lambda2):
             self._write(T_POSES, frame.t, json.dumps(team_poses(frame), separators=(",", ":")).encode())
         self._maybe_flush(frame.t)
