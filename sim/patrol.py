@@ -79,6 +79,7 @@ class PatrolConfig:
     out_dir: Path = Path("recordings")
     name: str | None = None  # recording base name; default from the settings
     overwrite: bool = False  # replace existing recordings of the same name
+    live_url: str | None = None  # also stream the rerun recording to this viewer / proxy URL
     assert_connected: bool = False
     failures: tuple[tuple[int, float], ...] = ()  # (relay id, time s)
     sim_dt: float = 0.01  # s, physics timestep
@@ -117,7 +118,9 @@ class PatrolConfig:
 
 # in the name already, or not changing what the run does
 _NAMED_OR_INERT = frozenset({"n_task", "n_relay", "power_dbm", "duration", "seed", "planner", "raw", "failures",
-                             "out_dir", "name", "overwrite", "assert_connected", "progress", "torch_threads"})
+                             "out_dir", "name", "overwrite", "assert_connected", "progress", "torch_threads",
+                             "live_url"})
+LIVE_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a rerun viewer listens by default
 
 
 @dataclass
@@ -499,7 +502,8 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
     progress = _progress(cfg)
     try:
         rec = open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=cfg.n_task,
-                             n_relay=cfg.n_relay, overwrite=cfg.overwrite, metadata=run_metadata(cfg))
+                             n_relay=cfg.n_relay, overwrite=cfg.overwrite, metadata=run_metadata(cfg),
+                             live_url=cfg.live_url)
     except (OSError, ValueError) as exc:
         raise InputError(str(exc)) from None
     with rec:
@@ -658,6 +662,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None, help="recording base name (default from the settings, e.g. "
                                                  "patrol-5task-5relay-21dBm-convae-180s)")
     p.add_argument("--overwrite", action="store_true", help="replace recordings of the same name (default: refuse)")
+    p.add_argument("--live", nargs="?", const=LIVE_URL, default=None, metavar="URL",
+                   help=f"watch the run as it happens: stream the rerun recording to a viewer as well (start "
+                        f"`rerun` first; default URL {LIVE_URL}, the viewer's own)")
     p.add_argument("--assert-connected", action="store_true", help="exit 1 if λ2 <= 5e-4 at any control step where the working relays can connect the team "
                         "(moments where the task team's MST needs more relays than work are reported, not failed)")
     p.add_argument("--fail-relay", type=_failure, action="append", default=[], metavar="ID@T",
@@ -709,6 +716,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--weights {a.weights}: model file not found")
     if a.weights is not None and a.planner != "convae":
         raise InputError("--weights only applies to --planner convae")
+    if a.live is not None and not a.live.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+        raise InputError(f"--live {a.live}: expected a rerun URL like {LIVE_URL}")
     if a.name is not None and (not a.name.strip() or Path(a.name).name != a.name or a.name in (".", "..")):
         raise InputError(f"--name must be a plain file name without folders, got {a.name!r}")
     _check_writable(a.out)
@@ -718,7 +727,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
                         plan_lead_s=a.plan_lead, motion=MotionConfig(enabled=not a.no_filter, task_yield=a.max_wait > 0,
                                                                      max_lag_s=a.max_wait),
                         weights=a.weights, out_dir=a.out,
-                        name=a.name, overwrite=a.overwrite,
+                        name=a.name, overwrite=a.overwrite, live_url=a.live,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
                         progress=not a.no_progress)
 

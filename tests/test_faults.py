@@ -449,3 +449,28 @@ def test_the_expert_planner_does_not_load_torch() -> None:
             "ExpertPlanner().plan(np.array([[0.0, 0.0], [100.0, 0.0]])); print('torch' in sys.modules)")
     proc = run("-c", code)
     assert proc.returncode == 0 and proc.stdout.strip() == "False", proc.stderr
+
+
+def test_live_viewing_streams_the_run_as_well_as_writing_the_file(tmp_path: Path) -> None:
+    """`--live URL` sends the rerun recording to a viewer while it runs; here a headless rerun
+    gRPC server that saves what it receives stands in for the viewer."""
+    import socket
+
+    from sim.recorders import readback
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen([readback.rerun_cli(), "--serve-grpc", "--port", str(port), "--save",
+                               str(tmp_path / "live.rrd")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(2.0)
+        proc = run(*SHORT, "--out", str(tmp_path), "--name", "r", "--live", f"rerun+http://127.0.0.1:{port}/proxy")
+        assert proc.returncode == 0, proc.stderr
+        time.sleep(1.0)
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert readback.verify_rrd(tmp_path / "r.rrd")
+    assert "world/robots/task" in " ".join(readback.rrd_entity_paths(tmp_path / "live.rrd"))
+    one_line_error(run(*SHORT, "--out", str(tmp_path), "--name", "q", "--live", "http://x"), 2, "--live")

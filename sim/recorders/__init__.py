@@ -163,13 +163,15 @@ def open_recorders(
     flush_wall_s: float = 1.0,
     overwrite: bool = False,
     metadata: dict[str, str] | None = None,
+    live_url: str | None = None,
 ) -> Recorders:
     """Open `<out_dir>/<name>.rrd` and/or `<out_dir>/<name>.mcap`; use as a context manager.
 
     Existing recordings of that name are replaced only with `overwrite`; a run holding the
     name's lock (`RunLock`) makes a second one fail; every output is checked before any is
     created. `metadata` (the run's settings) goes into the MCAP's metadata record and the
-    rerun recording's properties.
+    rerun recording's properties; `live_url` (e.g. rerun+http://127.0.0.1:9876/proxy, a viewer's
+    default) streams the rerun recording there as well as to the file.
 
     n_task and n_relay are the team sizes the patrol starts with (checked, and used for
     nothing else: the recorders follow whatever sizes the frames carry).
@@ -194,7 +196,7 @@ def open_recorders(
             paths["rrd"] = folder / f"{name}.rrd"
             recorders["rrd"] = RerunRecorder(
                 paths["rrd"], buildings=buildings, flush_sim_s=flush_sim_s, flush_wall_s=flush_wall_s,
-                metadata=metadata,
+                metadata=metadata, live_url=live_url,
             )
         if mcap:
             from sim.recorders.mcap_recorder import McapRecorder

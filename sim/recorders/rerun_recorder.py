@@ -197,6 +197,7 @@ class RerunRecorder:
         image_max_px: int | None = pal.IMAGE_MAX_PX,
         compact: bool = True,
         metadata: dict[str, str] | None = None,
+        live_url: str | None = None,
     ) -> None:
         self.path = Path(path)
         self._compact = compact
@@ -209,7 +210,11 @@ class RerunRecorder:
         self._buildings = buildings
         self._n_images = 0
         try:
-            self._rec.save(self.path, default_blueprint=make_blueprint(buildings))
+            if live_url:  # the file, and a viewer (or proxy) watching the run as it happens
+                self._rec.set_sinks(rr.FileSink(self.path), rr.GrpcSink(live_url),
+                                    default_blueprint=make_blueprint(buildings))
+            else:
+                self._rec.save(self.path, default_blueprint=make_blueprint(buildings))
         except RuntimeError as exc:  # rerun reports an unwritable path as RuntimeError
             raise OSError(f"cannot write rerun recording {self.path}: {str(exc).split(',')[0]}") from None
         if metadata:  # the viewer shows these as the recording's properties
