@@ -178,7 +178,7 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
         "",
         "| suite | teams | planner | cases | connected at 0 dBm | mean power to connect (dBm) | relays vs expert |",
         "|---|---|---|---|---|---|---|",
-        *(rows or ["| – | – | – | – | run `python -m controllers.evaluate all --quick` | – | – |"]),
+        *(rows or ["| – | – | – | – | run `python -m controllers.evaluate all --quick --out docs` | – | – |"]),
         "",
         f"The paper: {PAPER['testset'][0]} % connected at 0 dBm on 2-6 task agents, mean power "
         f"{PAPER['testset'][1]} dBm, relays {PAPER['testset'][2]} vs the expert. Full tables: `docs/RESULTS.md`.",
@@ -215,7 +215,7 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
         "--peak-weight 15 --budget-cpu-minutes 45 --epochs 100 --bf16 on --threads 1 --snapshots 3",
         "python -m controllers.convae.margin --model runs/convae-s6-peak-lr2e-4/model.pt --val data/val256 "
         "--margins 0,0.25 --write assets/models/convae.pt",
-        "python -m controllers.evaluate all --quick && python -m controllers.convae.card",
+        "python -m controllers.evaluate all --quick --out docs && python -m controllers.convae.card",
         "```",
         "Each command is resumable (`--resume` for training; the same arguments for data generation). To train "
         "further from the shipped weights, pass `--init assets/models/convae.pt`: the new file records this "

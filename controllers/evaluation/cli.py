@@ -64,7 +64,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     size.add_argument("--quick", dest="mode", action="store_const", const="quick", help="small sizes (default)")
     size.add_argument("--full", dest="mode", action="store_const", const="full", help="the paper's sizes")
     ap.add_argument("--model", type=Path, default=None, help="ConvAE weights (default assets/models/convae.pt)")
-    ap.add_argument("--out", type=Path, default=Path("docs"), help="output folder (default docs)")
+    ap.add_argument("--out", type=Path, default=Path("evaluation"),
+                    help="output folder (default evaluation/, git-ignored; --out docs regenerates the shipped report)")
     ap.add_argument("--data-root", type=Path, default=Path("data"), help="where test sets live (default data)")
     ap.add_argument("--cache", type=Path, default=Path("data/eval"), help="per-case result cache (default data/eval)")
     ap.add_argument("--workers", type=int, default=1, help="processes for generating data sets and evaluating cases (default 1)")
