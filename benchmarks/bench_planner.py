@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -81,6 +82,7 @@ def main() -> None:
     ap.add_argument("--no-expert", action="store_true", help="skip the expert's column")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore", message="the plan")  # raw plans that do not connect: timed all the same
     rng = np.random.default_rng(0)
     teams = teams_with_total(args.total, args.teams, rng)
     print(f"{args.teams} teams of ~{args.total} total agents (task + expert relays), 256-px test distribution; "

@@ -46,7 +46,7 @@ class MotionConfig:
     k_goal: float = 0.6  # 1/s, nominal approach speed per metre to the waypoint
     arrive_tol: float = 0.5  # m; closer than this the nominal velocity is zero
     clear_task_m: float = 6.0  # m; a relay closer than this to a task robot is pushed away from it
-    clear_relay_m: float = 3.0  # m; two relays closer than this push apart
+    clear_relay_m: float = 5.0  # m; two relays closer than this push apart
     k_clear: float = 3.0  # m/s of push at contact, falling linearly to 0 at the clearance
     # s; the barrier acts on h predicted this far ahead at the relays' *measured* velocities too:
     # a wheeled relay at 5 m/s needs ~2.5 s (max_speed / max_accel of the drive) to turn its motion around.

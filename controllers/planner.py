@@ -31,6 +31,9 @@ from controllers.limits import check_image_size, check_team_size
 from sim.radio import ChannelModel, algebraic_connectivity, check_positions, check_power, connected, mst_edges
 
 DEFAULT_WEIGHTS = assets.path("models", "convae.pt")
+# The distilled student (controllers.convae.distill): ~5x faster in fp32, near the default's quality
+# (its card: assets/models/convae_fast.md). ConvAEPlanner.load(FAST_WEIGHTS), --weights on the CLIs.
+FAST_WEIGHTS = assets.path("models", "convae_fast.pt")
 REFERENCE = ChannelModel(0.0)  # the power the ConvAE was trained at
 
 
@@ -291,4 +294,4 @@ class ConvAEPlanner:
         return optimize(q, relays, REFERENCE, self.refine_config, "gradient").relay_xy
 
 
-__all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "DisconnectedPlanWarning", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]
+__all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "DisconnectedPlanWarning", "FAST_WEIGHTS", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]

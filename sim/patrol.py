@@ -75,7 +75,7 @@ class PatrolConfig:
     plan_margin_db: float = 2.0  # dB; plan for a weaker radio while that leaves a spare (HighLevelConfig)
     plan_lead_s: float = 3.0  # s; plan for where the task robots will be this much later (their routes)
     motion: MotionConfig = MotionConfig()  # the connectivity filter between plan and wheels
-    weights: Path | None = None  # ConvAE weights; None: the shipped model
+    weights: Path | None = None  # ConvAE weights; None: by precision (patrol_weights)
     out_dir: Path = Path("recordings")
     name: str | None = None  # recording base name; default from the settings
     overwrite: bool = False  # replace existing recordings of the same name
@@ -208,6 +208,20 @@ class PatrolResult:
 
 # ---- planner and recorders ------------------------------------------------------------------
 
+def patrol_weights(cfg: PatrolConfig) -> Path:
+    """The ConvAE weights a patrol runs: `cfg.weights`; else the full model where the net runs in
+    bf16 (a CPU with bf16 units, or `precision="bf16"`), and the distilled one
+    (`controllers.planner.FAST_WEIGHTS`, ~5x faster in fp32) where it runs in fp32: there the full
+    model cannot plan at 2 Hz beside the physics (docs/DESIGN.md, "The distilled model")."""
+    if cfg.weights is not None:
+        return Path(cfg.weights)
+    from controllers.convae.model import cpu_has_bf16
+    from controllers.planner import DEFAULT_WEIGHTS, FAST_WEIGHTS
+
+    bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and cpu_has_bf16())
+    return DEFAULT_WEIGHTS if bf16 else FAST_WEIGHTS
+
+
 def make_planner(cfg: PatrolConfig) -> Planner:
     """The planner the config names; missing or corrupt ConvAE weights are InputError."""
     from controllers.planner import ConvAEPlanner, ExpertPlanner  # torch: import only when needed
@@ -222,7 +236,7 @@ def make_planner(cfg: PatrolConfig) -> Planner:
 
         torch.set_num_threads(max(1, cfg.torch_threads))
         try:
-            return ConvAEPlanner.load(cfg.weights, refine=not cfg.raw, refine_iters=cfg.refine_iters,
+            return ConvAEPlanner.load(patrol_weights(cfg), refine=not cfg.raw, refine_iters=cfg.refine_iters,
                                      ascent=cfg.refine_ascent, precision=cfg.precision)
         except (FileNotFoundError, ValueError) as exc:
             raise InputError(str(exc).strip().splitlines()[0] if str(exc).strip() else "cannot load ConvAE weights") from None
@@ -416,9 +430,7 @@ def run_metadata(cfg: PatrolConfig) -> dict[str, str]:
     meta = {f.name: repr(getattr(cfg, f.name)) for f in fields(cfg) if f.name not in ("progress",)}
     meta.update(name=cfg.run_name(), relaynet_version=VERSION, git_commit=_git_commit())
     if cfg.planner == "convae":
-        from controllers.planner import DEFAULT_WEIGHTS
-
-        weights = Path(cfg.weights) if cfg.weights is not None else DEFAULT_WEIGHTS
+        weights = patrol_weights(cfg)
         try:
             meta["model_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()
             meta["model_file"] = weights.name
@@ -657,7 +669,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-filter", action="store_true",
                    help="without the motion layer: relays drive straight to their waypoints and task robots keep "
                         "their timetable (no connectivity filter, no braking guard; for comparison)")
-    p.add_argument("--weights", type=Path, default=None, help="ConvAE weights file (default: assets/models/convae.pt)")
+    p.add_argument("--weights", type=Path, default=None,
+                   help="ConvAE weights file (default: the full assets/models/convae.pt where the CPU runs "
+                        "it in bf16, the distilled assets/models/convae_fast.pt where it runs fp32)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="output folder (default recordings/)")
     p.add_argument("--name", default=None, help="recording base name (default from the settings, e.g. "
                                                  "patrol-5task-5relay-21dBm-convae-180s)")

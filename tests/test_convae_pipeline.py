@@ -472,3 +472,16 @@ def test_refine_plans_without_the_raw_cnns_margin(tmp_path):
     planner.refine = True  # read at plan time: the evaluation toggles one planner
     assert planner.margin_db == 0.0
     assert ConvAEPlanner.load(tmp_path / "m.pt", refine=True, margin_db=0.25).margin_db == 0.25
+
+
+def test_shipped_fast_model_is_the_distilled_student_and_plans_the_paper_line():
+    """The distilled model loads, is the narrow 4x4-kernel student, and places the paper's line
+    relays (two task agents 69.8 m apart at 0 dBm need two relays near ±11 m)."""
+    from controllers.planner import FAST_WEIGHTS
+
+    planner = ConvAEPlanner.load(FAST_WEIGHTS, precision="fp32")
+    assert planner.model.cfg.level_kernels == (4,) * 6 and planner.model.cfg.level_widths[0] < 64
+    assert planner.meta["distilled_from"]["file"] == "convae.pt"
+    plan = planner.plan_detailed(np.array([[-34.91, 0.0], [34.91, 0.0]]))
+    assert plan.connected and len(plan.relay_xy) == 2
+    np.testing.assert_allclose(np.sort(np.abs(plan.relay_xy[:, 0])), [11.0, 11.0], atol=2.5)

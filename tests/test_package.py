@@ -21,7 +21,8 @@ def test_wheel_carries_the_assets(tmp_path: Path) -> None:
     subprocess.run([sys.executable, "-m", "pip", "wheel", str(REPO), "--no-deps", "-q", "-w", str(tmp_path)],
                    check=True, capture_output=True, timeout=300)
     names = zipfile.ZipFile(next(tmp_path.glob("relaynet-*.whl"))).namelist()
-    for need in ("assets/models/convae.pt", "assets/models/README.md", "assets/city/city.xml",
+    for need in ("assets/models/convae.pt", "assets/models/README.md", "assets/models/convae_fast.pt",
+                 "assets/models/convae_fast.md", "assets/city/city.xml",
                  "assets/robots/diffbot/diffbot.xml", "sim/scenarios/battery.toml"):
         assert need in names, need
 

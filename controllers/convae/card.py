@@ -279,7 +279,9 @@ def write_student_card(model_path: Path, results: Path, out: Path, speed: list[s
         init = f" --init runs/student-{k}/model.pt" if k else ""
         lines.append(f"python -m controllers.convae.distill --run runs/student-{k + 1}{init} --task-agents {lo}-{hi} "
                      f"--lr {dc.get('lr')} --budget-minutes {dc.get('budget_minutes'):g}")
-    lines += ["```", ""]
+    lines += [f"cp runs/student-{len(chain)}/model.pt assets/models/{model_path.name}",
+              f"python -m controllers.evaluate all --quick --model assets/models/{model_path.name} --out docs/fast",
+              "```", "The budgets are wall time on this 2-core machine: a faster or idle CPU sees more teams in them.", ""]
     out.write_text("\n".join(lines))
     return out
 
