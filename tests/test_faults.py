@@ -345,8 +345,11 @@ def test_a_full_disk_is_a_one_line_error(tmp_path: Path) -> None:
 
 
 def _start_long_patrol(out: Path) -> subprocess.Popen:
+    # a shell that started us in the background ignores SIGINT, and children inherit that: restore
+    # the default so the patrol sees Ctrl-C as a user's terminal would send it
     proc = subprocess.Popen([PY, "-m", "sim.patrol", "--duration", "900", "--no-progress", "--out", str(out),
-                             "--name", "long"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--name", "long"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     for _ in range(300):  # until the recorders are open and the loop has run a while
         if (out / "long.mcap").exists() and (out / "long.mcap").stat().st_size > 50_000:
             break
