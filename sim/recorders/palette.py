@@ -38,7 +38,7 @@ UI_HEADING_RADIUS = -1.4
 # Heights (m) at which each layer is drawn, so links float above robots above the ground.
 Z_ROBOT = 1.0
 Z_LINK = 2.0
-Z_TARGET = 0.3
+Z_TARGET = 2.6  # above the links: a target a relay has reached stays visible on top of it
 
 
 def rate_rgba(rate: np.ndarray) -> np.ndarray:
