@@ -24,7 +24,7 @@ import assets
 
 if TYPE_CHECKING:  # torch loads only with the ConvAE: the expert planner does not pay for it
     from controllers.convae.model import ConvAE
-from controllers.convae.extract import ExtractConfig, extract_relays, prune
+from controllers.convae.extract import ExtractConfig, extract_relays, prune, team_connects
 from controllers.convae.images import render, size_for_extent
 from controllers.expert import DisconnectedPlanWarning, ExpertConfig, mst_seed, optimize
 from controllers.limits import check_image_size, check_team_size
@@ -119,12 +119,6 @@ def _warn_if_disconnected(plan: Plan, max_relays: int | None, channel: ChannelMo
         warnings.warn(f"the plan ({len(plan.relay_xy)} relays) leaves the team disconnected at "
                       f"{channel.power_dbm:g} dBm (λ2 = {plan.lambda2:.1e}); Plan.connected is False",
                       DisconnectedPlanWarning, stacklevel=3)
-
-
-def _connects(task_xy: np.ndarray, relay_xy: np.ndarray) -> bool:
-    """True when [task; relay] is connected at the reference power (model space)."""
-    team = np.vstack([task_xy, relay_xy])
-    return len(team) >= 2 and connected(team, REFERENCE)
 
 
 def _finish(task_xy: np.ndarray, relay_xy: np.ndarray, needed: int, channel: ChannelModel,
@@ -253,11 +247,11 @@ class ConvAEPlanner:
         relays = extract_relays(out, q, REFERENCE, self.extract)
         if self.refine:
             refined = self._refine(q, relays, max_relays)
-            if not _connects(q, refined) and self.extract.connect is False:
+            if not team_connects(q, refined, REFERENCE) and self.extract.connect is False:
                 # the refinement starts from the peak count; where its repair falls short, the
                 # adaptive count's plan (the raw CNN's) may still connect: never return worse
                 adaptive = extract_relays(out, q, REFERENCE, ExtractConfig(connect=True))
-                if _connects(q, adaptive):
+                if team_connects(q, adaptive, REFERENCE):
                     refined = adaptive
             relays = refined
         needed = len(relays)  # before capping at max_relays

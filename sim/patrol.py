@@ -80,6 +80,7 @@ class PatrolConfig:
     name: str | None = None  # recording base name; default from the settings
     overwrite: bool = False  # replace existing recordings of the same name
     live_url: str | None = None  # also stream the rerun recording to this viewer / proxy URL
+    summary_json: Path | None = None  # `main` also writes the summary here (summary_record)
     assert_connected: bool = False
     failures: tuple[tuple[int, float], ...] = ()  # (relay id, time s)
     sim_dt: float = 0.01  # s, physics timestep
@@ -119,7 +120,7 @@ class PatrolConfig:
 # in the name already, or not changing what the run does
 _NAMED_OR_INERT = frozenset({"n_task", "n_relay", "power_dbm", "duration", "seed", "planner", "raw", "failures",
                              "out_dir", "name", "overwrite", "assert_connected", "progress", "torch_threads",
-                             "live_url"})
+                             "live_url", "summary_json"})
 LIVE_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a rerun viewer listens by default
 
 
@@ -690,16 +691,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _summary_json_path(argv: Sequence[str] | None) -> Path | None:
-    """`--summary-json PATH`, checked writable before the run (InputError otherwise)."""
-    path = build_parser().parse_args(argv).summary_json
-    if path is None:
-        return None
-    if path.is_dir() or not path.parent.is_dir() or not os.access(path.parent, os.W_OK):
-        raise InputError(f"--summary-json {path}: not a writable file path (its folder must exist)")
-    return path
-
-
 def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
     """Parse and validate the command line into a PatrolConfig (InputError on bad values)."""
     a = build_parser().parse_args(argv)
@@ -730,6 +721,9 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--weights {a.weights}: model file not found")
     if a.weights is not None and a.planner != "convae":
         raise InputError("--weights only applies to --planner convae")
+    path = a.summary_json
+    if path is not None and (path.is_dir() or not path.parent.is_dir() or not os.access(path.parent, os.W_OK)):
+        raise InputError(f"--summary-json {path}: not a writable file path (its folder must exist)")
     if a.live is not None and not a.live.startswith(("rerun://", "rerun+http://", "rerun+https://")):
         raise InputError(f"--live {a.live}: expected a rerun URL like {LIVE_URL}")
     if a.name is not None and (not a.name.strip() or Path(a.name).name != a.name or a.name in (".", "..")):
@@ -741,7 +735,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
                         plan_lead_s=a.plan_lead, motion=MotionConfig(enabled=not a.no_filter, task_yield=a.max_wait > 0,
                                                                      max_lag_s=a.max_wait),
                         weights=a.weights, out_dir=a.out,
-                        name=a.name, overwrite=a.overwrite, live_url=a.live,
+                        name=a.name, overwrite=a.overwrite, live_url=a.live, summary_json=a.summary_json,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
                         progress=not a.no_progress)
 
@@ -862,10 +856,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 1 not connected or a write failed, 2 bad input,
     130 / 143 stopped by SIGINT / SIGTERM after finishing the recordings)."""
     old = signal.signal(signal.SIGTERM, _sigterm)
-    summary_json = None
     try:
         cfg = config_from_args(argv)
-        summary_json = _summary_json_path(argv)
         res = run_patrol(cfg)
     except InputError as exc:
         print(f"sim.patrol: error: {exc}", file=sys.stderr)
@@ -879,12 +871,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         signal.signal(signal.SIGTERM, old)
     print(summary(res))
-    if summary_json is not None:
+    if cfg.summary_json is not None:
         try:
-            write_summary_json(res, summary_json)
-            print(f"summary: {summary_json}")
+            write_summary_json(res, cfg.summary_json)
+            print(f"summary: {cfg.summary_json}")
         except OSError as exc:
-            print(f"sim.patrol: error: cannot write --summary-json {summary_json}: {exc.strerror or exc}",
+            print(f"sim.patrol: error: cannot write --summary-json {cfg.summary_json}: {exc.strerror or exc}",
                   file=sys.stderr)
             return 1
     if res.interrupted:

@@ -19,7 +19,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see controllers.convae.tr
 
 import argparse
 import hashlib
-import math
 import signal
 import sys
 import time
@@ -32,6 +31,7 @@ import torch
 from controllers.convae.dataset import draw_team
 from controllers.convae.images import pad_teams, render, size_for_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, cpu_has_bf16, load_model, save_model
+from controllers.convae.train import loss_fn, lr_at
 from sim.radio import ChannelModel
 from sim.version import add_version_flag
 
@@ -51,6 +51,8 @@ class DistillConfig:
     lr: float = 1e-3
     warmup_steps: int = 300
     peak_weight: float = 15.0  # squared error weighted 1 + w * target, as the teacher's last stages
+    loss: str = "peak"  # (controllers.convae.train.loss_fn, lr_at: the same loss and schedule as training)
+    schedule: str = "cosine"
     budget_minutes: float = 60.0  # the schedule runs on wall time and stops here
     seed: int = 0
     checkpoint_minutes: float = 3.0
@@ -108,18 +110,6 @@ class TeamStream:
                 return size, render(pad_teams(bucket), size)
 
 
-def lr_at(step: int, progress: float, cfg: DistillConfig) -> float:
-    """Linear warm-up, then cosine decay over the wall-time budget to 2 % of the peak."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
-
-
-def weighted_error(pred: torch.Tensor, target: torch.Tensor, peak_weight: float) -> torch.Tensor:
-    """Mean of (1 + w * target) * (pred - target)^2: errors on the blobs cost more."""
-    return ((1.0 + peak_weight * target) * (pred.float() - target) ** 2).mean()
-
-
 class Teacher:
     """The teacher's output images for task images `(B, S, S)` -> `(B, 1, S, S)`, in [0, 1]."""
 
@@ -148,7 +138,7 @@ def _validation(cfg: DistillConfig, teacher: Teacher) -> list[tuple[torch.Tensor
 def validate(model: ConvAE, batches: list[tuple[torch.Tensor, torch.Tensor]], cfg: DistillConfig) -> float:
     """Blob-weighted error of the student (fp32) against the teacher on the validation batches."""
     model.eval()
-    total = sum(float(weighted_error(model(x), y, cfg.peak_weight)) * len(x) for x, y in batches)
+    total = sum(float(loss_fn(model(x), y, cfg)) * len(x) for x, y in batches)
     model.train()
     return total / sum(len(x) for x, _ in batches)
 
@@ -226,7 +216,7 @@ def distill(run: Path, cfg: DistillConfig, teacher_path: Path, resume: bool = Fa
                 g["lr"] = lr_at(state.step, state.elapsed / budget, cfg)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 pred = model(x)
-            loss = weighted_error(pred, y, cfg.peak_weight)
+            loss = loss_fn(pred, y, cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -296,7 +296,7 @@ def _grow(sup: _Support, centers_rc: np.ndarray, task_xy: np.ndarray, size: int,
     for _ in range(cfg.grow if len(sup.w) else 0):
         gap = sup.w * (sup.owner_and_sq_dist(c)[1] if len(c) else 1.0)
         c = _lloyd(sup, np.vstack([c, sup.pix[np.argmax(gap)]]), cfg.lloyd_iters // 2)
-        if _connects(task_xy, _to_world(c, size), channel):
+        if team_connects(task_xy, _to_world(c, size), channel):
             return c
     return None
 
@@ -339,10 +339,11 @@ def _bridge(sup: _Support, centers_rc: np.ndarray, task_xy: np.ndarray, size: in
         if k is None:
             break
         c = np.vstack([c, sup.pix[k]])
-    return c if _connects(task_xy, _to_world(c, size), channel) else None
+    return c if team_connects(task_xy, _to_world(c, size), channel) else None
 
 
-def _connects(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel) -> bool:
+def team_connects(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel) -> bool:
+    """True when [task; relay] has at least 2 agents and is connected at `channel`."""
     return len(task_xy) + len(relay_xy) >= 2 and connected(np.vstack([task_xy, relay_xy]), channel)
 
 
@@ -358,7 +359,7 @@ def _shrink(sup: _Support, centers_rc: np.ndarray, task_xy: np.ndarray, size: in
         for k in np.argsort(mass, kind="stable")[: min(cfg.shrink_tries, budget)]:
             budget -= 1
             trial = _lloyd(sup, np.delete(c, k, axis=0), cfg.lloyd_iters // 2, fixed=np.delete(fixed, k))
-            if _connects(task_xy, _to_world(trial, size), channel):
+            if team_connects(task_xy, _to_world(trial, size), channel):
                 c, fixed = trial, np.delete(fixed, k)
                 break
         else:
@@ -375,14 +376,14 @@ def extract_relays(img: np.ndarray, task_xy: np.ndarray, channel: ChannelModel =
     rc, _ = _select(maxima, cfg.rel_threshold, cfg)
     centres = first = _lloyd(sup, rc, cfg.lloyd_iters)
     if cfg.connect and len(rc):
-        connects = _connects(task_xy, _to_world(centres, size), channel)
+        connects = team_connects(task_xy, _to_world(centres, size), channel)
         dimmest, n_peaks = centres, len(rc)
         for thr in cfg.fallback_thresholds if not connects else ():
             peaks = _select(maxima, thr, cfg)[0]
             if len(peaks) == n_peaks:  # no dimmer peak: the same set as before
                 continue
             dimmest, n_peaks = _lloyd(sup, peaks, cfg.lloyd_iters), len(peaks)
-            connects = _connects(task_xy, _to_world(dimmest, size), channel)
+            connects = team_connects(task_xy, _to_world(dimmest, size), channel)
             if connects:
                 centres = dimmest
                 break
