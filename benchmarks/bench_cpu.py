@@ -1,14 +1,15 @@
 """Issue 15's figures side by side in one run: plan latency, and the patrol loop against `mj_step`.
 
 For the shipped full model (`assets/models/convae.pt`) and the distilled one
-(`assets/models/convae_fast.pt`), in fp32 (forced: what a CPU without bf16 units runs) and in
-bf16, on one torch thread:
+(`assets/models/convae_fast.pt`), in fp32 (forced: what a CPU without bf16 units runs) on ONNX
+Runtime (this code) and on PyTorch eager (the code before), and in bf16, on one thread:
 
 - `plan()` median at about 10 and 20 agents in all (raw CNN and refined; teams as in
   `benchmarks/bench_planner.py`);
-- the default patrol (5 + 5 robots, 21 dBm, both recorders) with the pipelined plan computed in
-  line (this code) and in a background thread (the code before), the loop's wall time, its
-  `mj_step` time, and `mj_step` alone on the same world for the same simulated time.
+- the default patrol (5 + 5 robots, 21 dBm, both recorders) on this code's fp32 and bf16 paths
+  and on the code before (fp32 on PyTorch, the pipelined plan in a background thread, the full
+  model in fp32): the loop's wall time, its `mj_step` time, and `mj_step` alone on the same world
+  for the same simulated time.
 
     .venv/bin/python benchmarks/bench_cpu.py                  # ~2-3 min on 2 cores
     .venv/bin/python benchmarks/bench_cpu.py --teams 10 --duration 30
@@ -42,18 +43,23 @@ from sim.patrol import PatrolConfig, run_patrol  # noqa: E402
 from sim.world.scene import SceneConfig, build_world  # noqa: E402
 
 
-def latency_rows(teams: int, precisions: list[str]) -> list[str]:
-    """Median raw / refined plan() ms per model, precision and team size, as table rows."""
+# (precision, runtime) of the net: fp32 on ONNX Runtime (this code's fp32 path), fp32 on PyTorch
+# eager (the code before it), bf16 on PyTorch (the path on CPUs with bf16 units)
+PATHS = (("fp32", "onnx"), ("fp32", "torch"), ("bf16", "torch"))
+
+
+def latency_rows(teams: int) -> list[str]:
+    """Median raw / refined plan() ms per model, net path and team size, as table rows."""
     rng = np.random.default_rng(0)
     sets = {total: teams_with_total(total, teams, rng) for total in (10, 20)}
     rows = []
     for weights in (DEFAULT_WEIGHTS, FAST_WEIGHTS):
-        for precision in precisions:
+        for precision, runtime in PATHS:
             cells = []
             for total, team_set in sets.items():
-                stages = bench_model(str(weights), precision, team_set, expert=False)
+                stages = bench_model(str(weights), precision, team_set, expert=False, runtime=runtime)
                 cells += [1e3 * float(np.median(stages["plan (raw)"])), 1e3 * float(np.median(stages["plan (refine)"]))]
-            rows.append(f"| {weights.name} | {precision} | " + " | ".join(f"{c:.1f}" for c in cells) + " |")
+            rows.append(f"| {weights.name} | {precision} | {runtime} | " + " | ".join(f"{c:.1f}" for c in cells) + " |")
     return rows
 
 
@@ -70,21 +76,26 @@ def mj_step_alone(cfg: PatrolConfig) -> float:
     return time.perf_counter() - t0
 
 
-def patrol_rows(duration: float, precisions: list[str]) -> list[str]:
-    """One row per (precision, weights, plan in line / in a thread) patrol."""
+# (precision, runtime, weights, plan in a thread): this code's fp32 and bf16 patrols first, then
+# the code before (fp32 on PyTorch eager; the plan in a thread; the full model in fp32)
+PATROLS = (("fp32", "onnx", FAST_WEIGHTS, False), ("fp32", "torch", FAST_WEIGHTS, False),
+           ("fp32", "torch", FAST_WEIGHTS, True), ("fp32", "torch", DEFAULT_WEIGHTS, False),
+           ("bf16", "torch", DEFAULT_WEIGHTS, False), ("bf16", "torch", DEFAULT_WEIGHTS, True))
+
+
+def patrol_rows(duration: float) -> list[str]:
+    """One row per patrol of `PATROLS`."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         base = PatrolConfig(duration=duration, progress=False, out_dir=Path(tmp), name="bench", overwrite=True)
         alone = mj_step_alone(base)
-        for precision in precisions:
-            for weights in (FAST_WEIGHTS, DEFAULT_WEIGHTS):
-                for thread in (False, True):
-                    r = run_patrol(replace(base, precision=precision, weights=weights, plan_thread=thread))
-                    t = r.timing
-                    rows.append(f"| {precision} | {weights.name} | {'thread' if thread else 'in line'} | "
-                                f"{r.real_time_factor:.1f}x | {r.wall:.2f} s | {t.physics:.2f} s | {alone:.2f} s | "
-                                f"{r.wall / alone:.1f}x | {t.control:.2f} / {t.planning:.2f} / {t.recording:.2f} s | "
-                                f"{100 * r.feasible_connected_share:.1f} % |")
+        for precision, runtime, weights, thread in PATROLS:
+            r = run_patrol(replace(base, precision=precision, runtime=runtime, weights=weights, plan_thread=thread))
+            t = r.timing
+            rows.append(f"| {precision} | {runtime} | {weights.name} | {'thread' if thread else 'in line'} | "
+                        f"{r.real_time_factor:.1f}x | {r.wall:.2f} s | {t.physics:.2f} s | {alone:.2f} s | "
+                        f"{r.wall / alone:.1f}x | {t.control:.2f} / {t.planning:.2f} / {t.recording:.2f} s | "
+                        f"{100 * r.feasible_connected_share:.1f} % |")
     return rows
 
 
@@ -96,19 +107,18 @@ def main() -> int:
     a = p.parse_args()
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore")
-    precisions = ["fp32", "bf16"]
     cpu0 = cpu_times()
     print(f"CPU: {cpu_features()}; bf16 path {'native' if cpu_has_bf16() else 'emulated (slow)'}; 1 torch thread")
     print("\nplan() median, ms (raw / refined)\n")
-    print("| model | precision | ~10 agents raw | ~10 refined | ~20 agents raw | ~20 refined |")
-    print("|---|---|---|---|---|---|")
-    for row in latency_rows(a.teams, precisions):
+    print("| model | precision | runtime | ~10 agents raw | ~10 refined | ~20 agents raw | ~20 refined |")
+    print("|---|---|---|---|---|---|---|")
+    for row in latency_rows(a.teams):
         print(row, flush=True)
     print(f"\npatrol, 5 + 5 robots, 21 dBm, {a.duration:g} s simulated, both recorders\n")
-    print("| precision | model | pipelined plan | real time | loop | mj_step in loop | mj_step alone | "
+    print("| precision | runtime | model | pipelined plan | real time | loop | mj_step in loop | mj_step alone | "
           "loop / mj_step alone | control / planning / recording | connected |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for row in patrol_rows(a.duration, precisions):
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for row in patrol_rows(a.duration):
         print(row, flush=True)
     print(f"\nCPU time stolen by the hypervisor during the run: {steal_share(cpu0, cpu_times())}")
     return 0

@@ -98,6 +98,8 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=None, help="keep the recordings here (default: a temp dir)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="ConvAE inference precision (fp32: what a CPU without bf16 units runs)")
+    p.add_argument("--runtime", choices=("auto", "torch", "onnx"), default="auto",
+                   help="what runs the fp32 net (default auto: ONNX Runtime where the weights have an ONNX twin)")
     p.add_argument("--no-filter", action="store_true", help="without the motion layer's connectivity filter")
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -105,7 +107,7 @@ def main() -> int:
         planner = _SeedPlanner() if a.planner == "seed" else None
         cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, weights=a.weights,
                       refine_iters=a.refine_iters, refine_ascent=a.refine_ascent, pipelined=a.pipelined, plan_thread=a.plan_thread, sim_dt=a.sim_dt,
-                      plan_margin_db=a.plan_margin, seed=a.seed, precision=a.precision,
+                      plan_margin_db=a.plan_margin, seed=a.seed, precision=a.precision, runtime=a.runtime,
                       motion=MotionConfig(enabled=not a.no_filter),
                       ctrl_dt=a.ctrl_dt, out_dir=out, name="bench", progress=False)
         t0, cpu0 = time.perf_counter(), cpu_times()
@@ -123,7 +125,7 @@ def main() -> int:
           f"margin {cfg.plan_margin_db:g} dB{'' if cfg.seed is None else f', seed {cfg.seed}'}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
           f"plan_dt {cfg.plan_dt:g} s, record_dt {cfg.record_dt:g} s; cpus {os.cpu_count()}, "
           f"load {os.getloadavg()[0]:.1f}, CPU time stolen by the hypervisor {steal_share(cpu0, cpu1)}")
-    print(f"  CPU: {cpu_features()}; ConvAE precision {a.precision}, 1 torch thread; "
+    print(f"  CPU: {cpu_features()}; ConvAE precision {a.precision}, runtime {a.runtime}, 1 torch thread; "
           f"filter {'off' if a.no_filter else 'on'}")
     print(f"  physics   {tm.physics:7.2f} s  ({cfg.duration / cfg.sim_dt / max(tm.physics, 1e-9):,.0f} mj_step/s)")
     print(f"  control   {tm.control:7.2f} s  ({1e6 * tm.control / (cfg.duration / cfg.ctrl_dt):.0f} µs per tick)")

@@ -5,7 +5,7 @@ Teams are drawn as the paper's test set with enough task agents that the plan ha
 precision asked (fp32 is what a CPU without bf16 units runs), on one torch thread, and
 which CPU features ran.
 
-    python benchmarks/bench_planner.py [--total 20] [--teams 30] [--weights PATH ...] [--precision fp32]
+    python benchmarks/bench_planner.py [--total 20] [--teams 30] [--weights PATH ...] [--precision fp32] [--runtime torch]
     python benchmarks/bench_planner.py --total 10 --weights assets/models/convae.pt assets/models/student.pt
 """
 
@@ -43,10 +43,11 @@ def teams_with_total(total: int, count: int, rng: np.random.Generator) -> list[n
     return out
 
 
-def bench_model(weights: str | None, precision: str, teams: list[np.ndarray], expert: bool) -> dict[str, list[float]]:
+def bench_model(weights: str | None, precision: str, teams: list[np.ndarray], expert: bool,
+                runtime: str = "auto") -> dict[str, list[float]]:
     """Seconds per team of each stage for one model file."""
-    raw = ConvAEPlanner.load(weights, precision=precision)
-    refined = ConvAEPlanner.load(weights, refine=True, precision=precision)
+    raw = ConvAEPlanner.load(weights, precision=precision, runtime=runtime)
+    refined = ConvAEPlanner.load(weights, refine=True, precision=precision, runtime=runtime)
     names = ["render", "inference", "extraction", "plan (raw)", "plan (refine)"] + (["expert (hybrid)"] if expert else [])
     stages: dict[str, list[float]] = {k: [] for k in names}
     raw.plan(teams[0])  # warm-up
@@ -78,6 +79,8 @@ def main() -> None:
     ap.add_argument("--weights", nargs="+", default=[None], help="model files, side by side (default: the shipped model)")
     ap.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="fp32",
                     help="ConvAE inference precision (default fp32: the common CPU's path)")
+    ap.add_argument("--runtime", choices=("auto", "torch", "onnx"), default="auto",
+                    help="what runs the fp32 net (default auto: ONNX Runtime where the weights have an ONNX twin)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--no-expert", action="store_true", help="skip the expert's column")
     args = ap.parse_args()
@@ -88,8 +91,10 @@ def main() -> None:
     print(f"{args.teams} teams of ~{args.total} total agents (task + expert relays), 256-px test distribution; "
           f"precision {args.precision}, {args.threads} torch thread(s); {cpu_features()}")
     for k, weights in enumerate(args.weights):
-        stages = bench_model(weights, args.precision, teams, expert=k == 0 and not args.no_expert)
-        print(f"\n{weights or 'shipped model'}")
+        stages = bench_model(weights, args.precision, teams, expert=k == 0 and not args.no_expert,
+                             runtime=args.runtime)
+        runs = ConvAEPlanner.load(weights, precision=args.precision, runtime=args.runtime).runtime
+        print(f"\n{weights or 'shipped model'} (net on {runs})")
         print(f"{'stage':>16} {'median':>10} {'p90':>10}")
         for name, t in stages.items():
             print(f"{name:>16} {np.median(t) * 1e3:>7.1f} ms {np.percentile(t, 90) * 1e3:>7.1f} ms")

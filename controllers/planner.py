@@ -9,6 +9,10 @@ Transmit power only rescales distance (d_c ∝ 10^(P / 10n)), so the model train
 0 dBm serves any power: positions are scaled by d_c(0)/d_c(P) on the way in and back on
 the way out. Teams wider than the training image get a larger image (the net is fully
 convolutional) instead of failing.
+
+The net runs in bf16 where the CPU has bf16 units, else in fp32 on ONNX Runtime where the
+weights have an exported twin (`W.onnx` beside `W.pt`, `controllers.convae.onnx_runtime`),
+else in PyTorch fp32: `ConvAEPlanner.load(precision=..., runtime=...)` picks one.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import assets
 
 if TYPE_CHECKING:  # torch loads only with the ConvAE: the expert planner does not pay for it
     from controllers.convae.model import ConvAE
+    from controllers.convae.onnx_runtime import OnnxConvAE
 from controllers.convae.extract import ExtractConfig, extract_relays, prune, team_connects
 from controllers.convae.images import image_extent, render, size_for_extent
 from controllers.expert import FAST_METHOD, DisconnectedPlanWarning, ExpertConfig, Method, mst_seed, optimize
@@ -140,6 +145,40 @@ def _bf16_copy(model: "ConvAE") -> "ConvAE":
     return net.requires_grad_(False).eval()
 
 
+RUNTIMES = ("auto", "torch", "onnx")
+
+
+def _open_twin(model: "ConvAE", onnx_path: Path | str | None, required: bool) -> "OnnxConvAE | None":
+    """The weights' ONNX twin on ONNX Runtime, or None (no onnxruntime, no twin, or a stale one:
+    PyTorch fp32 then runs the same net). With `required`, each of those is a one-line error."""
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        if required:
+            raise ValueError("runtime 'onnx' needs the onnxruntime package: pip install onnxruntime") from None
+        return None
+    from controllers.convae.onnx_runtime import OnnxConvAE, weights_sha256
+
+    if onnx_path is None or not Path(onnx_path).is_file():
+        if required:
+            raise ValueError(f"runtime 'onnx' needs the weights' ONNX twin, {onnx_path or 'WEIGHTS.onnx'}: write it "
+                             f"with `python -m controllers.convae.onnx_runtime WEIGHTS.pt`")
+        return None
+    import torch
+
+    try:
+        return OnnxConvAE(Path(onnx_path), weights_sha256(model), threads=torch.get_num_threads())
+    except ValueError as exc:
+        if required:
+            raise
+        warnings.warn(f"{exc}; running PyTorch fp32 meanwhile", StaleTwinWarning, stacklevel=3)
+        return None
+
+
+class StaleTwinWarning(UserWarning):
+    """The ONNX file beside a model's weights does not match them (PyTorch runs instead)."""
+
+
 def min_image_size(meta: dict) -> int:
     """Smallest image the planner renders a team in, for weights with training metadata `meta`.
 
@@ -159,17 +198,24 @@ class ConvAEPlanner:
 
     def __init__(self, model: "ConvAE", meta: dict | None = None, refine: bool = False,
                  extract: ExtractConfig | None = None, refine_iters: int = 30,
-                 margin_db: float | None = None, precision: str = "auto", ascent: str = "always") -> None:
+                 margin_db: float | None = None, precision: str = "auto", ascent: str = "always",
+                 runtime: str = "auto", onnx_path: Path | str | None = None) -> None:
         if precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
         if ascent not in ("always", "repair"):
             raise ValueError(f"ascent must be 'always' or 'repair', got {ascent!r}")
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime must be one of {', '.join(map(repr, RUNTIMES))}, got {runtime!r}")
+        if runtime == "onnx" and precision == "bf16":
+            raise ValueError("runtime 'onnx' runs fp32 only; use precision 'fp32' or 'auto', or runtime 'torch'")
         # bf16 with channels_last is the fast path where the CPU has bf16 units (AMX / AVX512-BF16)
         from controllers.convae.model import cpu_has_bf16
 
-        self.bf16 = precision == "bf16" or (precision == "auto" and cpu_has_bf16())
+        self.bf16 = precision == "bf16" or (precision == "auto" and runtime != "onnx" and cpu_has_bf16())
         self.model = model.eval()
         self._net = _bf16_copy(model) if self.bf16 else self.model
+        # fp32: the exported twin on ONNX Runtime where there is one (controllers.convae.onnx_runtime)
+        self._onnx = None if self.bf16 or runtime == "torch" else _open_twin(model, onnx_path, required=runtime == "onnx")
         self.meta = meta or {}
         self.refine = refine
         # With refine: "always" climbs λ2 from every proposal; "repair" only from proposals that
@@ -179,6 +225,11 @@ class ConvAEPlanner:
         self._extract = extract
         self.refine_config = ExpertConfig(max_iters=refine_iters, polish_iters=refine_iters // 2)
         self.min_size = min_image_size(self.meta)
+
+    @property
+    def runtime(self) -> str:
+        """What runs the net: "onnx" (ONNX Runtime, fp32), "torch-fp32" or "torch-bf16"."""
+        return "onnx" if self._onnx is not None else ("torch-bf16" if self.bf16 else "torch-fp32")
 
     @property
     def margin_db(self) -> float:
@@ -213,13 +264,19 @@ class ConvAEPlanner:
         """Load weights (default: the shipped `assets/models/convae.pt`)."""
         from controllers.convae.model import load_model  # torch: loaded by the ConvAE alone
 
-        model, meta = load_model(Path(path) if path is not None else DEFAULT_WEIGHTS)
+        from controllers.convae.onnx_runtime import onnx_path_for
+
+        path = Path(path) if path is not None else DEFAULT_WEIGHTS
+        model, meta = load_model(path)
+        kwargs.setdefault("onnx_path", onnx_path_for(path))
         return cls(model, meta, refine=refine, **kwargs)
 
     def infer(self, images: np.ndarray) -> np.ndarray:
         """Batch of task images `(B, S, S)` -> relay images `(B, S, S)`."""
         import torch  # loaded once: this planner's weights already needed it
 
+        if self._onnx is not None:
+            return self._onnx(images)
         x = torch.from_numpy(np.ascontiguousarray(images, np.float32))[:, None]
         with torch.inference_mode():
             if not self.bf16:
@@ -285,4 +342,4 @@ class ConvAEPlanner:
         return optimize(q, relays, REFERENCE, self.refine_config, "gradient").relay_xy
 
 
-__all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "DisconnectedPlanWarning", "FAST_WEIGHTS", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]
+__all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "DisconnectedPlanWarning", "StaleTwinWarning", "RUNTIMES", "FAST_WEIGHTS", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]

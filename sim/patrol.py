@@ -95,6 +95,8 @@ class PatrolConfig:
     progress: bool = True  # tqdm bar on stderr
     torch_threads: int = 1  # CNN inference threads; see make_planner
     precision: str = "auto"  # ConvAE inference: "auto" (bf16 where the CPU has bf16 units), "fp32" or "bf16"
+    # what runs the fp32 net: "auto" (ONNX Runtime where the weights have an ONNX twin), "torch" or "onnx"
+    runtime: str = "auto"
     city_xml: Path = CITY_XML
     robot_xml: Path = ROBOT_XML
 
@@ -263,7 +265,7 @@ def patrol_weights(cfg: PatrolConfig) -> Path:
     from controllers.convae.model import cpu_has_bf16
     from controllers.planner import DEFAULT_WEIGHTS, FAST_WEIGHTS
 
-    bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and cpu_has_bf16())
+    bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and cfg.runtime != "onnx" and cpu_has_bf16())
     return DEFAULT_WEIGHTS if bf16 else FAST_WEIGHTS
 
 
@@ -281,7 +283,7 @@ def make_planner(cfg: PatrolConfig) -> Planner:
         torch.set_num_threads(max(1, cfg.torch_threads))
         try:
             return ConvAEPlanner.load(patrol_weights(cfg), refine=not cfg.raw, refine_iters=cfg.refine_iters,
-                                     ascent=cfg.refine_ascent, precision=cfg.precision)
+                                     ascent=cfg.refine_ascent, precision=cfg.precision, runtime=cfg.runtime)
         except (FileNotFoundError, ValueError) as exc:
             raise InputError(str(exc).strip().splitlines()[0] if str(exc).strip() else "cannot load ConvAE weights") from None
     raise InputError(f"unknown planner {cfg.planner!r}; use convae or expert")
@@ -736,6 +738,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-filter", action="store_true",
                    help="without the motion layer: relays drive straight to their waypoints and task robots keep "
                         "their timetable (no connectivity filter, no braking guard; for comparison)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=d.precision,
+                   help="ConvAE inference precision (default auto: bf16 where the CPU has bf16 units; fp32 "
+                        "is what other CPUs run)")
+    p.add_argument("--runtime", choices=("auto", "torch", "onnx"), default=d.runtime,
+                   help="what runs the fp32 net (default auto: ONNX Runtime where the weights have an ONNX twin, "
+                        "else PyTorch)")
     p.add_argument("--weights", type=Path, default=None,
                    help="ConvAE weights file (default: the full assets/models/convae.pt where the CPU runs "
                         "it in bf16, the distilled assets/models/convae_fast.pt where it runs fp32)")
@@ -804,7 +812,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
                         weights=a.weights, out_dir=a.out,
                         name=a.name, overwrite=a.overwrite, live_url=a.live, summary_json=a.summary_json,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
-                        progress=not a.no_progress)
+                        progress=not a.no_progress, precision=a.precision, runtime=a.runtime)
 
 
 def _check_writable(out: Path) -> None:
@@ -892,7 +900,7 @@ def summary_record(res: PatrolResult) -> dict:
             ("seed", cfg.seed), ("planner", cfg.planner), ("raw", cfg.raw), ("weights", cfg.weights),
             ("failures", [list(f) for f in cfg.failures]), ("plan_margin_db", cfg.plan_margin_db),
             ("plan_lead_s", cfg.plan_lead_s), ("max_wait_s", cfg.motion.max_lag_s), ("filter", cfg.motion.enabled),
-            ("precision", cfg.precision), ("name", cfg.run_name()))},
+            ("precision", cfg.precision), ("runtime", cfg.runtime), ("name", cfg.run_name()))},
         "simulated_s": res.sim_time, "interrupted": res.interrupted or None,
         "control_steps": int(len(res.ctrl_times)), "feasible_steps": int(res.ctrl_feasible.sum()),
         "connected_share_feasible": res.feasible_connected_share, "infeasible_share": res.infeasible_share,

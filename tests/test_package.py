@@ -22,7 +22,7 @@ def test_wheel_carries_the_assets(tmp_path: Path) -> None:
                    check=True, capture_output=True, timeout=300)
     names = zipfile.ZipFile(next(tmp_path.glob("relaynet-*.whl"))).namelist()
     for need in ("assets/models/convae.pt", "assets/models/README.md", "assets/models/convae_fast.pt",
-                 "assets/models/convae_fast.md", "assets/city/city.xml",
+                 "assets/models/convae_fast.md", "assets/models/convae.onnx", "assets/models/convae_fast.onnx", "assets/city/city.xml",
                  "assets/robots/diffbot/diffbot.xml", "sim/scenarios/battery.toml"):
         assert need in names, need
 
@@ -49,6 +49,10 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path: Path) -> None:
     out = run("-c", "import numpy as np; from controllers.planner import ConvAEPlanner, DEFAULT_WEIGHTS; "
                     "print(DEFAULT_WEIGHTS); print(len(ConvAEPlanner.load().plan(np.array([[-34.91, 0], [34.91, 0]]))))")
     assert "site-packages" in out and out.strip().endswith("2")
+    # the fp32 path runs the shipped ONNX twin from the installed package
+    out = run("-c", "from controllers.planner import ConvAEPlanner, FAST_WEIGHTS; "
+                    "print(ConvAEPlanner.load(FAST_WEIGHTS, precision='fp32').runtime)")
+    assert out.strip() == "onnx"
     assert "connected at 100.00%" in run("-m", "sim.patrol", "--duration", "10", "--no-progress", "--out", "rec")
     assert "relaynet" in run("-m", "sim.patrol", "--version")
     run("-m", "controllers.evaluate", "line", "--quick", "--out", "eval", "--no-progress")

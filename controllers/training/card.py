@@ -159,7 +159,9 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
         "`data/val256`, seed 1003, not on the test set).",
         *_margin_rows(meta),
         "- Format: `torch.save` of a plain dict (format, version, config, state_dict, meta); loads with "
-        "`torch.load(weights_only=True)`; `controllers.convae.model.load_model`.",
+        "`torch.load(weights_only=True)`; `controllers.convae.model.load_model`. Its ONNX twin (the same name, "
+        "`.onnx`, written by `python -m controllers.convae.onnx_runtime WEIGHTS.pt`, which records the weights' "
+        "SHA-256) is what fp32 inference runs on ONNX Runtime.",
         "",
         "## Training (this machine: 2 CPU cores, no GPU)",
     ]
