@@ -510,7 +510,11 @@ def test_shipped_fast_model_is_the_distilled_student_and_plans_the_paper_line():
 
     planner = ConvAEPlanner.load(FAST_WEIGHTS, precision="fp32")
     assert planner.model.cfg.level_kernels == (4,) * 6 and planner.model.cfg.level_widths[0] < 64
-    assert planner.meta["distilled_from"]["file"] == "convae.pt"
+    chain, meta = [], planner.meta  # its own stage, then each parent's record (a fine-tune keeps them)
+    while isinstance(meta, dict):
+        chain.append(meta)
+        meta = meta.get("init_from")
+    assert [m["distilled_from"]["file"] for m in chain if "distilled_from" in m][0] == "convae.pt"
     plan = planner.plan_detailed(np.array([[-34.91, 0.0], [34.91, 0.0]]))
     assert plan.connected and len(plan.relay_xy) == 2
     np.testing.assert_allclose(np.sort(np.abs(plan.relay_xy[:, 0])), [11.0, 11.0], atol=2.5)

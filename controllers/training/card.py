@@ -243,6 +243,50 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
     return out
 
 
+def _student_stage(m: dict) -> str:
+    """One stage of a student's chain, for its card: a distillation or a fine-tune on expert labels."""
+    if "distill_config" in m or "train_config" not in m:
+        dc = m.get("distill_config", {})
+        lo, hi = dc.get("task_agents", ("?", "?"))
+        return (f"{m.get('minutes')} min, {m.get('samples_seen', 0):,} teams of {lo}-{hi} task agents, peak "
+                f"learning rate {dc.get('lr')}, squared error weighted 1 + {dc.get('peak_weight')} x target")
+    tc = m["train_config"]
+    sets = ", ".join(f"`{d['path']}` ({d.get('samples', 0):,} teams of {_agents(d)} task agents, seed {d.get('seed')})"
+                     for d in m.get("data_sets", [])) or f"`{m.get('data')}`"
+    over = (f", teams the expert serves with at least {tc['long_chain_relays']} relays drawn "
+            f"{tc['long_chain_factor']:g}x as often" if tc.get("long_chain_relays") else "")
+    return (f"{m.get('minutes', 0):.0f} min fine-tuning on the expert's own labels: {sets}{over}; "
+            f"{m.get('samples_seen', 0):,} samples seen, peak learning rate {tc.get('lr')}, squared error weighted "
+            f"1 + {tc.get('peak_weight')} x target")
+
+
+def _agents(d: dict) -> str:
+    lo, hi = d.get("task_agents", ("?", "?"))
+    return f"{lo}-{hi}"
+
+
+def _student_commands(m: dict, k: int) -> list[str]:
+    """The commands that redo stage `k` (0-based) of a student's chain into runs/student-{k + 1}."""
+    init = f" --init runs/student-{k}/model.pt" if k else ""
+    if "distill_config" in m or "train_config" not in m:
+        dc = m.get("distill_config", {})
+        lo, hi = dc.get("task_agents", (2, 8))
+        return [f"python -m controllers.training.distill --run runs/student-{k + 1}{init} --task-agents {lo}-{hi} "
+                f"--lr {dc.get('lr')} --budget-minutes {dc.get('budget_minutes'):g}"]
+    tc = m["train_config"]
+    out = [f"python -m controllers.training.dataset generate --task-agents {_agents(d)} --samples {d.get('samples')} "
+           f"--seed {d.get('seed')} --image-size {d.get('image_size', 256)}"
+           + (f" --method {d['method']}" if d.get("method") else "") + f" --out {d['path']}"
+           for d in m.get("data_sets", [])]
+    opts = (f" --loss {tc.get('loss')} --image-size {tc.get('image_size')}" + (" --size-buckets" if tc.get("size_buckets") else "")
+            + (f" --long-chain-relays {tc['long_chain_relays']} --long-chain-factor {tc['long_chain_factor']:g}"
+               if tc.get("long_chain_relays") else ""))
+    data = " ".join(d["path"] for d in m.get("data_sets", [])) or str(m.get("data", "")).replace(",", " ")
+    out.append(f"python -m controllers.training.train --run runs/student-{k + 1}{init} --data {data} --lr {tc.get('lr')}"
+               f"{opts} --budget-minutes {tc.get('budget_minutes'):g}")
+    return out
+
+
 def write_student_card(model_path: Path, results: Path, out: Path, speed: list[str] | None = None) -> Path:
     """The card of a distilled student (`controllers.training.distill`): what it is, how it was
     distilled (from its metadata, stage by stage), its quality (from `results`) and, if given,
@@ -255,7 +299,7 @@ def write_student_card(model_path: Path, results: Path, out: Path, speed: list[s
         parent = parent.get("init_from")
     chain = chain[::-1]
     n_params = sum(p.numel() for p in model.parameters())
-    teacher = meta.get("distilled_from", {})
+    teacher = next((m["distilled_from"] for m in chain if m.get("distilled_from")), {})
     lines = [
         f"# Model card: `{model_path.name}` (distilled student)",
         "",
@@ -269,15 +313,13 @@ def write_student_card(model_path: Path, results: Path, out: Path, speed: list[s
         f"- Distilled from `{teacher.get('file')}` (sha256 {str(teacher.get('sha256'))[:16]}): trained on the "
         "teacher's output images for fresh random task teams drawn as the paper's data set, in the planner's "
         "frames; the same extraction, margin and refinement run on its output.",
+        f"- Its ONNX twin `{model_path.with_suffix('.onnx').name}` (written by `python -m controllers.convae.onnx_runtime`, "
+        "which records the weights' SHA-256) is what fp32 inference runs on ONNX Runtime.",
         "",
-        "## Distillation (this machine: 2 CPU cores, no GPU)",
+        "## Distillation and fine-tuning (this machine: 2 CPU cores, no GPU)",
     ]
     for k, m in enumerate(chain, 1):
-        dc = m.get("distill_config", {})
-        lo, hi = dc.get("task_agents", ("?", "?"))
-        lines.append(f"{k}. {m.get('minutes')} min, {m.get('samples_seen', 0):,} teams of {lo}-{hi} task agents, peak "
-                     f"learning rate {dc.get('lr')}, squared error weighted 1 + {dc.get('peak_weight')} x target"
-                     + (" (from the previous stage's weights)." if k > 1 else "."))
+        lines.append(f"{k}. {_student_stage(m)}" + (" (from the previous stage's weights)." if k > 1 else "."))
     lines += ["", "## Quality (connected = λ2 > 5e-4 at 0 dBm)", "",
               "| suite | teams | planner | cases | connected at 0 dBm | mean power to connect (dBm) | relays vs expert |",
               "|---|---|---|---|---|---|---|", *(_suite_rows(results) or ["| – | – | – | – | not evaluated | – | – |"]), ""]
@@ -285,12 +327,9 @@ def write_student_card(model_path: Path, results: Path, out: Path, speed: list[s
         lines += ["## Speed", "", *speed, ""]
     lines += ["## Reproduce", "```bash"]
     for k, m in enumerate(chain):
-        dc = m.get("distill_config", {})
-        lo, hi = dc.get("task_agents", (2, 8))
-        init = f" --init runs/student-{k}/model.pt" if k else ""
-        lines.append(f"python -m controllers.training.distill --run runs/student-{k + 1}{init} --task-agents {lo}-{hi} "
-                     f"--lr {dc.get('lr')} --budget-minutes {dc.get('budget_minutes'):g}")
+        lines += _student_commands(m, k)
     lines += [f"cp runs/student-{len(chain)}/model.pt assets/models/{model_path.name}",
+              f"python -m controllers.convae.onnx_runtime assets/models/{model_path.name}",
               f"python -m controllers.evaluate all --quick --model assets/models/{model_path.name} --out docs/fast",
               "```", "The budgets are wall time on this 2-core machine: a faster or idle CPU sees more teams in them.", ""]
     out.write_text("\n".join(lines))

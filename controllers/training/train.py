@@ -266,11 +266,31 @@ def parent_record(path: Path, meta: dict) -> dict:
     """What a fine-tune stores about the weights it started from, with *their* ancestry
     (`init_from` nested), so a model file alone tells its whole training budget."""
     tc = meta.get("train_config", {})
-    return {"path": str(path), "samples_seen": meta.get("samples_seen"), "minutes": meta.get("minutes"),
-            "cpu_minutes": meta.get("cpu_minutes"), "data": meta.get("data"), "image_size": tc.get("image_size"),
-            "size_buckets": tc.get("size_buckets"), "lr": tc.get("lr"), "loss": tc.get("loss"),
-            "peak_weight": tc.get("peak_weight"), "history": meta.get("history", []),  # the card draws it
-            "init_from": meta.get("init_from")}
+    record = {"path": str(path), "samples_seen": meta.get("samples_seen"), "minutes": meta.get("minutes"),
+              "cpu_minutes": meta.get("cpu_minutes"), "data": meta.get("data"), "image_size": tc.get("image_size"),
+              "size_buckets": tc.get("size_buckets"), "lr": tc.get("lr"), "loss": tc.get("loss"),
+              "peak_weight": tc.get("peak_weight"), "history": meta.get("history", []),  # the card draws it
+              "init_from": meta.get("init_from")}
+    # a distilled student's own records (`controllers.training.distill`), which its card reads
+    for key in ("distill_config", "distilled_from", "train_config", "data_sets"):
+        if key in meta:
+            record[key] = meta[key]
+    return record
+
+
+def data_set_records(paths: list[Path]) -> list[dict]:
+    """Each data set's folder and manifest settings (what regenerates it: seed, samples, team sizes)."""
+    from controllers.training.dataset import read_manifest
+
+    out = []
+    for p in paths:
+        try:
+            m = read_manifest(Path(p) / "manifest.json")
+        except ValueError:
+            m = {}
+        out.append({"path": str(p), **{k: m[k] for k in ("samples", "seed", "task_agents", "image_size", "method")
+                                       if k in m}})
+    return out
 
 
 def _raise_interrupt(signum: int, frame: object) -> None:
@@ -461,7 +481,8 @@ def finish(run: Path, state: RunState, data: TrainData, clock: Clock, total_step
     meta = {"train_config": asdict(cfg), "data": str(data.label), "samples_in_data": len(data.ds), "steps": state.step,
             "total_steps": total_steps, "samples_seen": state.step * cfg.batch * world,
             "minutes": clock.wall() / 60, "bf16": use_bf16, "history": state.history, "torch": torch.__version__,
-            "world_size": world, "init_from": state.init_from, "cpu_minutes": clock.cpu() / 60}
+            "world_size": world, "init_from": state.init_from, "cpu_minutes": clock.cpu() / 60,
+            "data_sets": data_set_records([Path(p) for p in str(data.label).split(",")])}
     feed = data.feed
     if feed is not None:
         meta["fresh"] = {"workers": cfg.fresh_workers, "samples_received": feed.received,
