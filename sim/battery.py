@@ -45,6 +45,7 @@ from sim.workers import die_with_parent, ray_map
 from sim.version import add_version_flag
 
 DEFAULT_SCENARIOS = Path(__file__).resolve().parent / "scenarios" / "battery.toml"
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
 class BatteryError(Exception):
@@ -65,6 +66,9 @@ class Scenario:
     planner: str = "convae"
     plan_margin: float = 2.0  # dB
     filter: bool = True  # the connectivity filter of the motion layer
+    # ConvAE inference: "auto" (bf16 and the full model where the CPU has bf16 units), "fp32" (the
+    # distilled model on ONNX Runtime: what other CPUs run) or "bf16"
+    precision: str = "auto"
 
 
 @dataclass
@@ -136,6 +140,8 @@ def load_scenarios(path: Path) -> list[Scenario]:
             raise BatteryError(f"{where}: needs agents >= 2, relays >= 0 and a positive duration")
         for f in sc.failures:
             _failure(f, sc.relays, where)
+        if sc.precision not in PRECISIONS:
+            raise BatteryError(f"{where}: precision must be one of {', '.join(PRECISIONS)}, got {sc.precision!r}")
         out.append(sc)
     return out
 
@@ -165,7 +171,7 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
     with tempfile.TemporaryDirectory(prefix="battery-") as scratch:
         cfg = PatrolConfig(n_task=sc.agents, n_relay=sc.relays, power_dbm=sc.power, duration=sc.duration,
                            seed=sc.seed, planner=sc.planner, plan_margin_db=sc.plan_margin, failures=failures,
-                           motion=MotionConfig(enabled=sc.filter), progress=False,
+                           motion=MotionConfig(enabled=sc.filter), progress=False, precision=sc.precision,
                            out_dir=Path(record_dir or scratch), name=sc.name)
         res = run_patrol(cfg)
     ok = res.ctrl_feasible
@@ -313,6 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="rerun scenarios already in <out>/rows/")
     p.add_argument("--record", action="store_true", help="keep each patrol's .rrd and .mcap in <out>/recordings/")
     p.add_argument("--no-filter", action="store_true", help="every scenario without the connectivity filter")
+    p.add_argument("--precision", choices=PRECISIONS, default=None,
+                   help="every scenario's ConvAE precision (fp32: the distilled model on ONNX Runtime, what a "
+                        "CPU without bf16 units runs; default: each scenario's own, auto)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -335,6 +344,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             scenarios = [Scenario(**{**asdict(s), "duration": a.duration}) for s in scenarios]
         if a.no_filter:
             scenarios = [Scenario(**{**asdict(s), "filter": False}) for s in scenarios]
+        if a.precision is not None:
+            scenarios = [Scenario(**{**asdict(s), "precision": a.precision}) for s in scenarios]
         t0 = time.perf_counter()
         rows = run_battery(scenarios, a.out, a.workers, a.force, a.ray, a.ray_address, a.record, not a.no_progress)
     except BatteryError as exc:

@@ -58,6 +58,7 @@ def test_a_short_battery_holds_and_writes_its_tables(tmp_path: Path, capsys: pyt
     ("[[scenario]]\nname = 'a'\n[[scenario]]\nname = 'a'\n", "must be unique"),
     ("not toml [", "not valid TOML"),
     ("x = 1\n", "no [[scenario]] tables"),
+    ("[[scenario]]\nname = 'a'\nprecision = 'fp16'\n", "precision must be one of"),
 ])
 def test_bad_scenario_files_get_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
                                          message: str) -> None:
@@ -73,3 +74,23 @@ def test_the_shipped_battery_has_what_the_issue_asks_for() -> None:
     assert len(sc) >= 40 and all(s.duration == 180.0 for s in sc)
     assert {s.agents for s in sc} >= set(range(3, 13)) and min(s.power for s in sc) <= 9 and max(s.power for s in sc) >= 24
     assert sum(bool(s.failures) for s in sc) >= 10 and any(s.seed is None for s in sc)
+
+
+def test_precision_applies_to_every_scenario(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`--precision fp32` runs each patrol on the path a CPU without bf16 units takes."""
+    seen = []
+
+    class Handed(Exception):
+        """The stub's stop: only the scenarios handed to the runner matter here."""
+
+    def runner(scenarios, *args):
+        seen.extend(scenarios)
+        raise Handed
+
+    monkeypatch.setattr(battery, "run_battery", runner)
+    spec = tmp_path / "short.toml"
+    spec.write_text(SHORT)
+    with pytest.raises(Handed):
+        battery.main(["--scenarios", str(spec), "--out", str(tmp_path / "o"), "--precision", "fp32", "--no-progress"])
+    assert [s.precision for s in seen] == ["fp32"] * 3
+    assert {s.precision for s in battery.load_scenarios(spec)} == {"auto"}
