@@ -11,7 +11,7 @@ Runtime (this code) and on PyTorch eager (the code before), and in bf16, on one 
   model in fp32): the loop's wall time, its `mj_step` time, and `mj_step` alone on the same world
   for the same simulated time.
 
-    .venv/bin/python benchmarks/bench_cpu.py                  # ~2-3 min on 2 cores
+    .venv/bin/python benchmarks/bench_cpu.py                  # ~5 min on 2 cores
     .venv/bin/python benchmarks/bench_cpu.py --teams 10 --duration 30
 
 Quality is not re-measured here (`python -m controllers.evaluate testset --quick --model W`).

@@ -145,7 +145,16 @@ def _bf16_copy(model: "ConvAE") -> "ConvAE":
     return net.requires_grad_(False).eval()
 
 
+PRECISIONS = ("auto", "fp32", "bf16")
 RUNTIMES = ("auto", "torch", "onnx")
+
+
+def runs_bf16(precision: str, runtime: str = "auto") -> bool:
+    """Whether a planner with these settings runs the net in bf16: asked for, or "auto" on a CPU
+    with bf16 units (AMX / AVX512-BF16) unless ONNX Runtime (fp32 only) is asked for."""
+    from controllers.convae.model import cpu_has_bf16
+
+    return precision == "bf16" or (precision == "auto" and runtime != "onnx" and cpu_has_bf16())
 
 
 def _open_twin(model: "ConvAE", onnx_path: Path | str | None, required: bool) -> "OnnxConvAE | None":
@@ -200,7 +209,7 @@ class ConvAEPlanner:
                  extract: ExtractConfig | None = None, refine_iters: int = 30,
                  margin_db: float | None = None, precision: str = "auto", ascent: str = "always",
                  runtime: str = "auto", onnx_path: Path | str | None = None) -> None:
-        if precision not in ("auto", "fp32", "bf16"):
+        if precision not in PRECISIONS:
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
         if ascent not in ("always", "repair"):
             raise ValueError(f"ascent must be 'always' or 'repair', got {ascent!r}")
@@ -209,9 +218,7 @@ class ConvAEPlanner:
         if runtime == "onnx" and precision == "bf16":
             raise ValueError("runtime 'onnx' runs fp32 only; use precision 'fp32' or 'auto', or runtime 'torch'")
         # bf16 with channels_last is the fast path where the CPU has bf16 units (AMX / AVX512-BF16)
-        from controllers.convae.model import cpu_has_bf16
-
-        self.bf16 = precision == "bf16" or (precision == "auto" and runtime != "onnx" and cpu_has_bf16())
+        self.bf16 = runs_bf16(precision, runtime)
         self.model = model.eval()
         self._net = _bf16_copy(model) if self.bf16 else self.model
         # fp32: the exported twin on ONNX Runtime where there is one (controllers.convae.onnx_runtime)
@@ -342,4 +349,4 @@ class ConvAEPlanner:
         return optimize(q, relays, REFERENCE, self.refine_config, "gradient").relay_xy
 
 
-__all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "DisconnectedPlanWarning", "StaleTwinWarning", "RUNTIMES", "FAST_WEIGHTS", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]
+__all__ = ["ConvAEPlanner", "ExpertPlanner", "Plan", "DisconnectedPlanWarning", "StaleTwinWarning", "PRECISIONS", "RUNTIMES", "runs_bf16", "FAST_WEIGHTS", "allocate_relays", "fill_gaps", "DEFAULT_WEIGHTS"]

@@ -41,11 +41,11 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from controllers.planner import PRECISIONS
 from sim.workers import die_with_parent, ray_map
 from sim.version import add_version_flag
 
 DEFAULT_SCENARIOS = Path(__file__).resolve().parent / "scenarios" / "battery.toml"
-PRECISIONS = ("auto", "fp32", "bf16")
 
 
 class BatteryError(Exception):

@@ -43,6 +43,7 @@ from controllers.expert import DisconnectedPlanWarning
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
 from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands, headway_scale,
                                 nominal_velocity, slide_velocity)
+from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import Recorders, open_recorders
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, laplacian, mst_relays
@@ -262,11 +263,9 @@ def patrol_weights(cfg: PatrolConfig) -> Path:
     at 2 Hz beside the physics (docs/DESIGN.md, "The distilled model")."""
     if cfg.weights is not None:
         return Path(cfg.weights)
-    from controllers.convae.model import cpu_has_bf16
-    from controllers.planner import DEFAULT_WEIGHTS, FAST_WEIGHTS
+    from controllers.planner import DEFAULT_WEIGHTS, FAST_WEIGHTS, runs_bf16
 
-    bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and cfg.runtime != "onnx" and cpu_has_bf16())
-    return DEFAULT_WEIGHTS if bf16 else FAST_WEIGHTS
+    return DEFAULT_WEIGHTS if runs_bf16(cfg.precision, cfg.runtime) else FAST_WEIGHTS
 
 
 def make_planner(cfg: PatrolConfig) -> Planner:
@@ -738,10 +737,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-filter", action="store_true",
                    help="without the motion layer: relays drive straight to their waypoints and task robots keep "
                         "their timetable (no connectivity filter, no braking guard; for comparison)")
-    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=d.precision,
+    p.add_argument("--precision", choices=PRECISIONS, default=d.precision,
                    help="ConvAE inference precision (default auto: bf16 where the CPU has bf16 units; fp32 "
                         "is what other CPUs run)")
-    p.add_argument("--runtime", choices=("auto", "torch", "onnx"), default=d.runtime,
+    p.add_argument("--runtime", choices=RUNTIMES, default=d.runtime,
                    help="what runs the fp32 net (default auto: ONNX Runtime where the weights have an ONNX twin, "
                         "else PyTorch)")
     p.add_argument("--weights", type=Path, default=None,

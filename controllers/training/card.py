@@ -243,9 +243,14 @@ def write_card(model_path: Path, results: Path, out: Path) -> Path:
     return out
 
 
+def _distilled(m: dict) -> bool:
+    """Whether a stage of a student's chain is a distillation (else a fine-tune on expert labels)."""
+    return "distill_config" in m or "train_config" not in m
+
+
 def _student_stage(m: dict) -> str:
     """One stage of a student's chain, for its card: a distillation or a fine-tune on expert labels."""
-    if "distill_config" in m or "train_config" not in m:
+    if _distilled(m):
         dc = m.get("distill_config", {})
         lo, hi = dc.get("task_agents", ("?", "?"))
         return (f"{m.get('minutes')} min, {m.get('samples_seen', 0):,} teams of {lo}-{hi} task agents, peak "
@@ -268,7 +273,7 @@ def _agents(d: dict) -> str:
 def _student_commands(m: dict, k: int) -> list[str]:
     """The commands that redo stage `k` (0-based) of a student's chain into runs/student-{k + 1}."""
     init = f" --init runs/student-{k}/model.pt" if k else ""
-    if "distill_config" in m or "train_config" not in m:
+    if _distilled(m):
         dc = m.get("distill_config", {})
         lo, hi = dc.get("task_agents", (2, 8))
         return [f"python -m controllers.training.distill --run runs/student-{k + 1}{init} --task-agents {lo}-{hi} "
