@@ -413,10 +413,11 @@ class _PatrolLoop:
         working = self.hl.available
         team = np.vstack([xy[:n], xy[n:][working]])
         lam = float(np.linalg.eigvalsh(laplacian(adjacency(team, self.channel)))[1]) if len(team) > 1 else 1.0
+        ok = can_connect(xy[:n], int(working.sum()), self.channel)
+        self.progress.waiting = bool(lam <= CONNECTED_TOL) and self.cfg.motion.enabled and self.cfg.motion.task_yield
         self.ctrl_t.append(t)
         self.ctrl_lam.append(lam)
-        self.progress.waiting = bool(lam <= CONNECTED_TOL) and self.cfg.motion.enabled and self.cfg.motion.task_yield
-        self.ctrl_ok.append(can_connect(xy[:n], int(working.sum()), self.channel))
+        self.ctrl_ok.append(ok)
         if self._last_relay_xy is not None:
             d = xy[n:] - self._last_relay_xy
             self.driven += float(np.sum(np.hypot(d[:, 0], d[:, 1])))
@@ -458,14 +459,18 @@ class _PatrolLoop:
     def result(self, wall: float, paths: dict[str, Path]) -> PatrolResult:
         """The run's summary record."""
         n, m = self.cfg.n_task, self.cfg.n_relay
+        # A signal can land between two appends of one step: keep only the steps every series has.
+        c = min(len(self.ctrl_t), len(self.ctrl_lam), len(self.ctrl_ok))
+        p = min(len(self.ticks), len(self.lam), len(self.in_use), len(self.needed), len(self.available))
+        r = min(len(self.task_rec), len(self.relay_rec))
         return PatrolResult(
-            config=self.cfg, times=np.array(self.ticks), lambda2=np.array(self.lam),
-            ctrl_times=np.array(self.ctrl_t), ctrl_lambda2=np.array(self.ctrl_lam),
-            ctrl_feasible=np.array(self.ctrl_ok, dtype=bool), relay_distance=self.driven,
-            relays_in_use=np.array(self.in_use), relays_needed=np.array(self.needed),
-            relays_available=np.array(self.available),
-            task_xy=np.array(self.task_rec).reshape(len(self.task_rec), n, 2),
-            relay_xy=np.array(self.relay_rec).reshape(len(self.relay_rec), m, 2),
+            config=self.cfg, times=np.array(self.ticks[:p]), lambda2=np.array(self.lam[:p]),
+            ctrl_times=np.array(self.ctrl_t[:c]), ctrl_lambda2=np.array(self.ctrl_lam[:c]),
+            ctrl_feasible=np.array(self.ctrl_ok[:c], dtype=bool), relay_distance=self.driven,
+            relays_in_use=np.array(self.in_use[:p]), relays_needed=np.array(self.needed[:p]),
+            relays_available=np.array(self.available[:p]),
+            task_xy=np.array(self.task_rec[:r]).reshape(r, n, 2),
+            relay_xy=np.array(self.relay_rec[:r]).reshape(r, m, 2),
             timing=self.timing, wall=wall, paths=paths, events=self.events, warnings=self.world.warnings(),
             min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1],
             max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag())

@@ -376,6 +376,28 @@ def test_a_signal_finishes_both_files_and_prints_the_summary(tmp_path: Path, sig
     assert not (tmp_path / ".long.lock").exists()
 
 
+def test_a_signal_between_two_series_of_one_step_still_gives_a_summary(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A signal can land after one series of a control step grew and before the next did."""
+    import sim.patrol as patrol
+
+    real, calls = patrol._PatrolLoop.measure, [0]
+
+    def measure(self: patrol._PatrolLoop, t: float) -> None:
+        calls[0] += 1
+        if calls[0] == 25:
+            self.ctrl_t.append(t)
+            raise KeyboardInterrupt("SIGTERM")
+        real(self, t)
+
+    monkeypatch.setattr(patrol._PatrolLoop, "measure", measure)
+    res = patrol.run_patrol(patrol.PatrolConfig(duration=10.0, planner="expert", out_dir=tmp_path, progress=False))
+    assert res.interrupted == "SIGTERM"
+    assert len(res.ctrl_times) == len(res.ctrl_lambda2) == len(res.ctrl_feasible) == 24
+    assert "connected at" in patrol.summary(res)
+    assert patrol.summary_record(res)["control_steps"] == 24
+
+
 def test_after_a_hard_kill_recover_makes_both_files_whole(tmp_path: Path) -> None:
     from mcap.reader import make_reader
     from mcap.stream_reader import StreamReader
