@@ -29,6 +29,7 @@ import os
 import math
 import signal
 import sys
+import threading
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, fields
@@ -554,6 +555,44 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
         hl.close()
 
 
+class _OneInterrupt:
+    """While a patrol records, the first SIGINT / SIGTERM raises KeyboardInterrupt("SIGINT" /
+    "SIGTERM") and every later one is only noted, as is any once the loop is over
+    (`finishing`): a second Ctrl-C must not cut the recordings short.
+
+    Main thread only (nowhere else can set handlers); a signal that was ignored stays ignored.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.old: dict[int, object] = {}
+        self.noted: list[int] = []
+
+    def __enter__(self) -> "_OneInterrupt":
+        if threading.current_thread() is threading.main_thread():
+            self.old = {s: signal.getsignal(s) for s in self.SIGNALS if signal.getsignal(s) is not signal.SIG_IGN}
+            for s in self.old:
+                signal.signal(s, self._first)
+        return self
+
+    def _first(self, signum: int, frame: object) -> None:
+        self.finishing()
+        raise KeyboardInterrupt("SIGTERM" if signum == signal.SIGTERM else "SIGINT")
+
+    def _later(self, signum: int, frame: object) -> None:
+        self.noted.append(signum)
+
+    def finishing(self) -> None:
+        """From now on signals are only noted."""
+        for s in self.old:
+            signal.signal(s, self._later)
+
+    def __exit__(self, *exc: object) -> None:
+        for s, handler in self.old.items():
+            signal.signal(s, handler)
+
+
 def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: RouteProgress, t_setup: float
          ) -> PatrolResult:
     """The simulation loop of `run_patrol`: one control tick at a time, planning and recording at their rates."""
@@ -570,7 +609,7 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
                              live_url=cfg.live_url)
     except (OSError, ValueError) as exc:
         raise InputError(str(exc)) from None
-    with rec:
+    with _OneInterrupt() as signals, rec:  # rec closes first, while signals are only noted
         rec.log_event(0.0, f"patrol start: {cfg.n_task} task + {cfg.n_relay} relay robots, {cfg.power_dbm:g} dBm, "
                            f"planner {cfg.planner}, filter {'on' if cfg.motion.enabled else 'off'}")
         loop.timing.setup = time.perf_counter() - t_setup
@@ -594,6 +633,7 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
             t_end = loop.ctrl_t[-1] if loop.ctrl_t else 0.0
             loop.events.append((t_end, f"interrupted by {interrupted}"))
             rec.log_event(t_end, f"interrupted by {interrupted}")
+        signals.finishing()
         wall = time.perf_counter() - wall0
         paths = dict(rec.paths)
     progress.close()

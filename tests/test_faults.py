@@ -376,6 +376,25 @@ def test_a_signal_finishes_both_files_and_prints_the_summary(tmp_path: Path, sig
     assert not (tmp_path / ".long.lock").exists()
 
 
+def test_more_signals_while_the_files_finish_do_not_cut_them_short(tmp_path: Path) -> None:
+    """A user who presses Ctrl-C again (or a supervisor that follows with SIGTERM) still gets whole files."""
+    from mcap.reader import make_reader
+
+    from sim.recorders import readback
+
+    proc = _start_long_patrol(tmp_path)
+    for sig in (signal.SIGINT, signal.SIGINT, signal.SIGTERM, signal.SIGINT):
+        proc.send_signal(sig)
+        time.sleep(0.01)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted by SIGINT" in err
+    assert readback.verify_rrd(tmp_path / "long.rrd")
+    with open(tmp_path / "long.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count > 100
+    assert not (tmp_path / ".long.lock").exists()
+
+
 def test_a_signal_between_two_series_of_one_step_still_gives_a_summary(tmp_path: Path,
                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     """A signal can land after one series of a control step grew and before the next did."""
