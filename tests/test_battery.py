@@ -94,3 +94,12 @@ def test_precision_applies_to_every_scenario(tmp_path: Path, monkeypatch: pytest
         battery.main(["--scenarios", str(spec), "--out", str(tmp_path / "o"), "--precision", "fp32", "--no-progress"])
     assert [s.precision for s in seen] == ["fp32"] * 3
     assert {s.precision for s in battery.load_scenarios(spec)} == {"auto"}
+
+
+def test_the_held_out_scenarios_share_no_route_with_the_tuning_battery() -> None:
+    """Scenarios to judge a change of the motion layer on must be routes no tuning has seen."""
+    tuning = battery.load_scenarios(battery.DEFAULT_SCENARIOS)
+    held = battery.load_scenarios(battery.DEFAULT_SCENARIOS.with_name("holdout.toml"))
+    assert len(held) >= 20 and all(s.duration == 180.0 for s in held)
+    assert {s.seed for s in held}.isdisjoint({s.seed for s in tuning})
+    assert max(s.power for s in held) <= 15 and None not in {s.seed for s in held}
