@@ -30,6 +30,7 @@ import csv
 import json
 import math
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -42,7 +43,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from controllers.planner import PRECISIONS
-from sim.workers import die_with_parent, ray_map
+from sim.workers import quiet_worker, ray_map, stop_workers
 from sim.version import add_version_flag
 
 DEFAULT_SCENARIOS = Path(__file__).resolve().parent / "scenarios" / "battery.toml"
@@ -174,6 +175,8 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
                            motion=MotionConfig(enabled=sc.filter), progress=False, precision=sc.precision,
                            out_dir=Path(record_dir or scratch), name=sc.name)
         res = run_patrol(cfg)
+    if res.interrupted:  # a cut-short patrol is no result: the scenario reruns next time
+        raise KeyboardInterrupt(res.interrupted)
     ok = res.ctrl_feasible
     bad = ok & (res.ctrl_lambda2 <= 5e-4)
     return Row(
@@ -202,9 +205,12 @@ def _run_local(todo: list[Scenario], workers: int, record_dir: str | None) -> It
         for sc in todo:
             yield run_scenario(sc, record_dir)
         return
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=die_with_parent)
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=quiet_worker)
     try:  # run_scenario reports its own errors; what reaches here is an interrupt or a dead worker
         yield from (fut.result() for fut in as_completed([pool.submit(run_scenario, sc, record_dir) for sc in todo]))
+    except BaseException:  # Ctrl-C, SIGTERM, a dead worker, the caller giving up: stop what still runs
+        stop_workers(pool)
+        raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
@@ -326,9 +332,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _sigterm(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt("SIGTERM")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit status."""
+    """Entry point; returns the exit status (0 all held, 1 some broke, 2 bad input, 130 / 143 stopped
+    by SIGINT / SIGTERM: the finished scenarios are kept)."""
     a = build_parser().parse_args(argv)
+    old = signal.signal(signal.SIGTERM, _sigterm)
     try:
         if a.workers < 0:
             raise BatteryError(f"--workers must be >= 0, got {a.workers}")
@@ -351,6 +363,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BatteryError as exc:
         print(f"sim.battery: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:
+        kept = len(list((a.out / "rows").glob("*.json")))
+        print(f"sim.battery: interrupted by {str(exc) or 'SIGINT'}; {kept} finished scenarios are kept in {a.out}/rows/ "
+              f"(the same command goes on from them)", file=sys.stderr)
+        return 143 if str(exc) == "SIGTERM" else 130
+    finally:
+        signal.signal(signal.SIGTERM, old)
     held = sum(r.connected_pct >= 100.0 for r in rows)
     print((a.out / "battery.md").read_text(), end="")
     print(f"{held} of {len(rows)} held; {time.perf_counter() - t0:.0f} s; tables in {a.out}/battery.md, "

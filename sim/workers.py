@@ -9,6 +9,7 @@ the parent is still the one that started it.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -39,6 +40,39 @@ def die_with_parent(poll_s: float = 1.0) -> None:
                 os._exit(1)
 
     threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
+def quiet_worker() -> None:
+    """Pool initializer for workers whose driver handles Ctrl-C: end with the parent
+    (`die_with_parent`) and ignore SIGINT, which a terminal sends to every process of the job;
+    the driver stops its workers itself (`stop_workers`)."""
+    die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextlib.contextmanager
+def signals_ignored() -> Iterator[None]:
+    """SIGINT and SIGTERM ignored inside the block (main thread only): cleanup after a first
+    Ctrl-C must not be cut short by a second."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+
+
+def stop_workers(pool: Any) -> None:
+    """Cancel a ProcessPoolExecutor's pending jobs and send its running workers SIGTERM (a patrol
+    in one finishes its files and ends), then wait for the pool to wind down."""
+    with signals_ignored():
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):  # no public API before 3.14
+            if proc.is_alive():
+                proc.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def ray_map(fn: Callable[..., Any], calls: Sequence[tuple], address: str | None = None, num_cpus: float = 1,
