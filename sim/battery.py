@@ -43,7 +43,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from controllers.planner import PRECISIONS
-from sim.workers import quiet_worker, ray_map, stop_workers
+from sim.workers import ignore_further_interrupts, quiet_worker, ray_map, stop_workers
 from sim.version import add_version_flag
 
 DEFAULT_SCENARIOS = Path(__file__).resolve().parent / "scenarios" / "battery.toml"
@@ -364,6 +364,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"sim.battery: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
+        ignore_further_interrupts()
         kept = len(list((a.out / "rows").glob("*.json")))
         print(f"sim.battery: interrupted by {str(exc) or 'SIGINT'}; {kept} finished scenarios are kept in {a.out}/rows/ "
               f"(the same command goes on from them)", file=sys.stderr)

@@ -4,7 +4,9 @@ A process pool's workers are ordinary children: when the driver is killed outrig
 (SIGKILL, the OOM killer), nothing tells them, and they solve on forever. `die_with_parent`
 runs as a pool's initializer: on Linux the kernel sends the worker SIGTERM when its parent
 dies (prctl PR_SET_PDEATHSIG); everywhere a daemon thread also checks once a second that
-the parent is still the one that started it.
+the parent is still the one that started it. Ctrl-C is the driver's to handle: a terminal
+sends it to every process of the job, so pool workers ignore it (`quiet_worker`) and the
+driver stops them (`stop_workers`), with further signals ignored while it winds down.
 """
 
 from __future__ import annotations
@@ -63,6 +65,14 @@ def signals_ignored() -> Iterator[None]:
     finally:
         for s, handler in old.items():
             signal.signal(s, handler)
+
+
+def ignore_further_interrupts() -> None:
+    """A command that is winding down after Ctrl-C ignores SIGINT and SIGTERM from here on (main
+    thread only): a second Ctrl-C must not turn a clean stop into a traceback."""
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
 
 
 def stop_workers(pool: Any) -> None:

@@ -18,6 +18,7 @@ from controllers.evaluation.snapshots import run_snapshots
 from controllers.evaluation.teams import run_generalization, run_testset
 from controllers.evaluation.timing import run_timing
 from sim.version import add_version_flag
+from sim.workers import ignore_further_interrupts
 
 RUNNERS = {
     "line": lambda cfg, model: run_snapshots("line", cfg, model),
@@ -98,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        ignore_further_interrupts()
         print("\ninterrupted: cached per-case results and finished data set shards are kept; "
               "rerun the same command to continue", file=sys.stderr)
         return 130

@@ -31,7 +31,7 @@ from controllers.evaluation.plots import (SnapshotPanel, diff_hist_counts, histo
 from controllers.evaluation.snapshots import plan_background
 from controllers.expert import FAST_METHOD, optimize
 from sim.radio import CONNECTED_TOL
-from sim.workers import die_with_parent, ray_map
+from sim.workers import quiet_worker, ray_map, stop_workers
 
 
 
@@ -75,7 +75,7 @@ _RAY_PLANNERS: dict[str, EvalPlanner] = {}  # a Ray worker's planners, by the we
 
 
 def _init_worker(model_path: str, threads: int) -> None:
-    die_with_parent()
+    quiet_worker()
     torch.set_num_threads(threads)
     _WORKER["planner"] = load_planner(Path(model_path)).planner
 
@@ -136,9 +136,8 @@ def evaluated_chunks(cfg: EvalConfig, model: LoadedModel, todo: list[tuple[int, 
         try:
             for fut in as_completed(futures):
                 yield fut.result()
-        except BaseException:
-            for f in futures:
-                f.cancel()
+        except BaseException:  # Ctrl-C, a dead worker: unfinished chunks are scratch work
+            stop_workers(pool)
             raise
 
 

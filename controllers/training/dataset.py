@@ -34,7 +34,7 @@ import numpy as np
 from controllers.convae.images import usable_half_extent
 from controllers.expert import FAST_METHOD, mst_seed, optimize
 from sim.radio import ChannelModel
-from sim.workers import die_with_parent, ray_map
+from sim.workers import ignore_further_interrupts, quiet_worker, ray_map, stop_workers
 from sim.version import add_version_flag
 
 FORMAT_VERSION = 1
@@ -218,14 +218,13 @@ def _results_local(todo: list[int], cfg: GenerateConfig, workers: int) -> Iterat
         for s in todo:
             yield s, generate_shard(s, cfg)
         return
-    with ProcessPoolExecutor(max_workers=workers, initializer=die_with_parent) as pool:
+    with ProcessPoolExecutor(max_workers=workers, initializer=quiet_worker) as pool:
         futures = {pool.submit(generate_shard, s, cfg): s for s in todo}
         try:
             for fut in as_completed(futures):
                 yield futures[fut], fut.result()
-        except BaseException:
-            for f in futures:
-                f.cancel()
+        except BaseException:  # Ctrl-C, a dead worker: unfinished shards are scratch work
+            stop_workers(pool)
             raise
 
 
@@ -390,6 +389,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        ignore_further_interrupts()
         print("\ninterrupted: finished shards are kept; rerun the same command to resume", file=sys.stderr)
         return 130
     return 0

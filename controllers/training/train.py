@@ -39,6 +39,7 @@ from controllers.training.dataset import TeamDataset, load_many
 from controllers.convae.images import render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, cpu_has_bf16, load_model, save_model
 from sim.version import add_version_flag
+from sim.workers import ignore_further_interrupts, signals_ignored
 
 # the 8 symmetries of the square as 2x2 matrices acting on row vectors (x, y)
 DIHEDRAL = np.array([[[c * a, -s * b], [s * a, c * b]] for a, b in ((1, 1), (1, -1))
@@ -579,8 +580,9 @@ def train(data: Path | Sequence[Path], run: Path, cfg: TrainConfig, resume: bool
             if max_minutes is not None and now - clock.t_start > max_minutes * 60:
                 break
     except KeyboardInterrupt:
-        if is_main:  # keep every finished step: the run resumes exactly here
-            checkpoint(run / "last.pt", state, clock)
+        if is_main:  # keep every finished step: the run resumes exactly here (a second Ctrl-C waits for it)
+            with signals_ignored():
+                checkpoint(run / "last.pt", state, clock)
         raise
     finally:
         if old_handler is not None:
@@ -682,6 +684,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        ignore_further_interrupts()
         print(f"\ninterrupted: the last checkpoint in {args.run} is kept; rerun with --resume", file=sys.stderr)
         return 130
     return 0
