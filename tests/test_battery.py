@@ -106,32 +106,20 @@ def test_the_held_out_scenarios_share_no_route_with_the_tuning_battery() -> None
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_ctrl_c_stops_the_battery_keeps_finished_rows_and_records_no_cut_short_one(tmp_path: Path,
-                                                                                   workers: int) -> None:
+def test_ctrl_c_stops_the_battery_keeps_finished_rows_and_records_no_cut_short_one(tmp_path: Path, workers: int,
+                                                                                   ctrl_c_twice) -> None:  # noqa: ANN001
     """Ctrl-C from a terminal (to the whole job, twice) ends the battery with a one-line message and
     status 130, leaves no worker behind, and writes no row for a scenario it cut short."""
-    import os
-    import signal
-    import subprocess
     import sys
-    import time
+
+    from conftest import job_gone
 
     long = "\n".join(line.replace("duration = 20.0", "duration = 600.0") for line in SHORT.splitlines())
     (tmp_path / "s.toml").write_text(long)
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "sim.battery", "--scenarios", str(tmp_path / "s.toml"),
-                             "--out", str(out), "--workers", str(workers), "--no-progress"],
-                            cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    time.sleep(12)  # the patrols are under way
-    for _ in range(2):
-        os.killpg(proc.pid, signal.SIGINT)
-        time.sleep(0.05)
-    _, err = proc.communicate(timeout=90)
-    assert proc.returncode == 130, err
+    code, err, job = ctrl_c_twice([sys.executable, "-m", "sim.battery", "--scenarios", str(tmp_path / "s.toml"),
+                                   "--out", str(out), "--workers", str(workers), "--no-progress"], after_s=12.0)
+    assert code == 130, err
     assert "Traceback" not in err and "interrupted by SIGINT" in err
-    time.sleep(0.5)
-    with pytest.raises(ProcessLookupError):
-        os.killpg(proc.pid, 0)  # no process of the job is left
+    assert job_gone(job), "a worker outlived the battery"
     assert list((out / "rows").glob("*.json")) == []  # 600 s patrols: none finished, none recorded

@@ -226,30 +226,17 @@ def test_generate_workers_die_with_a_killed_driver(tmp_path: Path) -> None:
     assert not alive, f"workers {alive} outlived their driver"
 
 
-def test_ctrl_c_twice_stops_generate_with_one_line_and_no_worker_left(tmp_path: Path) -> None:
+def test_ctrl_c_twice_stops_generate_with_one_line_and_no_worker_left(tmp_path: Path, ctrl_c_twice) -> None:  # noqa: ANN001
     """A terminal's Ctrl-C reaches the driver and its workers alike; twice in a row it must still end
     in the resumable stop (status 130, one line), not a hang in the pool's shutdown or a traceback."""
-    proc = subprocess.Popen([PY, "-m", "controllers.training.dataset", "generate", "--samples", "5000", "--workers", "2",
-                             "--task-agents", "8-12", "--no-progress", "--out", str(tmp_path / "ds")], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    time.sleep(6.0)  # the pool is solving
-    for _ in range(2):
-        os.killpg(proc.pid, signal.SIGINT)
-        time.sleep(0.05)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    from conftest import job_gone
+
+    code, err, job = ctrl_c_twice([PY, "-m", "controllers.training.dataset", "generate", "--samples", "5000",
+                                   "--workers", "2", "--task-agents", "8-12", "--no-progress",
+                                   "--out", str(tmp_path / "ds")], after_s=6.0, timeout_s=60.0)
+    assert code == 130, err
     assert "Traceback" not in err and "interrupted" in err
-    deadline = time.time() + 5.0
-    while time.time() < deadline:
-        try:
-            os.killpg(proc.pid, 0)
-        except ProcessLookupError:
-            break
-        time.sleep(0.2)
-    else:
-        os.killpg(proc.pid, signal.SIGKILL)
-        raise AssertionError("workers outlived the interrupted driver")
+    assert job_gone(job), "workers outlived the interrupted driver"
 
 
 # ---- training CLIs ----------------------------------------------------------------------------
