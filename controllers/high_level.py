@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Callable, Protocol
 
@@ -30,6 +30,7 @@ import numpy as np
 
 from controllers.assignment import assign_relays
 from controllers.expert import ExpertConfig, mst_seed, optimize
+from controllers.transition import staging_goals, transition_certificate
 from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, adjacency, algebraic_connectivity,
                        batch_algebraic_connectivity, check_positions, lambda2_of_adjacencies, mst_edges)
 
@@ -74,6 +75,10 @@ class HighLevelConfig:
     # `plan_lead_s` > 0 plans are made for t + plan_lead_s instead of for the measured positions.
     task_forecast: Callable[[float], np.ndarray] | None = None
     plan_lead_s: float = 0.0  # s
+    # Waypoints whose in-step straight motion is not certified connected (λ2 of the element-wise
+    # minimum of the two ends' adjacencies below this) are replaced by the best-certified staging
+    # configuration, where one is (`controllers.transition`); 0: off.
+    certify_floor: float = 4 * CONNECTED_TOL
 
     @cached_property
     def channel(self) -> ChannelModel:
@@ -240,6 +245,8 @@ class HighLevelController:
         # pipelined: (for (N, 2), previous targets (K, 2), future of them carried there)
         self._carry_next: tuple[np.ndarray, np.ndarray, Future] | None = None
         self.seed_fallbacks = 0  # plans replaced by the MST seed because they did not connect
+        self.staging = False  # this tick's waypoints are a staging configuration (relays move in step)
+        self.staged_ticks = 0  # ticks whose waypoints were replaced by a staging configuration
 
     @property
     def available(self) -> np.ndarray:
@@ -400,8 +407,9 @@ class HighLevelController:
             self._carry_ahead()
         return res, self.goal_xy.copy()
 
-    def tick(self, t: float, task_xy: np.ndarray, relay_xy: np.ndarray) -> TickResult:
-        """A planning tick at time t (s) from measured task `(N, 2)` and relay `(M, 2)` positions."""
+    def tick(self, t: float, task_xy: np.ndarray, relay_xy: np.ndarray, stalled: bool = False) -> TickResult:
+        """A planning tick at time t (s) from measured task `(N, 2)` and relay `(M, 2)` positions;
+        `stalled`: the task robots have been waiting for the relays since the last tick."""
         task_xy = check_positions(task_xy, "task_xy")
         plan, targets, ms, planned_for = self._planned(t, task_xy)
         relay_xy = check_positions(relay_xy, "relay_xy")
@@ -411,8 +419,40 @@ class HighLevelController:
         else:
             target_relay = assign_relays(relay_xy, self.available, targets)
         res = self._finish(plan, task_xy, targets, target_relay, ms, relay_xy)
+        self.staging = False
+        if stalled:
+            res = self._certify(res, task_xy, relay_xy, planned_for)
         self._carry_ahead()
         return res
+
+    def _certify(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray, planned_for: np.ndarray
+                 ) -> TickResult:
+        """Keep this tick's waypoints if the in-step motion to them is certified connected; else,
+        where the team is connected now and a staging configuration is certified, go there first.
+
+        Why: a new plan whose chains run elsewhere cannot be reached by relays that must keep the
+        team connected on the way; they pull the network taut toward it and freeze (docs/DESIGN.md).
+        """
+        floor, w = self.cfg.certify_floor, self.available
+        if floor <= 0 or not w.any():
+            return res
+        start = np.vstack([task_xy, relay_xy[w]])
+        if transition_certificate(start, np.vstack([planned_for, self.goal_xy[w]]), self._channel) >= floor:
+            return res
+        if algebraic_connectivity(start, self._channel) <= floor:
+            return res  # broken or nearly: the plan's waypoints reconnect, nothing is certified from here
+        staged = staging_goals(task_xy, relay_xy, w, self._channel, clear=self._clear)
+        if staged is None or staged[2] < floor:
+            return res
+        goal, target_relay, _ = staged
+        self.goal_xy[w] = goal[w]
+        self._prev = (goal[target_relay].copy(), target_relay.copy())
+        self.staging = True
+        rest = np.flatnonzero(w & ~np.isin(np.arange(self.n_relay), target_relay))
+        first = [] if self.staged_ticks else ["waypoints not certified connected: staging (counted in staged_ticks)"]
+        self.staged_ticks += 1
+        return replace(res, target_xy=goal[target_relay], target_relay=target_relay, spare_xy=goal[rest],
+                       spare_relay=rest, events=res.events + first)
 
     def _carry(self, prev_xy: np.ndarray, task_xy: np.ndarray, power_dbm: float) -> np.ndarray:
         """Targets `prev_xy` `(K, 2)` after `carry_iters` quasi-Newton steps of λ2 for the task robots

@@ -44,6 +44,7 @@ from controllers.expert import DisconnectedPlanWarning
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
 from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands, headway_scale,
                                 nominal_velocity, slide_velocity)
+from controllers.transition import in_step_velocity
 from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import Recorders, open_recorders
@@ -354,6 +355,7 @@ class _PatrolLoop:
         self.driven = 0.0  # m, all relays
         self._last_relay_xy: np.ndarray | None = None
         self.max_lag = 0.0  # s, the most any task robot fell behind its timetable
+        self._tick_lag = 0.0  # s, the largest task lag at the last planning tick
 
     def start(self) -> None:
         """t = 0: task robots on their routes, first plan, relays teleported onto it."""
@@ -383,7 +385,10 @@ class _PatrolLoop:
         mask = np.concatenate([np.ones(n, bool), active])  # (N + M,) task + active relays
         lam, links, rates = team_links(np.vstack([task_xy, relay_xy])[mask], self.channel)
         links = np.flatnonzero(mask)[links]  # (E, 2) indices into [task; all relays]
-        result = self.first if self.first is not None else self.hl.tick(t, task_xy, relay_xy)
+        lag = float(np.max(self.progress.lag(), initial=0.0))
+        stalled = lag - self._tick_lag > 0.5 * self.cfg.plan_dt  # the task robots waited most of the last tick
+        self._tick_lag = lag
+        result = self.first if self.first is not None else self.hl.tick(t, task_xy, relay_xy, stalled=stalled)
         self.first = None
         self.timing.planner_compute += result.planner_ms / 1e3
         self.timing.planning += time.perf_counter() - tp
@@ -657,7 +662,11 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     wheel = np.empty((world.n_robots, 2))
     working = hl.available  # (M,)
     relays = n + np.flatnonzero(working)
-    u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], cfg.motion)
+    if hl.staging:  # the certificate holds for relays that arrive together
+        u_nom = in_step_velocity(xy[relays], hl.goal_xy[working], cfg.motion.max_speed, cfg.motion.k_goal,
+                                 cfg.motion.arrive_tol)
+    else:
+        u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], cfg.motion)
     u_nom += clearance_velocity(xy[relays], xy[:n], cfg.motion)
     lag = progress.lag()
     f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, cfg.motion,
