@@ -179,6 +179,7 @@ class PatrolResult:
     max_lateral: float = 0.0  # m/s^2, largest measured |v ω| of any robot at the record ticks
     building_contacts: int = 0  # record ticks with a robot-building contact
     max_task_lag: float = 0.0  # s, the most any task robot ran behind its timetable (it yields to its relays)
+    staged_ticks: int = 0  # planning ticks whose waypoints were a certified staging configuration
     final_task_lag: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) s behind at the end
     interrupted: str = ""  # "SIGINT" / "SIGTERM" when a signal ended the run early (the files are complete)
 
@@ -479,7 +480,8 @@ class _PatrolLoop:
             relay_xy=np.array(self.relay_rec[:r]).reshape(r, m, 2),
             timing=self.timing, wall=wall, paths=paths, events=self.events, warnings=self.world.warnings(),
             min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1],
-            max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag())
+            max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag(),
+            staged_ticks=self.hl.staged_ticks)
 
 
 def run_metadata(cfg: PatrolConfig) -> dict[str, str]:
@@ -906,7 +908,8 @@ def summary(res: PatrolResult) -> str:
         f"planning ticks: min λ2 {res.lambda2.min():.4g} at t = {res.times[i]:.1f} s; connected at "
         f"{100 * res.connected_share:.1f}% of {len(res.lambda2)}; relays drove {res.relay_distance / 1e3:.2f} km",
         f"task robots yielded to their relays: at most {res.max_task_lag:.1f} s behind their timetable, "
-        f"{float(np.max(res.final_task_lag, initial=0.0)):.1f} s at the end",
+        f"{float(np.max(res.final_task_lag, initial=0.0)):.1f} s at the end; while they waited, relays staged "
+        f"through a certified configuration at {res.staged_ticks} planning ticks",
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
         f"of {cfg.n_relay}; planner wanted more than were available at "
         f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()})",
@@ -963,7 +966,7 @@ def summary_record(res: PatrolResult) -> dict:
         "relays_in_use": ({"min": int(res.relays_in_use.min()), "max": int(res.relays_in_use.max()),
                            "mean": float(res.relays_in_use.mean())} if len(res.relays_in_use)
                           else {"min": 0, "max": 0, "mean": 0.0}),
-        "relay_km": res.relay_distance / 1e3,
+        "relay_km": res.relay_distance / 1e3, "staged_ticks": int(res.staged_ticks),
         "task_delay_s": {"max": res.max_task_lag, "end": float(np.max(res.final_task_lag, initial=0.0))},
         "real_time_factor": res.real_time_factor, "wall_s": res.wall,
         "timing_s": {k: getattr(res.timing, k) for k in ("physics", "control", "planning", "recording", "setup")},

@@ -478,6 +478,7 @@ def test_summary_json_is_written_for_scripts(tmp_path: Path) -> None:
     rec = json.loads((tmp_path / "s.json").read_text())
     assert rec["always_connected"] is True and rec["connected_share_feasible"] == 1.0
     assert rec["control_steps"] == 21 and rec["config"]["planner"] == "expert"
+    assert rec["staged_ticks"] == 0  # nobody waited on a 2 s patrol
     assert set(rec["recordings"]) == {"rrd", "mcap"} and rec["real_time_factor"] > 0
     one_line_error(run(*SHORT, "--out", str(tmp_path), "--overwrite", "--summary-json", str(tmp_path / "no" / "s.json")),
                    2, "--summary-json")
