@@ -10,7 +10,9 @@ away is not a break.
 
 What keeps the moving team connected between plans is the motion layer
 (`controllers.motion`), not this module: waypoints here are where relays should go, the
-connectivity filter decides how fast they may leave what they serve now.
+connectivity filter decides how fast they may leave what they serve now. While the task
+robots wait for the relays, waypoints that no in-step motion reaches connected give way to a
+certified staging configuration (`controllers.transition`).
 
 Failures: a failed relay is never planned for again; the next tick plans with the relays
 that remain. Hysteresis (`keep_ratio`) keeps the previous targets while they are nearly as
