@@ -43,7 +43,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from controllers.planner import PRECISIONS
-from sim.workers import ignore_further_interrupts, quiet_worker, ray_map, stop_workers
+from sim.workers import ignore_further_interrupts, quiet_worker, ray_map, sigterm_as_interrupt, stop_workers
 from sim.version import add_version_flag
 
 DEFAULT_SCENARIOS = Path(__file__).resolve().parent / "scenarios" / "battery.toml"
@@ -332,15 +332,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _sigterm(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt("SIGTERM")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status (0 all held, 1 some broke, 2 bad input, 130 / 143 stopped
     by SIGINT / SIGTERM: the finished scenarios are kept)."""
     a = build_parser().parse_args(argv)
-    old = signal.signal(signal.SIGTERM, _sigterm)
+    old = signal.signal(signal.SIGTERM, sigterm_as_interrupt)
     try:
         if a.workers < 0:
             raise BatteryError(f"--workers must be >= 0, got {a.workers}")

@@ -23,6 +23,7 @@ working relays could connect the team; 2 bad input (one line on stderr).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
@@ -52,6 +53,7 @@ from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, lapla
 from sim.world.routes import PATROL_SPEED, RouteProgress, RouteSet, due_positions, off_street, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, ROBOT_XML, SceneConfig, World, build_world
 from sim.version import VERSION, add_version_flag
+from sim.workers import sigterm_as_interrupt
 
 
 MAX_EVENT_LINES = 12
@@ -564,8 +566,8 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
 
 class _OneInterrupt:
     """While a patrol records, the first SIGINT / SIGTERM raises KeyboardInterrupt("SIGINT" /
-    "SIGTERM") and every later one is only noted, as is any once the loop is over
-    (`finishing`): a second Ctrl-C must not cut the recordings short.
+    "SIGTERM") and later ones are ignored, as is any once the loop is over (`finishing`): a
+    second Ctrl-C must not cut the recordings short. The handlers before it come back on exit.
 
     Main thread only (nowhere else can set handlers); a signal that was ignored stays ignored.
     """
@@ -574,7 +576,6 @@ class _OneInterrupt:
 
     def __init__(self) -> None:
         self.old: dict[int, object] = {}
-        self.noted: list[int] = []
 
     def __enter__(self) -> "_OneInterrupt":
         if threading.current_thread() is threading.main_thread():
@@ -587,13 +588,10 @@ class _OneInterrupt:
         self.finishing()
         raise KeyboardInterrupt("SIGTERM" if signum == signal.SIGTERM else "SIGINT")
 
-    def _later(self, signum: int, frame: object) -> None:
-        self.noted.append(signum)
-
     def finishing(self) -> None:
-        """From now on signals are only noted."""
+        """From now on the signals are ignored."""
         for s in self.old:
-            signal.signal(s, self._later)
+            signal.signal(s, signal.SIG_IGN)
 
     def __exit__(self, *exc: object) -> None:
         for s, handler in self.old.items():
@@ -610,13 +608,17 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
     loop.start()
     failures = sorted((round(t / cfg.ctrl_dt), r) for r, t in cfg.failures)  # (control tick, relay)
     progress = _progress(cfg)
-    try:
-        rec = open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=cfg.n_task,
-                             n_relay=cfg.n_relay, overwrite=cfg.overwrite, metadata=run_metadata(cfg),
-                             live_url=cfg.live_url)
-    except (OSError, ValueError) as exc:
-        raise InputError(str(exc)) from None
-    with _OneInterrupt() as signals, rec:  # rec closes first, while signals are only noted
+    # the signal handlers go on before the recorders open (which then leave SIGTERM alone) and come
+    # off after they closed
+    with contextlib.ExitStack() as stack:
+        signals = stack.enter_context(_OneInterrupt())
+        try:
+            rec = open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=cfg.n_task,
+                                 n_relay=cfg.n_relay, overwrite=cfg.overwrite, metadata=run_metadata(cfg),
+                                 live_url=cfg.live_url)
+        except (OSError, ValueError) as exc:
+            raise InputError(str(exc)) from None
+        stack.enter_context(rec)
         rec.log_event(0.0, f"patrol start: {cfg.n_task} task + {cfg.n_relay} relay robots, {cfg.power_dbm:g} dBm, "
                            f"planner {cfg.planner}, filter {'on' if cfg.motion.enabled else 'off'}")
         loop.timing.setup = time.perf_counter() - t_setup
@@ -985,14 +987,10 @@ def write_summary_json(res: PatrolResult, path: Path) -> None:
     tmp.replace(path)
 
 
-def _sigterm(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt("SIGTERM")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 1 not connected or a write failed, 2 bad input,
     130 / 143 stopped by SIGINT / SIGTERM after finishing the recordings)."""
-    old = signal.signal(signal.SIGTERM, _sigterm)
+    old = signal.signal(signal.SIGTERM, sigterm_as_interrupt)
     try:
         cfg = config_from_args(argv)
         res = run_patrol(cfg)

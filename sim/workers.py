@@ -67,6 +67,12 @@ def signals_ignored() -> Iterator[None]:
             signal.signal(s, handler)
 
 
+def sigterm_as_interrupt(signum: int, frame: object) -> None:
+    """SIGTERM handler for a command's main: unwind like Ctrl-C, as KeyboardInterrupt("SIGTERM"),
+    so that `except KeyboardInterrupt` keeps finished work and says which signal stopped it."""
+    raise KeyboardInterrupt("SIGTERM")
+
+
 def ignore_further_interrupts() -> None:
     """A command that is winding down after Ctrl-C ignores SIGINT and SIGTERM from here on (main
     thread only): a second Ctrl-C must not turn a clean stop into a traceback."""

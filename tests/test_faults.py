@@ -423,7 +423,9 @@ def test_a_signal_between_two_series_of_one_step_still_gives_a_summary(tmp_path:
         real(self, t)
 
     monkeypatch.setattr(patrol._PatrolLoop, "measure", measure)
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     res = patrol.run_patrol(patrol.PatrolConfig(duration=10.0, planner="expert", out_dir=tmp_path, progress=False))
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before  # a library call leaves none behind
     assert res.interrupted == "SIGTERM"
     assert len(res.ctrl_times) == len(res.ctrl_lambda2) == len(res.ctrl_feasible) == 24
     assert "connected at" in patrol.summary(res)

@@ -39,7 +39,7 @@ from controllers.training.dataset import TeamDataset, load_many
 from controllers.convae.images import render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, cpu_has_bf16, load_model, save_model
 from sim.version import add_version_flag
-from sim.workers import ignore_further_interrupts, signals_ignored
+from sim.workers import ignore_further_interrupts, sigterm_as_interrupt, signals_ignored
 
 # the 8 symmetries of the square as 2x2 matrices acting on row vectors (x, y)
 DIHEDRAL = np.array([[[c * a, -s * b], [s * a, c * b]] for a, b in ((1, 1), (1, -1))
@@ -294,10 +294,6 @@ def data_set_records(paths: list[Path]) -> list[dict]:
     return out
 
 
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
-
-
 def _save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: TrainConfig,
                      history: list[dict], rng: np.random.Generator, elapsed: float,
                      init_from: dict | None = None, cpu_elapsed: float = 0.0) -> None:
@@ -550,7 +546,7 @@ def train(data: Path | Sequence[Path], run: Path, cfg: TrainConfig, resume: bool
 
     old_handler = None
     if threading.current_thread() is threading.main_thread():
-        old_handler = signal.signal(signal.SIGTERM, _raise_interrupt)  # `kill` checkpoints like Ctrl-C
+        old_handler = signal.signal(signal.SIGTERM, sigterm_as_interrupt)  # `kill` checkpoints like Ctrl-C
     try:
         while fraction() < 1.0:
             if td.feed is not None:
