@@ -42,8 +42,10 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from controllers.limits import check_robot_count
 from controllers.planner import PRECISIONS
-from sim.workers import ignore_further_interrupts, quiet_worker, ray_map, sigterm_as_interrupt, stop_workers
+from sim.workers import (RayUnavailable, ignore_further_interrupts, quiet_worker, ray_map, sigterm_as_interrupt,
+                         stop_workers)
 from sim.version import add_version_flag
 
 DEFAULT_SCENARIOS = Path(__file__).resolve().parent / "scenarios" / "battery.toml"
@@ -116,6 +118,8 @@ def load_scenarios(path: Path) -> list[Scenario]:
         data = tomllib.loads(Path(path).read_text())
     except FileNotFoundError:
         raise BatteryError(f"scenario file {path} not found") from None
+    except OSError as exc:  # a folder, no permission
+        raise BatteryError(f"scenario file {path} cannot be read: {exc.strerror or exc}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise BatteryError(f"scenario file {path} is not valid TOML: {exc}") from None
     rows = data.get("scenario")
@@ -139,6 +143,10 @@ def load_scenarios(path: Path) -> list[Scenario]:
         names.add(sc.name)
         if sc.agents < 2 or sc.relays < 0 or not (sc.duration > 0 and math.isfinite(sc.duration)):
             raise BatteryError(f"{where}: needs agents >= 2, relays >= 0 and a positive duration")
+        try:
+            check_robot_count(sc.agents, sc.relays)
+        except ValueError as exc:
+            raise BatteryError(f"{where}: {exc}") from None
         for f in sc.failures:
             _failure(f, sc.relays, where)
         if sc.precision not in PRECISIONS:
@@ -220,7 +228,10 @@ def _run_ray(todo: list[Scenario], address: str | None, record_dir: str | None) 
         results = ray_map(run_scenario, [(sc, record_dir) for sc in todo], address)
     except ImportError:
         raise BatteryError("--ray needs the 'cluster' extra: pip install 'relaynet[cluster]'") from None
-    yield from (row for _, row in results)
+    try:
+        yield from (row for _, row in results)
+    except RayUnavailable as exc:
+        raise BatteryError(f"--ray: {exc}") from None
 
 
 COLUMNS = ("name", "agents", "power", "relays", "failures", "connected_pct", "infeasible_pct", "longest_break_s",

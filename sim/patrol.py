@@ -517,6 +517,16 @@ def _git_commit() -> str:
         return ""
 
 
+def _check_robot_count(n_task: int, n_relay: int) -> None:
+    """InputError past the planners' limit of robots in all, before a world that size is built."""
+    from controllers.limits import check_robot_count
+
+    try:
+        check_robot_count(n_task, n_relay)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+
+
 def check_plan_limits(routes: RouteSet, cfg: PatrolConfig) -> None:
     """InputError, before anything runs, when the routes at this power could ask a plan past the
     planners' size limits (`controllers.limits`): the ConvAE's image for a team as wide as the
@@ -538,6 +548,7 @@ def check_plan_limits(routes: RouteSet, cfg: PatrolConfig) -> None:
 def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResult:
     """Simulate one patrol and record it; raises InputError on bad settings."""
     t_setup = time.perf_counter()
+    _check_robot_count(cfg.n_task, cfg.n_relay)
     _ratio(cfg.ctrl_dt, cfg.sim_dt, "ctrl_dt")
     _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
     _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
@@ -831,6 +842,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--refine-iters must be at least 1, got {a.refine_iters}")
     if a.relays < 0:
         raise InputError(f"--relays must be >= 0, got {a.relays}")
+    _check_robot_count(a.agents, a.relays)
     if a.seed is not None and not 0 <= a.seed < 2**32:
         raise InputError(f"--seed must be between 0 and 2**32 - 1, got {a.seed}")
     if not math.isfinite(a.duration) or a.duration <= 0:

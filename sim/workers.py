@@ -91,6 +91,10 @@ def stop_workers(pool: Any) -> None:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+class RayUnavailable(RuntimeError):
+    """Ray could not be started here or joined at the address given (one line, for the user)."""
+
+
 def ray_map(fn: Callable[..., Any], calls: Sequence[tuple], address: str | None = None, num_cpus: float = 1,
             common: tuple = ()) -> Iterator[tuple[int, Any]]:
     """`fn(*common, *calls[k])` as Ray tasks; yields `(k, result)` in completion order.
@@ -99,14 +103,20 @@ def ray_map(fn: Callable[..., Any], calls: Sequence[tuple], address: str | None 
     Starts a local Ray instance (or joins `address`) unless one is running, and shuts down
     what it started; tasks still pending when the caller stops (an error, Ctrl-C) are
     cancelled. Raises ImportError at once without Ray (the 'cluster' extra), so that
-    callers can say which flag needs it.
+    callers can say which flag needs it; RayUnavailable (when iterated) where Ray cannot be
+    started or the cluster at `address` joined.
     """
     import ray
 
     def results() -> Iterator[tuple[int, Any]]:
         started_here = not ray.is_initialized()
         if started_here:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            try:
+                ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            except Exception as exc:  # noqa: BLE001 (Ray raises ValueError, ConnectionError, RuntimeError...)
+                where = f"join the Ray cluster at {address!r}" if address else "start Ray here"
+                line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                raise RayUnavailable(f"cannot {where}: {line}") from None
         remote = ray.remote(num_cpus=num_cpus)(fn)
         shared = [ray.put(a) for a in common]
         pending = {remote.remote(*shared, *args): k for k, args in enumerate(calls)}

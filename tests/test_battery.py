@@ -59,6 +59,7 @@ def test_a_short_battery_holds_and_writes_its_tables(tmp_path: Path, capsys: pyt
     ("not toml [", "not valid TOML"),
     ("x = 1\n", "no [[scenario]] tables"),
     ("[[scenario]]\nname = 'a'\nprecision = 'fp16'\n", "precision must be one of"),
+    ("[[scenario]]\nname = 'a'\nagents = 5\nrelays = 300\n", "over the limit of 128 robots"),
 ])
 def test_bad_scenario_files_get_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
                                          message: str) -> None:
@@ -123,3 +124,19 @@ def test_ctrl_c_stops_the_battery_keeps_finished_rows_and_records_no_cut_short_o
     assert "Traceback" not in err and "interrupted by SIGINT" in err
     assert job_gone(job), "a worker outlived the battery"
     assert list((out / "rows").glob("*.json")) == []  # 600 s patrols: none finished, none recorded
+
+
+def test_a_ray_address_that_cannot_be_joined_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = tmp_path / "one.toml"
+    spec.write_text("[[scenario]]\nname = 'a'\nduration = 1\n")
+    assert battery.main(["--scenarios", str(spec), "--out", str(tmp_path / "o"), "--no-progress",
+                         "--ray-address", "not-an-address"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert ("cannot join the Ray cluster at 'not-an-address'" in err or "cluster' extra" in err)
+    assert len(err.splitlines()) == 1
+
+
+def test_a_folder_as_scenario_file_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert battery.main(["--scenarios", str(tmp_path), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cannot be read" in err and len(err.splitlines()) == 1

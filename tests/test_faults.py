@@ -113,6 +113,13 @@ def test_a_team_too_wide_is_refused_up_front(make) -> None:  # noqa: ANN001
     assert time.perf_counter() - t0 < 2.0
 
 
+@pytest.mark.parametrize("make", [lambda: optimize, lambda: ExpertPlanner().plan])
+def test_more_task_agents_than_the_limit_are_refused_by_count(make) -> None:  # noqa: ANN001
+    crowd = np.random.default_rng(0).uniform(0.0, 50.0, (MAX_AGENTS + 1, 2))  # no relays needed: the count alone
+    with pytest.raises(ValueError, match=f"{MAX_AGENTS + 1} task agents are over the limit"):
+        make()(crowd)
+
+
 def test_convae_refuses_an_image_past_its_limit() -> None:
     # 3 agents 600 m apart at -10 dBm need ~105 relays (within the agent limit) but a 1,216 px image
     team = np.array([[0.0, 0.0], [600.0, 0.0], [0.0, 600.0]])
@@ -274,7 +281,9 @@ SHORT = ["-m", "sim.patrol", "--duration", "2", "--no-progress", "--planner", "e
 
 @pytest.mark.parametrize("flags, words", [(["--seed", "-1"], ["--seed"]), (["--power", "-30"], ["-30", "limit"]),
                                           (["--power", "-20"], ["-20", "limit"]), (["--power", "nan"], ["range"]),
-                                          (["--relays", "-1"], ["--relays"]), (["--duration", "0"], ["--duration"])])
+                                          (["--relays", "-1"], ["--relays"]), (["--duration", "0"], ["--duration"]),
+                                          (["--relays", "500"], ["500 relay", "limit of 128"]),
+                                          (["--agents", "200"], ["200 task", "limit of 128"])])
 def test_patrol_rejects_bad_input_up_front(tmp_path: Path, flags: list[str], words: list[str]) -> None:
     t0 = time.perf_counter()
     proc = run(*SHORT, "--out", str(tmp_path), *flags, timeout=60)

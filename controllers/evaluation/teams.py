@@ -31,7 +31,7 @@ from controllers.evaluation.plots import (SnapshotPanel, diff_hist_counts, histo
 from controllers.evaluation.snapshots import plan_background
 from controllers.expert import FAST_METHOD, optimize
 from sim.radio import CONNECTED_TOL
-from sim.workers import quiet_worker, ray_map, stop_workers
+from sim.workers import RayUnavailable, quiet_worker, ray_map, stop_workers
 
 
 
@@ -93,7 +93,10 @@ def _chunks_ray(cfg: EvalConfig, model: LoadedModel, todo: list[tuple[int, TeamD
                           num_cpus=cfg.threads, common=common)
     except ImportError:  # pragma: no cover - depends on the environment
         raise EvalError("--ray needs the 'cluster' extra: pip install 'relaynet[cluster]'") from None
-    yield from (res for _, res in results)
+    try:
+        yield from (res for _, res in results)
+    except RayUnavailable as exc:
+        raise EvalError(f"--ray: {exc}") from None
 
 
 def _evaluate_on_ray(blob: bytes, sha256: str, threads: int, k: int, part: TeamDataset

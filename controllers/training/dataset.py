@@ -34,7 +34,7 @@ import numpy as np
 from controllers.convae.images import usable_half_extent
 from controllers.expert import FAST_METHOD, mst_seed, optimize
 from sim.radio import ChannelModel
-from sim.workers import ignore_further_interrupts, quiet_worker, ray_map, stop_workers
+from sim.workers import RayUnavailable, ignore_further_interrupts, quiet_worker, ray_map, stop_workers
 from sim.version import add_version_flag
 
 FORMAT_VERSION = 1
@@ -233,7 +233,10 @@ def _results_ray(todo: list[int], cfg: GenerateConfig, address: str | None) -> I
         results = ray_map(generate_shard, [(s, cfg) for s in todo], address)
     except ImportError:  # pragma: no cover - depends on the environment
         raise SystemExit("--ray needs the 'cluster' extra: pip install 'relaynet[cluster]'") from None
-    yield from ((todo[k], arrays) for k, arrays in results)
+    try:
+        yield from ((todo[k], arrays) for k, arrays in results)
+    except RayUnavailable as exc:
+        raise SystemExit(f"--ray: {exc}") from None
 
 
 def generate(out: Path, cfg: GenerateConfig, workers: int = 2, ray_address: str | None = None,
