@@ -59,11 +59,16 @@ class MotionConfig:
     # task robot slows only where relays at their speed limit cannot hold λ2. A robot behind its
     # timetable is nominally `1 + lag / catchup_s` times its route speed (at most `max_task_scale`);
     # past `max_lag_s` it no longer yields (a route the relays cannot follow must not stall the patrol).
+    # "Lag" here is the lag still *owed*: every second a robot drives at its route speed or faster
+    # forgives `forgive_rate` s of it (`sim.world.routes.RouteProgress.owed`), so that one stretch
+    # the relays could not follow does not use up the robot's waiting for the rest of its patrol,
+    # and forgiven delay is not sprinted back (catching up at 1.25x outruns relays at 5 m/s).
     task_yield: bool = True
     task_weight: float = 4.0
     catchup_s: float = 20.0
     max_task_scale: float = 1.25
     max_lag_s: float = 30.0
+    forgive_rate: float = 0.5  # s of lag forgiven per s driven on schedule (0: lag is owed for good)
     # Guard (a backup-set check, see the module docstring): braking paths are checked with every
     # distance `guard_margin_m` longer than it is (slack for wheel slip and turns a step cannot model).
     guard: bool = True

@@ -12,6 +12,10 @@ the project's own acceptance battery); each `[[scenario]]` table names a patrol:
     duration = 180.0    # s
     failures = ["2@60"] # relay ID @ time s (optional)
 
+Optional too: `planner` ("convae" / "expert"), `plan_margin` (dB), `filter` (false: no motion
+layer), `max_wait` and `forgive_rate` (as `--max-wait` / `--forgive-rate` of `sim.patrol`),
+`precision` ("auto" / "fp32" / "bf16").
+
 Scenarios run in parallel in local processes (`--workers`, default the core count) or on a
 Ray cluster (`--ray`, `--ray-address`). Each finished scenario is written at once to
 `<out>/rows/<name>.json`, so a rerun skips what is done (resumable; `--force` reruns);
@@ -69,6 +73,8 @@ class Scenario:
     planner: str = "convae"
     plan_margin: float = 2.0  # dB
     filter: bool = True  # the connectivity filter of the motion layer
+    max_wait: float = 30.0  # s a task robot waits for its relays at most (`--max-wait`)
+    forgive_rate: float = 0.5  # s of delay forgiven per s driven on schedule (`--forgive-rate`)
     # ConvAE inference: "auto" (bf16 and the full model where the CPU has bf16 units), "fp32" (the
     # distilled model on ONNX Runtime: what other CPUs run) or "bf16"
     precision: str = "auto"
@@ -143,6 +149,8 @@ def load_scenarios(path: Path) -> list[Scenario]:
         names.add(sc.name)
         if sc.agents < 2 or sc.relays < 0 or not (sc.duration > 0 and math.isfinite(sc.duration)):
             raise BatteryError(f"{where}: needs agents >= 2, relays >= 0 and a positive duration")
+        if not (0.0 <= sc.max_wait <= 3600.0 and 0.0 <= sc.forgive_rate <= 10.0):
+            raise BatteryError(f"{where}: max_wait must be within 0-3600 s and forgive_rate within 0-10 s per s")
         try:
             check_robot_count(sc.agents, sc.relays)
         except ValueError as exc:
@@ -180,7 +188,8 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
     with tempfile.TemporaryDirectory(prefix="battery-") as scratch:
         cfg = PatrolConfig(n_task=sc.agents, n_relay=sc.relays, power_dbm=sc.power, duration=sc.duration,
                            seed=sc.seed, planner=sc.planner, plan_margin_db=sc.plan_margin, failures=failures,
-                           motion=MotionConfig(enabled=sc.filter), progress=False, precision=sc.precision,
+                           motion=MotionConfig(enabled=sc.filter, task_yield=sc.max_wait > 0, max_lag_s=sc.max_wait,
+                                               forgive_rate=sc.forgive_rate), progress=False, precision=sc.precision,
                            out_dir=Path(record_dir or scratch), name=sc.name)
         res = run_patrol(cfg)
     if res.interrupted:  # a cut-short patrol is no result: the scenario reruns next time

@@ -563,6 +563,7 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     routes = routes_for(cfg.n_task, cfg.seed, cfg.task_speed)
     check_plan_limits(routes, cfg)
     progress = RouteProgress.start(routes)
+    progress.forgive_rate = cfg.motion.forgive_rate
     hl = HighLevelController(planner, cfg.n_relay,
                              HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
                                              pipelined=cfg.pipelined, plan_thread=cfg.plan_thread,
@@ -683,7 +684,7 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     else:
         u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], cfg.motion)
     u_nom += clearance_velocity(xy[relays], xy[:n], cfg.motion)
-    lag = progress.lag()
+    lag = progress.owed()
     f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, cfg.motion,
                           relay_vel=v[relays, None] * heading[relays], task_vel_meas=v[:n, None] * heading[:n],
                           task_lag=lag, task_scale_max=headway_scale(xy[:n], heading[:n]))
@@ -801,8 +802,13 @@ def build_parser() -> argparse.ArgumentParser:
                         f"are on their way before a link runs out (default {PatrolConfig.plan_lead_s:g}; 0: plan "
                         "for where they are)")
     p.add_argument("--max-wait", type=float, default=MotionConfig.max_lag_s, metavar="S",
-                   help="the most a task robot waits for its relays, in seconds behind its timetable, before it "
-                        f"drives on regardless (default {MotionConfig.max_lag_s:g}; 0: never waits)")
+                   help="the most a task robot waits for its relays, in seconds of delay it still owes (behind its "
+                        "timetable, less what --forgive-rate forgave), before it drives on regardless "
+                        f"(default {MotionConfig.max_lag_s:g}; 0: never waits)")
+    p.add_argument("--forgive-rate", type=float, default=MotionConfig.forgive_rate, metavar="R",
+                   help="seconds of a task robot's delay forgiven per second it drives on schedule, so that it may "
+                        f"wait again after one long wait (default {MotionConfig.forgive_rate:g}; 0: --max-wait is "
+                        "spent for good once reached)")
     p.add_argument("--no-filter", action="store_true",
                    help="without the motion layer: relays drive straight to their waypoints and task robots keep "
                         "their timetable (no connectivity filter, no braking guard; for comparison)")
@@ -855,6 +861,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--plan-lead must be between 0 and 30 s, got {a.plan_lead:g}")
     if not math.isfinite(a.max_wait) or not 0.0 <= a.max_wait <= 3600.0:
         raise InputError(f"--max-wait must be between 0 and 3600 s, got {a.max_wait:g}")
+    if not math.isfinite(a.forgive_rate) or not 0.0 <= a.forgive_rate <= 10.0:
+        raise InputError(f"--forgive-rate must be between 0 and 10 s per s, got {a.forgive_rate:g}")
     if not math.isfinite(a.plan_margin) or not 0.0 <= a.plan_margin <= 10.0:
         raise InputError(f"--plan-margin must be between 0 and 10 dB, got {a.plan_margin:g}")
     for rid, _ in a.fail_relay:
@@ -877,7 +885,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
                         refine_ascent=a.refine_ascent, pipelined=a.pipelined, plan_thread=a.plan_thread,
                         plan_margin_db=a.plan_margin,
                         plan_lead_s=a.plan_lead, motion=MotionConfig(enabled=not a.no_filter, task_yield=a.max_wait > 0,
-                                                                     max_lag_s=a.max_wait),
+                                                                     max_lag_s=a.max_wait,
+                                                                     forgive_rate=a.forgive_rate),
                         weights=a.weights, out_dir=a.out,
                         name=a.name, overwrite=a.overwrite, live_url=a.live, summary_json=a.summary_json,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
@@ -969,7 +978,8 @@ def summary_record(res: PatrolResult) -> dict:
             ("n_task", cfg.n_task), ("n_relay", cfg.n_relay), ("power_dbm", cfg.power_dbm), ("duration_s", cfg.duration),
             ("seed", cfg.seed), ("planner", cfg.planner), ("raw", cfg.raw), ("weights", cfg.weights),
             ("failures", [list(f) for f in cfg.failures]), ("plan_margin_db", cfg.plan_margin_db),
-            ("plan_lead_s", cfg.plan_lead_s), ("max_wait_s", cfg.motion.max_lag_s), ("filter", cfg.motion.enabled),
+            ("plan_lead_s", cfg.plan_lead_s), ("max_wait_s", cfg.motion.max_lag_s),
+            ("forgive_rate", cfg.motion.forgive_rate), ("filter", cfg.motion.enabled),
             ("precision", cfg.precision), ("runtime", cfg.runtime), ("name", cfg.run_name()))},
         "simulated_s": res.sim_time, "interrupted": res.interrupted or None,
         "control_steps": int(len(res.ctrl_times)), "feasible_steps": int(res.ctrl_feasible.sum()),

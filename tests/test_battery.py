@@ -100,9 +100,10 @@ def test_precision_applies_to_every_scenario(tmp_path: Path, monkeypatch: pytest
 def test_the_held_out_scenarios_share_no_route_with_the_tuning_battery() -> None:
     """Scenarios to judge a change of the motion layer on must be routes no tuning has seen."""
     tuning = battery.load_scenarios(battery.DEFAULT_SCENARIOS)
+    tuning += battery.load_scenarios(battery.DEFAULT_SCENARIOS.with_name("tuning.toml"))
     held = battery.load_scenarios(battery.DEFAULT_SCENARIOS.with_name("holdout.toml"))
     assert len(held) >= 20 and all(s.duration == 180.0 for s in held)
-    assert {s.seed for s in held}.isdisjoint({s.seed for s in tuning})
+    assert len(tuning) >= 65 and {s.seed for s in held}.isdisjoint({s.seed for s in tuning})
     assert max(s.power for s in held) <= 15 and None not in {s.seed for s in held}
 
 

@@ -552,6 +552,39 @@ def test_route_progress_runs_behind_the_timetable_while_robots_wait() -> None:
     np.testing.assert_allclose(prog.forecast(13.0), prog.points())
 
 
+def test_delay_driven_on_schedule_is_forgiven_but_still_reported() -> None:
+    """A robot that waited out its budget may wait again once it has driven on for a while: the
+    motion layer waits and catches up by the delay still owed; the timetable's lag stays the delay."""
+    from sim.world.routes import RouteProgress
+
+    prog = RouteProgress.start(default_routes(2))
+    prog.forgive_rate = 0.5
+    for _ in range(300):  # 30 s waiting
+        prog.advance(0.1, np.zeros(2))
+    np.testing.assert_allclose(prog.owed(), 30.0, atol=1e-9)
+    for _ in range(200):  # then 20 s on schedule, robot 1 catching up at 1.25x
+        prog.advance(0.1, np.array([1.0, 1.25]))
+    np.testing.assert_allclose(prog.lag(), [30.0, 25.0], atol=1e-9)
+    np.testing.assert_allclose(prog.owed(), [20.0, 15.0], atol=1e-9)  # 10 s forgiven each
+    for _ in range(300):  # 30 s in which robot 1 slows: only time on schedule is forgiven
+        prog.advance(0.1, np.array([1.0, 0.5]))
+    np.testing.assert_allclose(prog.lag(), [30.0, 40.0], atol=1e-9)
+    np.testing.assert_allclose(prog.owed(), [5.0, 30.0], atol=1e-9)
+    never = RouteProgress.start(default_routes(2))  # forgive_rate 0: every second of delay stays owed
+    for scale in (np.zeros(2), np.ones(2)):
+        for _ in range(100):
+            never.advance(0.1, scale)
+    np.testing.assert_allclose(never.owed(), never.lag(), atol=1e-12)
+    np.testing.assert_allclose(never.lag(), 10.0, atol=1e-9)
+
+
+def test_forgive_rate_reaches_the_motion_layer(tmp_path: Path) -> None:
+    cfg = patrol.config_from_args(["--forgive-rate", "0.25", "--out", str(tmp_path)])
+    assert cfg.motion.forgive_rate == 0.25
+    with pytest.raises(patrol.InputError, match="--forgive-rate"):
+        patrol.config_from_args(["--forgive-rate", "nan", "--out", str(tmp_path)])
+
+
 def test_max_wait_sets_the_yield_budget(tmp_path: Path) -> None:
     cfg = patrol.config_from_args(["--max-wait", "12", "--out", str(tmp_path)])
     assert cfg.motion.max_lag_s == 12.0 and cfg.motion.task_yield

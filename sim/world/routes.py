@@ -174,6 +174,8 @@ class RouteProgress:
     arc: np.ndarray  # (N,) m, unwrapped arc length of each robot's reference point
     t: float = 0.0  # s, simulated time of `arc`
     waiting: bool = False  # the team is broken and the robots wait for their relays (see forecast)
+    forgive_rate: float = 0.0  # s of lag forgiven per s a robot drives at its route speed or faster
+    forgiven: np.ndarray | None = None  # (N,) s of lag no longer owed (see `owed`); None: none yet
 
     @staticmethod
     def start(routes: RouteSet, t: float = 0.0) -> "RouteProgress":
@@ -188,6 +190,17 @@ class RouteProgress:
         """Move every reference point `dt` seconds on at `scale` `(N,)` times its route speed."""
         self.arc = self.arc + dt * self.routes.speed * scale
         self.t += dt
+        if self.forgive_rate > 0:
+            f = np.zeros(len(self.arc)) if self.forgiven is None else self.forgiven
+            on_time = np.asarray(scale) >= 1.0 - 1e-9  # (N,) drove at its route speed or faster
+            self.forgiven = np.minimum(f + self.forgive_rate * dt * on_time, np.maximum(self.lag(), 0.0))
+
+    def owed(self) -> np.ndarray:
+        """Seconds `(N,)` of lag still owed, `(N,)`: `lag` less what `forgive_rate` forgave while the
+        robot drove on schedule. What the motion layer waits and catches up by; `lag` stays the
+        delay reported."""
+        lag = self.lag()
+        return lag if self.forgiven is None else np.maximum(lag - self.forgiven, 0.0)
 
     def points(self, ahead_m: float = 0.0) -> np.ndarray:
         """Reference points `(N, 2)`, or the carrots `ahead_m` metres of arc further on."""
