@@ -62,7 +62,7 @@ class MotionConfig:
     # "Lag" here is the lag still *owed*: every second a robot drives at its route speed or faster
     # forgives `forgive_rate` s of it (`sim.world.routes.RouteProgress.owed`), so that one stretch
     # the relays could not follow does not use up the robot's waiting for the rest of its patrol,
-    # and forgiven delay is not sprinted back (catching up at 1.25x outruns relays at 5 m/s).
+    # and forgiven delay is not sprinted back (1.25x the 4 m/s route speed is the relays' top speed).
     task_yield: bool = True
     task_weight: float = 4.0
     catchup_s: float = 20.0

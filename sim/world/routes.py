@@ -196,9 +196,8 @@ class RouteProgress:
             self.forgiven = np.minimum(f + self.forgive_rate * dt * on_time, np.maximum(self.lag(), 0.0))
 
     def owed(self) -> np.ndarray:
-        """Seconds `(N,)` of lag still owed, `(N,)`: `lag` less what `forgive_rate` forgave while the
-        robot drove on schedule. What the motion layer waits and catches up by; `lag` stays the
-        delay reported."""
+        """Lag still owed `(N,)` s: `lag` less what `forgive_rate` forgave while the robot drove on
+        schedule. What the motion layer waits and catches up by; `lag` stays the delay reported."""
         lag = self.lag()
         return lag if self.forgiven is None else np.maximum(lag - self.forgiven, 0.0)
 
