@@ -57,16 +57,16 @@ class MotionConfig:
     # Task robots yield: their speed scales on their routes are variables of the same projection,
     # at `task_weight` times a relay's cost per (m/s)² of deviation, so relays correct first and a
     # task robot slows only where relays at their speed limit cannot hold λ2. A robot behind its
-    # timetable is nominally `1 + lag / catchup_s` times its route speed (at most `max_task_scale`);
+    # timetable is nominally `1 + lag / catchup_s` times its route speed, at most `max_task_scale`
+    # (1: no catching up, the default; why: docs/DESIGN.md "Catching up");
     # past `max_lag_s` it no longer yields (a route the relays cannot follow must not stall the patrol).
     # "Lag" here is the lag still *owed*: every second a robot drives at its route speed or faster
     # forgives `forgive_rate` s of it (`sim.world.routes.RouteProgress.owed`), so that one stretch
-    # the relays could not follow does not use up the robot's waiting for the rest of its patrol,
-    # and forgiven delay is not sprinted back (1.25x the 4 m/s route speed is the relays' top speed).
+    # the relays could not follow does not use up the robot's waiting for the rest of its patrol.
     task_yield: bool = True
     task_weight: float = 4.0
     catchup_s: float = 20.0
-    max_task_scale: float = 1.25
+    max_task_scale: float = 1.0
     max_lag_s: float = 30.0
     forgive_rate: float = 0.5  # s of lag forgiven per s driven on schedule (0: lag is owed for good)
     # Guard (a backup-set check, see the module docstring): braking paths are checked with every

@@ -687,7 +687,8 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     lag = progress.owed()
     f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, cfg.motion,
                           relay_vel=v[relays, None] * heading[relays], task_vel_meas=v[:n, None] * heading[:n],
-                          task_lag=lag, task_scale_max=headway_scale(xy[:n], heading[:n]))
+                          task_lag=lag,
+                          task_scale_max=cfg.motion.max_task_scale * headway_scale(xy[:n], heading[:n]))
     scale = f.task_scale
     go = track(xy[:n], yaw[:n], v[:n], progress.points(cfg.lookahead), cfg.drive, cfg.ctrl_dt,
                speed_ref=scale * progress.routes.speed, standoff=np.full(n, cfg.lookahead))
