@@ -60,6 +60,8 @@ def test_a_short_battery_holds_and_writes_its_tables(tmp_path: Path, capsys: pyt
     ("x = 1\n", "no [[scenario]] tables"),
     ("[[scenario]]\nname = 'a'\nprecision = 'fp16'\n", "precision must be one of"),
     ("[[scenario]]\nname = 'a'\nagents = 5\nrelays = 300\n", "over the limit of 128 robots"),
+    ("[[scenario]]\nname = 'a'\nforgive_rate = -1\n", "forgive_rate within 0-10"),
+    ("[[scenario]]\nname = 'a'\nmax_wait = nan\n", "max_wait must be within"),
 ])
 def test_bad_scenario_files_get_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
                                          message: str) -> None:
