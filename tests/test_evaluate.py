@@ -169,6 +169,12 @@ def test_report_only_renders_what_exists(tmp_path, capsys):
     assert all("not run yet" in line for line in text.splitlines() if line.startswith("- "))
 
 
+def test_report_on_a_folder_that_does_not_exist_is_one_line(tmp_path, capsys):
+    assert main(["report", "--out", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "run a suite first" in err and not (tmp_path / "nothing").exists()
+
+
 def test_histogram_helpers():
     edges = paper.POWER_BINS_DBM
     counts, over = power_hist_counts(np.array([0.0, 0.0, 0.2, 9.2, 9.4, np.inf]), edges)

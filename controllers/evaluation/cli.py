@@ -86,7 +86,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         if args.suite == "report":
-            print(f"report written to {render(args.out)}")
+            if not args.out.is_dir():
+                raise EvalError(f"no folder {args.out} to report on; run a suite first "
+                                f"(e.g. python -m controllers.evaluate line --quick --out {args.out})")
+            try:
+                print(f"report written to {render(args.out)}")
+            except OSError as exc:
+                raise EvalError(f"cannot write {args.out / 'RESULTS.md'}: {exc.strerror or exc}") from None
             return 0
         if args.workers < 1 or args.threads < 1:
             raise EvalError("--workers and --threads must be at least 1")
