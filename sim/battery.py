@@ -48,6 +48,7 @@ import numpy as np
 
 from controllers.limits import check_robot_count
 from controllers.planner import PRECISIONS
+from sim.radio import check_power
 from sim.workers import (RayUnavailable, ignore_further_interrupts, quiet_worker, ray_map, sigterm_as_interrupt,
                          stop_workers)
 from sim.version import add_version_flag
@@ -118,6 +119,28 @@ def _failure(text: str, relays: int, where: str) -> tuple[int, float]:
     return r, t
 
 
+# what each `[[scenario]]` key must hold, as TOML gives it (a whole number is a float too)
+_KEY_TYPES: dict[str, tuple[type, ...]] = {
+    "name": (str,), "agents": (int,), "power": (int, float), "relays": (int,), "seed": (int,),
+    "duration": (int, float), "failures": (list,), "planner": (str,), "plan_margin": (int, float),
+    "filter": (bool,), "max_wait": (int, float), "forgive_rate": (int, float), "precision": (str,),
+}
+_TYPE_WORDS = {str: "a string", int: "a whole number", float: "a number", bool: "true or false", list: "a list"}
+
+
+def _check_types(row: dict[str, Any], where: str) -> None:
+    """BatteryError naming the first key whose value has the wrong type (TOML's bool is no number)."""
+    for key, value in row.items():
+        want = _KEY_TYPES[key]
+        ok = isinstance(value, want) and not (isinstance(value, bool) and bool not in want)
+        if key == "failures" and ok:
+            ok = all(isinstance(f, str) for f in value)
+        if not ok:
+            words = "a number" if want == (int, float) else _TYPE_WORDS[want[0]]
+            words += " of \"ID@T\" strings" if key == "failures" else ""
+            raise BatteryError(f"{where}: {key} must be {words}, got {value!r}")
+
+
 def load_scenarios(path: Path) -> list[Scenario]:
     """The scenarios of a TOML file (`[[scenario]]` tables), checked; BatteryError names what to fix."""
     try:
@@ -140,6 +163,7 @@ def load_scenarios(path: Path) -> list[Scenario]:
             raise BatteryError(f"{where}: unknown keys {sorted(unknown)} (known: {sorted(known)})")
         if "name" not in row:
             raise BatteryError(f"{where}: every scenario needs a name")
+        _check_types(row, where)
         try:
             sc = Scenario(**{**row, "failures": tuple(row.get("failures", ()))})
         except TypeError as exc:
@@ -149,6 +173,14 @@ def load_scenarios(path: Path) -> list[Scenario]:
         names.add(sc.name)
         if sc.agents < 2 or sc.relays < 0 or not (sc.duration > 0 and math.isfinite(sc.duration)):
             raise BatteryError(f"{where}: needs agents >= 2, relays >= 0 and a positive duration")
+        if sc.planner not in ("convae", "expert"):
+            raise BatteryError(f"{where}: planner must be convae or expert, got {sc.planner!r}")
+        if sc.seed is not None and not 0 <= sc.seed < 2**32:
+            raise BatteryError(f"{where}: seed must be between 0 and 2**32 - 1, got {sc.seed}")
+        try:
+            check_power(sc.power)
+        except ValueError as exc:
+            raise BatteryError(f"{where}: {exc}") from None
         if not (0.0 <= sc.max_wait <= 3600.0 and 0.0 <= sc.forgive_rate <= 10.0):
             raise BatteryError(f"{where}: max_wait must be within 0-3600 s and forgive_rate within 0-10 s per s")
         try:

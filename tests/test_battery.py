@@ -61,6 +61,15 @@ def test_a_short_battery_holds_and_writes_its_tables(tmp_path: Path, capsys: pyt
     ("[[scenario]]\nname = 'a'\nprecision = 'fp16'\n", "precision must be one of"),
     ("[[scenario]]\nname = 'a'\nagents = 5\nrelays = 300\n", "over the limit of 128 robots"),
     ("[[scenario]]\nname = 'a'\nforgive_rate = -1\n", "forgive_rate within 0-10"),
+    ("[[scenario]]\nname = 'a'\nagents = '5'\n", "agents must be a whole number, got '5'"),
+    ("[[scenario]]\nname = 'a'\nagents = true\n", "agents must be a whole number"),
+    ("[[scenario]]\nname = 'a'\npower = 'x'\n", "power must be a number"),
+    ("[[scenario]]\nname = 'a'\nseed = 1.5\n", "seed must be a whole number"),
+    ("[[scenario]]\nname = 'a'\nfailures = [3]\n", "failures must be a list of"),
+    ("[[scenario]]\nname = 'a'\nfilter = 1\n", "filter must be true or false"),
+    ("[[scenario]]\nname = 'a'\nseed = -1\n", "seed must be between"),
+    ("[[scenario]]\nname = 'a'\npower = nan\n", "outside the supported range"),
+    ("[[scenario]]\nname = 'a'\nplanner = 'foo'\n", "planner must be convae or expert"),
     ("[[scenario]]\nname = 'a'\nmax_wait = nan\n", "max_wait must be within"),
 ])
 def test_bad_scenario_files_get_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
@@ -70,6 +79,10 @@ def test_bad_scenario_files_get_one_line(tmp_path: Path, capsys: pytest.CaptureF
     assert battery.main(["--scenarios", str(spec), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_every_scenario_key_has_a_type_check() -> None:
+    assert set(battery._KEY_TYPES) == set(battery.Scenario.__dataclass_fields__)
 
 
 def test_the_shipped_battery_has_what_the_issue_asks_for() -> None:
