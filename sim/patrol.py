@@ -849,7 +849,6 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--refine-iters must be at least 1, got {a.refine_iters}")
     if a.relays < 0:
         raise InputError(f"--relays must be >= 0, got {a.relays}")
-    _check_robot_count(a.agents, a.relays)
     if a.seed is not None and not 0 <= a.seed < 2**32:
         raise InputError(f"--seed must be between 0 and 2**32 - 1, got {a.seed}")
     if not math.isfinite(a.duration) or a.duration <= 0:
