@@ -356,21 +356,6 @@ def guard_commands(team_xy: np.ndarray, team_yaw: np.ndarray, v_task: np.ndarray
     return t_cmd, r_cmd, np.where(waits[min(k, 2) - 1], 0.0, scale)
 
 
-def headway_scale(task_xy: np.ndarray, heading: np.ndarray, gap_m: float = 8.0, stop_m: float = 4.0) -> np.ndarray:
-    """Highest speed scale `(N,)` per task robot `(N, 2)` with unit headings `(N, 2)`, given the
-    robots ahead of it: 1 beyond `gap_m`, 0 at `stop_m` or closer, linear between.
-
-    Robots sharing a lane keep their spacing on the timetable; once one yields to its relays,
-    the one behind must not drive into it. "Ahead" is within 30° of the robot's heading.
-    """
-    d = task_xy[None, :, :] - task_xy[:, None, :]  # (N, N, 2) from robot i to robot j
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (N, N)
-    np.fill_diagonal(dist, np.inf)
-    ahead = np.einsum("ijk,ik->ij", d, heading) > np.cos(np.pi / 6) * dist  # (N, N)
-    near = np.where(ahead, dist, np.inf).min(axis=1, initial=np.inf)  # (N,)
-    return np.clip((near - stop_m) / (gap_m - stop_m), 0.0, 1.0)
-
-
 def task_scale_bounds(task_lag: np.ndarray | None, n: int, cfg: MotionConfig
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(nominal, lowest, highest) speed scales `(N,)` of the task robots, given their lag `(N,)` s."""

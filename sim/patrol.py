@@ -43,8 +43,9 @@ import numpy as np
 from controllers.drive import DriveCommand, DriveConfig, brake, track, track_velocity
 from controllers.expert import DisconnectedPlanWarning
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
-from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands, headway_scale,
+from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands,
                                 nominal_velocity, slide_velocity)
+from controllers.traffic import crossing_scale, headway_scale
 from controllers.transition import in_step_velocity
 from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
 from sim.frames import PlanFrame, PoseFrame
@@ -688,7 +689,8 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, cfg.motion,
                           relay_vel=v[relays, None] * heading[relays], task_vel_meas=v[:n, None] * heading[:n],
                           task_lag=lag,
-                          task_scale_max=cfg.motion.max_task_scale * headway_scale(xy[:n], heading[:n]))
+                          task_scale_max=cfg.motion.max_task_scale * headway_scale(xy[:n], heading[:n])
+                          * crossing_scale(xy[:n], heading[:n], v[:n]))
     scale = f.task_scale
     go = track(xy[:n], yaw[:n], v[:n], progress.points(cfg.lookahead), cfg.drive, cfg.ctrl_dt,
                speed_ref=scale * progress.routes.speed, standoff=np.full(n, cfg.lookahead))

@@ -1,0 +1,64 @@
+"""Traffic rules among the task robots: headway on a shared lane, giving way at crossings.
+
+Task robots follow their routes and do not steer around anything; they only slow down. These
+caps on their speed scales (1: the route's speed) keep them from driving into each other: the
+robot behind keeps its distance on a lane, and where two routes cross the robot that would
+reach the crossing later stops short of it until the other has passed. The motion layer
+(`controllers.motion`) takes the caps as upper bounds on the scales it chooses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def headway_scale(task_xy: np.ndarray, heading: np.ndarray, gap_m: float = 8.0, stop_m: float = 4.0) -> np.ndarray:
+    """Highest speed scale `(N,)` per task robot `(N, 2)` with unit headings `(N, 2)`, given the
+    robots ahead of it: 1 beyond `gap_m`, 0 at `stop_m` or closer, linear between.
+
+    Robots sharing a lane keep their spacing on the timetable; once one yields to its relays,
+    the one behind must not drive into it. "Ahead" is within 30° of the robot's heading.
+    """
+    d = task_xy[None, :, :] - task_xy[:, None, :]  # (N, N, 2) from robot i to robot j
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (N, N)
+    np.fill_diagonal(dist, np.inf)
+    ahead = np.einsum("ijk,ik->ij", d, heading) > np.cos(np.pi / 6) * dist  # (N, N)
+    near = np.where(ahead, dist, np.inf).min(axis=1, initial=np.inf)  # (N,)
+    return np.clip((near - stop_m) / (gap_m - stop_m), 0.0, 1.0)
+
+
+def crossing_scale(task_xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, look_m: float = 16.0,
+                   stop_m: float = 3.0, ramp_m: float = 6.0, clear_m: float = 2.5, tie_s: float = 0.3,
+                   min_angle: float = np.radians(25.0)) -> np.ndarray:
+    """Highest speed scale `(N,)` per task robot `(N, 2)` (unit headings `(N, 2)`, forward speeds
+    `(N,)` m/s) that gives way where its path crosses another's.
+
+    Paths are the robots' heading lines; two that cross at more than `min_angle`, where both
+    robots are within `look_m` of the crossing and neither has passed it by `clear_m`, are in
+    conflict. The robot there first has the right of way: one within `clear_m` of the crossing
+    (occupying it), else the one that reaches it sooner at its speed (ties within `tie_s`: the
+    lower index). The other may drive up to `stop_m` short of the crossing (scale 0 there, 1 from
+    `ramp_m` farther). Arrival order is a total order, so giving way never forms a cycle.
+    """
+    n = len(task_xy)
+    if n < 2:
+        return np.ones(n)
+    d = task_xy[None, :, :] - task_xy[:, None, :]  # (N, N, 2) from robot i to robot j
+    hi, hj = heading[:, None, :], heading[None, :, :]
+    cross = hi[..., 0] * hj[..., 1] - hi[..., 1] * hj[..., 0]  # (N, N) sin of the angle between paths
+    ok = np.abs(cross) > np.sin(min_angle)
+    den = np.where(ok, cross, 1.0)
+    s_i = (d[..., 0] * hj[..., 1] - d[..., 1] * hj[..., 0]) / den  # (N, N) m along i's path to the crossing
+    s_j = (d[..., 0] * hi[..., 1] - d[..., 1] * hi[..., 0]) / den  # (N, N) m along j's path
+    conflict = ok & (s_i > -clear_m) & (s_i < look_m) & (s_j > -clear_m) & (s_j < look_m)
+    np.fill_diagonal(conflict, False)
+    v = np.maximum(np.asarray(speed, dtype=float), 0.5)  # (N,) a standing robot arrives late, not never
+    t_i, t_j = s_i / v[:, None], s_j / v[None, :]  # (N, N) s to the crossing
+    idx = np.arange(n)
+    first_j = (t_j < t_i - tie_s) | ((np.abs(t_j - t_i) <= tie_s) & (idx[None, :] < idx[:, None]))
+    occupied_j, occupied_i = np.abs(s_j) < clear_m, np.abs(s_i) < clear_m
+    give_way = conflict & ((occupied_j & ~occupied_i) | (first_j & (occupied_j | ~occupied_i)))
+    cap = np.clip((s_i - stop_m) / ramp_m, 0.0, 1.0)  # (N, N)
+    return np.where(give_way, cap, 1.0).min(axis=1, initial=1.0)
+
+

@@ -1,0 +1,83 @@
+"""Traffic rules among task robots (`controllers.traffic`): headway on a lane, giving way at crossings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers.drive import DriveConfig, track
+from controllers.traffic import crossing_scale, headway_scale
+from sim.world.scene import SceneConfig, build_world
+
+NORTH, WEST, SOUTH = np.array([0.0, 1.0]), np.array([-1.0, 0.0]), np.array([0.0, -1.0])
+
+
+def test_the_robot_that_reaches_a_crossing_later_gives_way_whatever_its_index() -> None:
+    for order in ((0, 1), (1, 0)):
+        xy = np.array([[0.0, -4.0], [7.0, 0.0]])[list(order)]  # robot N reaches (0, 0) in 1 s, W in 1.75 s
+        heading = np.array([NORTH, WEST])[list(order)]
+        cap = crossing_scale(xy, heading, np.full(2, 4.0))
+        late = order.index(1)
+        assert cap[1 - late] == 1.0 and cap[late] < 1.0
+    # the one giving way stops short of the crossing, and may drive up to it from far enough
+    near = crossing_scale(np.array([[0.0, -1.0], [3.0, 0.0]]), np.array([NORTH, WEST]), np.full(2, 4.0))
+    assert near[1] == 0.0
+    far = crossing_scale(np.array([[0.0, -1.0], [14.0, 0.0]]), np.array([NORTH, WEST]), np.full(2, 4.0))
+    assert far[1] == 1.0
+
+
+def test_a_robot_in_the_crossing_keeps_the_right_of_way_even_standing() -> None:
+    xy, heading = np.array([[0.0, 0.5], [5.0, 0.0]]), np.array([NORTH, WEST])
+    cap = crossing_scale(xy, heading, np.array([0.0, 4.0]))  # robot 0 stands in the crossing (waiting)
+    assert cap[0] == 1.0 and cap[1] < 0.5
+    # standing short of it, it lets the other pass first
+    cap = crossing_scale(np.array([[0.0, -4.0], [8.0, 0.0]]), heading, np.array([0.0, 4.0]))
+    assert cap[1] == 1.0 and cap[0] < 1.0
+
+
+def test_opposite_lanes_parallel_paths_and_a_passed_crossing_are_no_conflict() -> None:
+    lanes = crossing_scale(np.array([[0.0, 0.0], [6.0, 20.0]]), np.array([NORTH, SOUTH]), np.full(2, 4.0))
+    passed = crossing_scale(np.array([[0.0, 4.0], [3.0, 0.0]]), np.array([NORTH, WEST]), np.full(2, 4.0))
+    np.testing.assert_array_equal(lanes, [1.0, 1.0])
+    np.testing.assert_array_equal(passed, [1.0, 1.0])
+    assert crossing_scale(np.zeros((1, 2)), NORTH[None], np.ones(1)).tolist() == [1.0]
+
+
+def test_the_robot_behind_on_a_lane_keeps_its_headway() -> None:
+    task, heading = np.array([[0.0, 0.0], [0.0, 6.0], [0.0, 30.0]]), np.array([NORTH, NORTH, NORTH])
+    np.testing.assert_allclose(headway_scale(task, heading), [0.5, 1.0, 1.0])  # 6 m behind: half speed
+    np.testing.assert_allclose(headway_scale(task[[2, 0, 1]], heading), [1.0, 0.5, 1.0])  # any order
+
+
+def _drive_to_crossing(give_way: bool) -> tuple[int, np.ndarray]:
+    """Two task robots on straight perpendicular lanes, due at the same crossing at the same time,
+    driven by the patrol's carrot law for 16 s; (contact samples, final positions `(2, 2)`)."""
+    world = build_world(2, 0, SceneConfig())
+    cross = np.array([-94.5, -94.5])  # an intersection of two streets' lanes
+    path = np.array([NORTH, WEST])
+    start = cross - 30.0 * path
+    world.set_poses(start, np.arctan2(path[:, 1], path[:, 0]))
+    drive, dt, speed, look = DriveConfig(), 0.1, 4.0, 5.0
+    due = np.zeros(2)  # m along each lane
+    contacts = 0
+    for _ in range(160):
+        xy, yaw, v = world.state()
+        scale = crossing_scale(xy, np.stack([np.cos(yaw), np.sin(yaw)], axis=1), v) if give_way else np.ones(2)
+        due += scale * speed * dt
+        carrot = start + (due + look)[:, None] * path
+        cmd = track(xy, yaw, v, carrot, drive, dt, speed_ref=scale * speed, standoff=np.full(2, look))
+        world.set_wheel_speeds(cmd.wheel)
+        world.step(int(round(dt / world.model.opt.timestep)))
+        contacts += world.collisions()[0] > 0
+    return contacts, world.xy()
+
+
+@pytest.mark.parametrize("give_way", [True, False])
+def test_task_robots_due_at_one_crossing_pass_one_after_the_other(give_way: bool) -> None:
+    contacts, end = _drive_to_crossing(give_way)
+    if give_way:
+        cross = np.array([-94.5, -94.5])
+        assert contacts == 0
+        assert end[0, 1] > cross[1] + 5.0 and end[1, 0] < cross[0] - 5.0  # both went through
+    else:
+        assert contacts > 0  # without the rule they meet in the crossing
