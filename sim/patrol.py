@@ -669,8 +669,9 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     """Wheel commands `(N + M, 2)` and the task robots' speed scales `(N,)` for one control step.
 
     The connectivity filter corrects the working relays' velocities toward their waypoints and
-    slows task robots whose motion the relays cannot follow; task robots then chase carrots on
-    their routes at the scaled speed, failed relays brake. The braking guard then picks the first
+    slows task robots whose motion the relays cannot follow (their scales capped by the traffic
+    rules, `controllers.traffic`); task robots then chase carrots on their routes at the scaled
+    speed, failed relays brake. The braking guard then picks the first
     safe command set (`controllers.motion.guard_commands`), the relays' slide among them.
     """
     n = world.n_task
