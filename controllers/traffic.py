@@ -41,11 +41,9 @@ def crossing_scale(task_xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, 
     `ramp_m` farther). Arrival order is a total order, so giving way never forms a cycle.
     """
     n = len(task_xy)
-    if n < 2:
-        return np.ones(n)
     d = task_xy[None, :, :] - task_xy[:, None, :]  # (N, N, 2) from robot i to robot j
     near = np.einsum("ijk,ijk->ij", d, d) <= (2.0 * look_m) ** 2  # (N, N) only these can conflict
-    if np.count_nonzero(near) <= n:  # the diagonal alone
+    if np.count_nonzero(near) <= n:  # the diagonal alone (also: fewer than two robots)
         return np.ones(n)
     hi, hj = heading[:, None, :], heading[None, :, :]
     cross = hi[..., 0] * hj[..., 1] - hi[..., 1] * hj[..., 0]  # (N, N) sin of the angle between paths
