@@ -33,6 +33,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from controllers.avoidance import AvoidConfig
 from controllers.drive import DriveCommand, DriveConfig, brake
 from sim.radio import (CONNECTED_TOL, ChannelModel, batch_algebraic_connectivity, lambda2_of_adjacencies,
                        pairwise_distances)
@@ -76,6 +77,8 @@ class MotionConfig:
     guard_decel: float = 1.6  # m/s^2 assumed when braking: below the drive's 2.0, for wheel slip
     guard_samples: int = 8
     enabled: bool = True  # False: relays drive their nominal velocities (no connectivity guarantee)
+    # relays pass every robot at a distance (`controllers.avoidance`; with `enabled` only)
+    avoid: AvoidConfig = AvoidConfig()
 
 
 @dataclass(frozen=True)

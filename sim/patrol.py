@@ -40,6 +40,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from controllers.avoidance import AvoidConfig, avoid
 from controllers.drive import DriveCommand, DriveConfig, brake, track, track_velocity
 from controllers.expert import DisconnectedPlanWarning
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
@@ -668,7 +669,8 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
            channel: ChannelModel) -> tuple[np.ndarray, np.ndarray]:
     """Wheel commands `(N + M, 2)` and the task robots' speed scales `(N,)` for one control step.
 
-    The connectivity filter corrects the working relays' velocities toward their waypoints and
+    The working relays' velocities toward their waypoints go round other robots
+    (`controllers.avoidance`), then the connectivity filter corrects them and
     slows task robots whose motion the relays cannot follow (their scales capped by the traffic
     rules, `controllers.traffic`); task robots then chase carrots on their routes at the scaled
     speed, failed relays brake. The braking guard then picks the first
@@ -686,6 +688,10 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     else:
         u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], cfg.motion)
     u_nom += clearance_velocity(xy[relays], xy[:n], cfg.motion)
+    if cfg.motion.enabled:  # pass task robots and failed relays wide; each of two relays that meet does half
+        keep = np.concatenate([np.arange(n), n + np.flatnonzero(~working)])  # robots that keep their own motion
+        u_nom = avoid(xy[relays], u_nom, v[relays, None] * heading[relays], xy[keep], v[keep, None] * heading[keep],
+                      cfg.motion.max_speed, cfg.motion.avoid)
     lag = progress.owed()
     f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, cfg.motion,
                           relay_vel=v[relays, None] * heading[relays], task_vel_meas=v[:n, None] * heading[:n],
@@ -816,6 +822,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-filter", action="store_true",
                    help="without the motion layer: relays drive straight to their waypoints and task robots keep "
                         "their timetable (no connectivity filter, no braking guard; for comparison)")
+    p.add_argument("--no-avoid", action="store_true",
+                   help="relays do not steer round other robots (they are only pushed off within a few metres; "
+                        "for comparison)")
     p.add_argument("--precision", choices=PRECISIONS, default=d.precision,
                    help="ConvAE inference precision (default auto: bf16 where the CPU has bf16 units; fp32 "
                         "is what other CPUs run)")
@@ -889,7 +898,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
                         plan_margin_db=a.plan_margin,
                         plan_lead_s=a.plan_lead, motion=MotionConfig(enabled=not a.no_filter, task_yield=a.max_wait > 0,
                                                                      max_lag_s=a.max_wait,
-                                                                     forgive_rate=a.forgive_rate),
+                                                                     forgive_rate=a.forgive_rate,
+                                                                     avoid=AvoidConfig(enabled=not a.no_avoid)),
                         weights=a.weights, out_dir=a.out,
                         name=a.name, overwrite=a.overwrite, live_url=a.live, summary_json=a.summary_json,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),

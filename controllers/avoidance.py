@@ -1,0 +1,115 @@
+"""Relays keep clear of every robot: a sampled velocity-obstacle choice per relay.
+
+Task robots keep to their routes and only slow down (`controllers.traffic`), so passing is
+the relays' job. Each control step, every working relay picks, among velocities around the
+one it wants (that one, half speed, turned by up to 180°, at rest), the one nearest to it
+once a predicted close pass costs `weight` per squared metre it falls short of `radius_m`
+(straight-line motion over `horizon_s`: the candidate against the other robot's measured
+velocity). A radial push alone cancels in a head-on meeting and leaves two robots pressed
+together; a velocity choice goes round. The connectivity filter (`controllers.motion`) then
+corrects the chosen velocities like any nominal command.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class AvoidConfig:
+    """Relay collision avoidance settings (m, s, m/s)."""
+
+    enabled: bool = True
+    radius_m: float = 3.0  # centre distance a predicted pass should keep (robots are ~1 m across)
+    horizon_s: float = 3.0  # how far ahead passes are predicted: a relay at 5 m/s needs ~2.5 s to turn round
+    weight: float = 25.0  # cost per m² of shortfall, against (m/s)² of deviation from the wanted velocity
+    # per m² a closing pass falls short of twice the radius: of two passes that clear it, the wider
+    # (a relay ahead of a faster robot steps off its path rather than running before it)
+    wide_weight: float = 1.0
+    min_speed: float = 2.0  # m/s; a relay that wants less (or is parked) may still step aside this fast
+    turns_deg: tuple[float, ...] = (30.0, 60.0, 90.0, 120.0, 150.0, 180.0)  # candidate turns, both ways
+
+
+def candidate_velocities(u: np.ndarray, cfg: AvoidConfig, max_speed: float) -> np.ndarray:
+    """Candidates `(M, C, 2)` per relay around its wanted velocity `u` `(M, 2)`: u itself, then u's
+    direction (east for a relay at rest) turned by 0 and ±`turns_deg` at full and half speed
+    (full: max(|u|, min_speed)), then rest; each capped at `max_speed`."""
+    m = len(u)
+    speed = np.hypot(u[:, 0], u[:, 1])  # (M,)
+    ref = np.where(speed[:, None] > 1e-6, u / np.maximum(speed, 1e-9)[:, None], np.array([1.0, 0.0]))
+    turns = [x for a in cfg.turns_deg for x in ((a,) if a % 360.0 == 180.0 else (a, -a))]
+    ang = np.radians(np.array([0.0, *turns]))
+    c, s = np.cos(ang), np.sin(ang)  # (A,)
+    dirs = np.stack([ref[:, None, 0] * c - ref[:, None, 1] * s, ref[:, None, 0] * s + ref[:, None, 1] * c], axis=-1)
+    mags = np.array([1.0, 0.5])[None, :] * np.maximum(speed, cfg.min_speed)[:, None]  # (M, 2)
+    turned = (dirs[:, :, None, :] * mags[:, None, :, None]).reshape(m, -1, 2)  # (M, 2A, 2)
+    cand = np.concatenate([u[:, None, :], turned, np.zeros((m, 1, 2))], axis=1)  # (M, C, 2)
+    norm = np.hypot(cand[..., 0], cand[..., 1])
+    return cand * np.minimum(1.0, max_speed / np.maximum(norm, 1e-9))[..., None]
+
+
+def avoid(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, other_xy: np.ndarray,
+          other_vel: np.ndarray, max_speed: float, cfg: AvoidConfig = AvoidConfig()) -> np.ndarray:
+    """Relay velocities `(M, 2)`: for each working relay at `relay_xy` `(M, 2)` wanting `u`
+    `(M, 2)`, the candidate (`candidate_velocities`) of least |v - u|² + Σ_o weight (share_o s_o)²
+    + wide_weight (share_o w_o)², s_o the pass's shortfall below `radius_m`, w_o a closing pass's
+    below twice that, over the other robots: those that keep their own motion, `other_xy` / `other_vel` `(O, 2)` (task robots, failed
+    relays; share 1), and the other relays at their measured `relay_vel` `(M, 2)` (share 1/2:
+    each of two relays that meet does half). `u` itself where it passes everyone wide enough.
+    """
+    m = len(relay_xy)
+    if m == 0 or not cfg.enabled:
+        return u
+    xy = np.vstack([other_xy, relay_xy])  # (O + M, 2)
+    vel = np.vstack([other_vel, relay_vel])
+    d = xy[None, :, :] - relay_xy[:, None, :]  # (M, O + M, 2)
+    dist = np.sqrt(np.einsum("mok,mok->mo", d, d))
+    speed = np.hypot(vel[:, 0], vel[:, 1])  # (O + M,)
+    reach = 2.0 * cfg.radius_m + cfg.horizon_s * (max_speed + speed)[None, :]  # beyond: no candidate comes close
+    near = dist < reach
+    near[:, len(other_xy):] &= ~np.eye(m, dtype=bool)  # a relay is not its own obstacle
+    pr, po = np.nonzero(near)  # (P,) pairs relay -> other
+    if not len(pr):
+        return u
+    share = np.where(po >= len(other_xy), 0.5, 1.0)  # (P,)
+
+    # the wanted velocity first: a relay whose own passes are all wide keeps it
+    gap0, tau0 = closest_pass(d[pr, po], u[pr][:, None, :], vel[po], cfg.horizon_s)  # (P, 1)
+    bad = _penalty(gap0, tau0, share, cfg)[:, 0] > 0  # (P,)
+    rows = np.unique(pr[bad])
+    if not len(rows):
+        return u
+    sel = np.isin(pr, rows)
+    pr, po, share = pr[sel], po[sel], share[sel]
+    cand = candidate_velocities(u[rows], cfg, max_speed)  # (R, C, 2)
+    slot = np.searchsorted(rows, pr)  # (P,) row of each pair
+    gap, tau = closest_pass(d[pr, po], cand[slot], vel[po], cfg.horizon_s)  # (P, C)
+    cost = np.zeros(cand.shape[:2])
+    np.add.at(cost, slot, _penalty(gap, tau, share, cfg))
+    dev = cand - u[rows][:, None, :]
+    cost += np.einsum("rck,rck->rc", dev, dev)
+    out = u.copy()
+    out[rows] = cand[np.arange(len(rows)), np.argmin(cost, axis=1)]
+    return out
+
+
+def closest_pass(p: np.ndarray, cand: np.ndarray, other_vel: np.ndarray, horizon_s: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(distance, time) `(P, C)` of the closest pass within `horizon_s` s of a relay and another
+    robot, pair by pair: `p` `(P, 2)` from the relay to the other, the relay's candidate velocities
+    `(P, C, 2)`, the other's velocity `(P, 2)`, both in straight lines; time 0 where they are not
+    closing in."""
+    w = cand - other_vel[:, None, :]  # (P, C, 2)
+    ww = np.einsum("pck,pck->pc", w, w)
+    tau = np.clip(np.einsum("pk,pck->pc", p, w) / np.maximum(ww, 1e-12), 0.0, horizon_s)
+    miss = p[:, None, :] - w * tau[..., None]  # (P, C, 2) the other seen from the relay at the closest approach
+    return np.sqrt(np.einsum("pck,pck->pc", miss, miss)), tau
+
+
+def _penalty(gap: np.ndarray, tau: np.ndarray, share: np.ndarray, cfg: AvoidConfig) -> np.ndarray:
+    """Cost `(P, C)` of passes at `gap` `(P, C)` m, `tau` s ahead, for pairs of `share` `(P,)`."""
+    short = share[:, None] * np.maximum(cfg.radius_m - gap, 0.0)  # a relay pair's: half each
+    wide = share[:, None] * np.where(tau > 0, np.maximum(2.0 * cfg.radius_m - gap, 0.0), 0.0)
+    return cfg.weight * short * short + cfg.wide_weight * wide * wide

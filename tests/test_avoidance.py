@@ -1,0 +1,116 @@
+"""Relays pass other robots wide (`controllers.avoidance`): the velocity choice and the MuJoCo world."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers.avoidance import AvoidConfig, avoid, candidate_velocities, closest_pass
+from controllers.drive import DriveConfig, track, track_velocity
+from sim.world.scene import SceneConfig, build_world
+
+CFG = AvoidConfig()
+NONE = np.zeros((0, 2))
+
+
+def _shortfall(relay_xy: np.ndarray, v: np.ndarray, other_xy: np.ndarray, other_vel: np.ndarray) -> np.ndarray:
+    """Shortfall `(M, O)` of each relay's pass at velocity v `(M, 2)`."""
+    m, o = len(relay_xy), len(other_xy)
+    p = (other_xy[None, :, :] - relay_xy[:, None, :]).reshape(-1, 2)  # (M * O, 2) pairs
+    cand = np.repeat(v, o, axis=0)[:, None, :]
+    gap, _ = closest_pass(p, cand, np.tile(other_vel, (m, 1)), CFG.horizon_s)
+    return np.maximum(CFG.radius_m - gap[:, 0], 0.0).reshape(m, o)
+
+
+def test_a_relay_meeting_a_task_robot_head_on_goes_round_it() -> None:
+    relay, want = np.array([[0.0, 0.0]]), np.array([[5.0, 0.0]])
+    task, task_v = np.array([[12.0, 0.0]]), np.array([[-4.0, 0.0]])
+    assert _shortfall(relay, want, task, task_v)[0, 0] == pytest.approx(CFG.radius_m)  # straight on: they meet
+    v = avoid(relay, want, np.zeros((1, 2)), task, task_v, 5.0)
+    assert _shortfall(relay, v, task, task_v)[0, 0] == 0.0
+    assert v[0, 0] > 0.0  # still on its way
+
+
+def test_a_parked_relay_leaves_the_path_of_an_oncoming_robot() -> None:
+    relay = np.array([[0.0, 0.0]])
+    task, task_v = np.array([[-9.0, 0.0]]), np.array([[4.0, 0.0]])
+    v = avoid(relay, np.zeros((1, 2)), np.zeros((1, 2)), task, task_v, 5.0)
+    assert abs(v[0, 1]) > 1.0  # steps to a side
+    assert _shortfall(relay, v, task, task_v)[0, 0] < _shortfall(relay, np.zeros((1, 2)), task, task_v)[0, 0]
+
+
+def test_a_failed_relay_standing_in_the_way_is_an_obstacle() -> None:
+    relay, want = np.array([[0.0, 0.0]]), np.array([[5.0, 0.0]])
+    wreck = np.array([[6.0, 0.3]])
+    v = avoid(relay, want, np.zeros((1, 2)), wreck, np.zeros((1, 2)), 5.0)
+    assert _shortfall(relay, v, wreck, np.zeros((1, 2)))[0, 0] == 0.0
+
+
+def test_nobody_within_reach_leaves_the_wanted_velocities_as_they_are() -> None:
+    relay = np.array([[0.0, 0.0], [0.0, 200.0]])
+    want = np.array([[5.0, 0.0], [-3.0, 1.0]])
+    out = avoid(relay, want, want, np.array([[100.0, 100.0]]), np.array([[4.0, 0.0]]), 5.0)
+    np.testing.assert_array_equal(out, want)
+    np.testing.assert_array_equal(avoid(relay, want, want, NONE, NONE, 5.0, AvoidConfig(enabled=False)), want)
+
+
+def test_the_choice_is_invariant_to_relay_order_and_translation_and_within_the_speed_limit() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        relay = rng.uniform(-15, 15, (6, 2))
+        want = rng.uniform(-3.5, 3.5, (6, 2))  # within the limit (a wanted velocity past it passes unchanged)
+        rel_v = rng.uniform(-3, 3, (6, 2))
+        task = rng.uniform(-15, 15, (4, 2))
+        task_v = rng.uniform(-4, 4, (4, 2))
+        out = avoid(relay, want, rel_v, task, task_v, 5.0)
+        assert np.all(np.hypot(out[:, 0], out[:, 1]) <= 5.0 + 1e-9)
+        perm = rng.permutation(6)
+        np.testing.assert_allclose(avoid(relay[perm], want[perm], rel_v[perm], task, task_v, 5.0), out[perm], atol=1e-12)
+        shift = np.array([123.4, -56.7])
+        np.testing.assert_allclose(avoid(relay + shift, want, rel_v, task + shift, task_v, 5.0), out, atol=1e-9)
+
+
+def test_candidates_include_the_wanted_velocity_and_rest_and_respect_the_limit() -> None:
+    u = np.array([[8.0, 0.0], [0.0, 0.0]])
+    cand = candidate_velocities(u, CFG, 5.0)
+    np.testing.assert_allclose(cand[:, 0], [[5.0, 0.0], [0.0, 0.0]])  # the wanted one first (capped)
+    np.testing.assert_array_equal(cand[:, -1], 0.0)
+    assert np.all(np.hypot(cand[..., 0], cand[..., 1]) <= 5.0 + 1e-9)
+    assert np.hypot(*cand[1, 1]) == pytest.approx(CFG.min_speed)  # a parked relay may step aside
+
+
+def _meet_head_on(with_avoidance: bool) -> tuple[int, np.ndarray]:
+    """A task robot driving north on a lane and a relay driving south down the same lane to a
+    point behind it, in the MuJoCo world for 14 s; (contact samples, final positions `(2, 2)`)."""
+    world = build_world(1, 1, SceneConfig())
+    lane_x = -94.5  # a north-south lane
+    start = np.array([[lane_x, -150.0], [lane_x, -110.0]])
+    world.set_poses(start, np.array([np.pi / 2, -np.pi / 2]))
+    drive, dt, speed, look = DriveConfig(), 0.1, 4.0, 5.0
+    goal = np.array([[lane_x, -170.0]])
+    cfg = AvoidConfig(enabled=with_avoidance)
+    due, contacts = 0.0, 0
+    for _ in range(140):
+        xy, yaw, v = world.state()
+        heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
+        due += speed * dt
+        carrot = np.array([[lane_x, start[0, 1] + due + look]])
+        go = track(xy[:1], yaw[:1], v[:1], carrot, drive, dt, speed_ref=np.full(1, speed), standoff=np.full(1, look))
+        d = goal - xy[1:]
+        want = d * min(0.6, 5.0 / max(float(np.hypot(*d[0])), 1e-9))
+        u = avoid(xy[1:], want, v[1:, None] * heading[1:], xy[:1], v[:1, None] * heading[:1], 5.0, cfg)
+        rel = track_velocity(yaw[1:], v[1:], u, drive, dt)
+        world.set_wheel_speeds(np.vstack([go.wheel, rel.wheel]))
+        world.step(int(round(dt / world.model.opt.timestep)))
+        contacts += world.collisions()[0] > 0
+    return contacts, world.xy()
+
+
+@pytest.mark.parametrize("with_avoidance", [True, False])
+def test_a_relay_and_a_task_robot_meeting_on_a_lane_pass_each_other(with_avoidance: bool) -> None:
+    contacts, end = _meet_head_on(with_avoidance)
+    if with_avoidance:
+        assert contacts == 0
+        assert end[0, 1] > -110.0 and end[1, 1] < -160.0  # both got past
+    else:
+        assert contacts > 0  # straight at each other, they collide
