@@ -163,15 +163,19 @@ def spare_posts(task_xy: np.ndarray, target_xy: np.ndarray, n_spare: int, channe
     return np.array(posts).reshape(-1, 2)
 
 
-def separate(xy: np.ndarray, fixed: np.ndarray, min_sep: float, iters: int = 20) -> np.ndarray:
+def separate(xy: np.ndarray, fixed: np.ndarray, min_sep: float, iters: int = 20,
+             project: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
     """Points `xy` `(S, 2)` nudged apart until no two, and none and a `fixed` `(F, 2)` point, are
-    closer than `min_sep` m (robots are never sent, or teleported, onto one another)."""
+    closer than `min_sep` m (robots are never sent, or teleported, onto one another); `project`
+    maps the points back where they may be after every nudge (e.g. off the lanes)."""
     xy = np.array(xy, dtype=float).reshape(-1, 2)
     if len(xy) == 0:
         return xy
     n_fix = len(fixed)
-    jitter = np.stack([np.cos(np.arange(len(xy)) * 2.4), np.sin(np.arange(len(xy)) * 2.4)], axis=1)
-    for _ in range(iters):
+    for it in range(iters):
+        # coincident points part along a fixed direction each, turned every round (a projection may undo one)
+        ang = np.arange(len(xy)) * 2.4 + (0.9 * it if project is not None else 0.0)
+        jitter = np.stack([np.cos(ang), np.sin(ang)], axis=1)
         allp = np.vstack([np.asarray(fixed, dtype=float).reshape(-1, 2), xy])  # (F + S, 2)
         d = xy[:, None, :] - allp[None, :, :]  # (S, F + S, 2)
         dist = np.sqrt(np.einsum("sok,sok->so", d, d))
@@ -184,6 +188,8 @@ def separate(xy: np.ndarray, fixed: np.ndarray, min_sep: float, iters: int = 20)
         step = np.where(close, 0.5 * (min_sep - safe) / np.maximum(safe, 1e-9), 0.0)  # (S, F + S)
         step = np.where(dist < 1e-9, 0.5 * min_sep, step)
         xy = xy + np.einsum("so,sok->sk", np.where(close, step, 0.0), d)
+        if project is not None:
+            xy = project(xy)
     return xy
 
 
@@ -368,7 +374,10 @@ class HighLevelController:
         free[target_relay] = False
         spare = np.flatnonzero(free)
         posts = self._clear(spare_posts(task_xy, targets, len(spare), self._channel, self.cfg.shadow_m))
-        posts = separate(posts, np.vstack([targets, task_xy]), self.cfg.min_sep_m)
+        # kept clear while separating: a post nudged off a task robot must not land back in its lane
+        fixed = np.vstack([targets, task_xy])
+        posts = separate(posts, fixed, self.cfg.min_sep_m, project=self._clear)
+        posts = separate(posts, fixed, self.cfg.min_sep_m)  # where lanes and spacing conflict, spacing wins
         if relay_xy is None or len(spare) == 0:
             return posts, spare
         order = assign_relays(relay_xy, free, posts)  # (S,) relay per post, least total travel

@@ -222,6 +222,16 @@ def test_spare_posts_are_never_on_top_of_each_other() -> None:
     assert d.min() >= 3.0 - 1e-6
 
 
+def test_spare_posts_kept_off_the_lanes_while_separated_from_a_target_at_a_corner() -> None:
+    corner = off_street(np.array([[92.0, 103.0]]))  # a target cleared to a crossing's corner
+    posts = np.repeat(corner, 3, axis=0) + np.array([[0.0, 0.0], [1.0, -2.0], [-0.5, 0.5]])  # on it / in a lane
+    out = separate(off_street(posts), corner, 3.0, project=off_street)
+    np.testing.assert_allclose(off_street(out), out)  # all off the lanes
+    allp = np.vstack([out, corner])
+    d = np.linalg.norm(allp[:, None] - allp[None], axis=2) + np.eye(4) * 1e9
+    assert d.min() >= 3.0 - 1e-2  # the nudges close the last millimetres geometrically
+
+
 class _PowerLog:
     """Planner stand-in that records the power it is asked for and needs 3 relays below 20 dBm, 2 above."""
 
