@@ -126,13 +126,15 @@ def removal_lambda2(xy: np.ndarray, candidates: np.ndarray, channel: ChannelMode
 
 
 def spare_posts(task_xy: np.ndarray, target_xy: np.ndarray, n_spare: int, channel: ChannelModel,
-                radius: float, floor: float = 4 * CONNECTED_TOL) -> np.ndarray:
+                radius: float, floor: float = 4 * CONNECTED_TOL, near_xy: np.ndarray | None = None) -> np.ndarray:
     """Waiting posts `(S, 2)` for `n_spare` spare relays, so that spares make the planned team
     (task `(N, 2)` + targets `(K, 2)`) harder to break.
 
     Up to half of the spares (rounded up) *shadow* critical targets, those without which the
     planned team's λ2 falls below `floor`, most critical first, `radius` m away: a failure of a
-    shadowed relay leaves a stand-in in range. The others go one by one to the midpoint of the
+    shadowed relay leaves a stand-in in range. Targets whose loss disconnects the team are equally
+    critical; among them those nearest a spare (`near_xy` `(S, 2)`, where the spares stand) come
+    first. The others go one by one to the midpoint of the
     edge of the current team's minimum spanning tree where they raise λ2 most (the longest,
     weakest links, which a task robot pulling away stretches first).
     """
@@ -143,7 +145,14 @@ def spare_posts(task_xy: np.ndarray, target_xy: np.ndarray, n_spare: int, channe
     posts: list[np.ndarray] = []
     if len(target_xy):
         lam = removal_lambda2(np.vstack([task_xy, target_xy]), len(task_xy) + np.arange(len(target_xy)), channel)
-        critical = np.argsort(lam, kind="stable")[: int(np.sum(lam < floor))]
+        if near_xy is not None and len(near_xy):
+            # a chain's relays all disconnect the team (λ2 0 without each, ± rounding): among those
+            # ties the one nearest a spare, so that the shadowed relay does not change with noise
+            gap = target_xy[:, None, :] - np.asarray(near_xy, dtype=float)[None, :, :]
+            d = np.sqrt(np.einsum("tsk,tsk->ts", gap, gap)).min(axis=1)  # (K,)
+            critical = np.lexsort((d, np.where(lam <= CONNECTED_TOL, 0.0, lam)))[: int(np.sum(lam < floor))]
+        else:
+            critical = np.argsort(lam, kind="stable")[: int(np.sum(lam < floor))]
         n_shadow = min(len(critical), (n_spare + 1) // 2)
         # the side is the shadowed target's own (by its index), not its rank: ranks reorder from
         # tick to tick and would swing a shadow post across its target
@@ -373,7 +382,8 @@ class HighLevelController:
         free = self.available.copy()
         free[target_relay] = False
         spare = np.flatnonzero(free)
-        posts = self._clear(spare_posts(task_xy, targets, len(spare), self._channel, self.cfg.shadow_m))
+        posts = self._clear(spare_posts(task_xy, targets, len(spare), self._channel, self.cfg.shadow_m,
+                                        near_xy=None if relay_xy is None else relay_xy[spare]))
         # kept clear while separating: a post nudged off a task robot must not land back in its lane
         fixed = np.vstack([targets, task_xy])
         posts = separate(posts, fixed, self.cfg.min_sep_m, project=self._clear)

@@ -215,6 +215,18 @@ def test_spares_shadow_the_critical_relay_and_back_the_weakest_link() -> None:
     assert len(spare_posts(tasks, relay, 0, ch, 4.0)) == 0
 
 
+def test_a_spare_shadows_the_chain_relay_nearest_it_whatever_the_rounding() -> None:
+    """Two task robots 100 m apart joined by a chain of four relays: each relay's loss disconnects
+    the team (λ2 0 without any of them), so the one shadowed is the one nearest the spare."""
+    ch = ChannelModel(0.0)  # d_c 29.8 m
+    tasks = np.array([[0.0, 0.0], [100.0, 0.0]])
+    chain = np.array([[20.0, 0.0], [40.0, 0.0], [60.0, 0.0], [80.0, 0.0]])
+    for k in range(4):
+        spare = chain[k] + np.array([1.0, 9.0])
+        post = spare_posts(tasks, chain[::-1], 1, ch, radius=4.0, near_xy=spare[None])[0]
+        assert np.linalg.norm(post - chain[k]) == pytest.approx(4.0)
+
+
 def test_spare_posts_are_never_on_top_of_each_other() -> None:
     pts = separate(np.zeros((5, 2)), np.array([[0.5, 0.0]]), 3.0, iters=200)
     allp = np.vstack([pts, [[0.5, 0.0]]])
