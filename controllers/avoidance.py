@@ -55,9 +55,10 @@ def avoid(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, other_xy: 
     """Relay velocities `(M, 2)`: for each working relay at `relay_xy` `(M, 2)` wanting `u`
     `(M, 2)`, the candidate (`candidate_velocities`) of least |v - u|² + Σ_o weight (share_o s_o)²
     + wide_weight (share_o w_o)², s_o the pass's shortfall below `radius_m`, w_o a closing pass's
-    below twice that, over the other robots: those that keep their own motion, `other_xy` / `other_vel` `(O, 2)` (task robots, failed
-    relays; share 1), and the other relays at their measured `relay_vel` `(M, 2)` (share 1/2:
-    each of two relays that meet does half). `u` itself where it passes everyone wide enough.
+    below twice that, over the other robots: those that keep their own motion, `other_xy` /
+    `other_vel` `(O, 2)` (task robots, failed relays; share 1), and the other relays at their
+    measured `relay_vel` `(M, 2)` (share 1/2: each of two relays that meet does half). `u` itself
+    where it passes everyone wide enough.
     """
     m = len(relay_xy)
     if m == 0 or not cfg.enabled:
@@ -74,18 +75,19 @@ def avoid(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, other_xy: 
     if not len(pr):
         return u
     share = np.where(po >= len(other_xy), 0.5, 1.0)  # (P,)
+    p = d[pr, po]  # (P, 2)
 
     # the wanted velocity first: a relay whose own passes are all wide keeps it
-    gap0, tau0 = closest_pass(d[pr, po], u[pr][:, None, :], vel[po], cfg.horizon_s)  # (P, 1)
+    gap0, tau0 = closest_pass(p, u[pr][:, None, :], vel[po], cfg.horizon_s)  # (P, 1)
     bad = _penalty(gap0, tau0, share, cfg)[:, 0] > 0  # (P,)
     rows = np.unique(pr[bad])
     if not len(rows):
         return u
     sel = np.isin(pr, rows)
-    pr, po, share = pr[sel], po[sel], share[sel]
+    pr, po, share, p = pr[sel], po[sel], share[sel], p[sel]
     cand = candidate_velocities(u[rows], cfg, max_speed)  # (R, C, 2)
     slot = np.searchsorted(rows, pr)  # (P,) row of each pair
-    gap, tau = closest_pass(d[pr, po], cand[slot], vel[po], cfg.horizon_s)  # (P, C)
+    gap, tau = closest_pass(p, cand[slot], vel[po], cfg.horizon_s)  # (P, C)
     cost = np.zeros(cand.shape[:2])
     np.add.at(cost, slot, _penalty(gap, tau, share, cfg))
     dev = cand - u[rows][:, None, :]

@@ -61,5 +61,3 @@ def crossing_scale(task_xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, 
     give_way = conflict & ((occupied_j & ~occupied_i) | (first_j & (occupied_j | ~occupied_i)))
     cap = np.clip((s_i - stop_m) / ramp_m, 0.0, 1.0)  # (N, N)
     return np.where(give_way, cap, 1.0).min(axis=1, initial=1.0)
-
-

@@ -688,13 +688,13 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     else:
         u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], cfg.motion)
     u_nom += clearance_velocity(xy[relays], xy[:n], cfg.motion)
+    vel = v[:, None] * heading  # (N + M, 2) measured velocities
     if cfg.motion.enabled:  # pass task robots and failed relays wide; each of two relays that meet does half
         keep = np.concatenate([np.arange(n), n + np.flatnonzero(~working)])  # robots that keep their own motion
-        u_nom = avoid(xy[relays], u_nom, v[relays, None] * heading[relays], xy[keep], v[keep, None] * heading[keep],
-                      cfg.motion.max_speed, cfg.motion.avoid)
+        u_nom = avoid(xy[relays], u_nom, vel[relays], xy[keep], vel[keep], cfg.motion.max_speed, cfg.motion.avoid)
     lag = progress.owed()
     f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, cfg.motion,
-                          relay_vel=v[relays, None] * heading[relays], task_vel_meas=v[:n, None] * heading[:n],
+                          relay_vel=vel[relays], task_vel_meas=vel[:n],
                           task_lag=lag,
                           task_scale_max=cfg.motion.max_task_scale * headway_scale(xy[:n], heading[:n])
                           * crossing_scale(xy[:n], heading[:n], v[:n]))
