@@ -7,12 +7,19 @@ assignment never has two straight-line paths that cross: uncrossing two crossing
 shortens their sum by the triangle inequality. Relays driving straight to their targets
 therefore do not cut across each other's paths, which keeps them from colliding.
 
+The other rule, least *squared* distances (the assignment of Turpin, Michael & Kumar's CAPT),
+shares a move among many relays: where a plan drops a post at one end of a chain and adds one
+at the other, each relay of the chain shifts one post instead of one relay crossing the map.
+The patrol uses it while the team waits for its relays, when the one long move is the one that
+no connected motion makes (the relay is load-bearing where it stands).
+
 Relays that are failed are never assigned. Relays left over (more available than targets)
 are *parked*: they stay where they are, stopped, until a later plan needs them. Parking in
-place costs no travel and keeps them out of the way of relays that are moving.
-"""
+place costs no travel and keeps them out of the way of relays that are moving."""
 
 from __future__ import annotations
+
+from typing import Literal
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -26,8 +33,14 @@ def travel_cost(relay_xy: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("mkd,mkd->mk", diff, diff))
 
 
-def assign_relays(relay_xy: np.ndarray, available: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
-    """Relay index for each target, `(K,)` int, minimizing total travel.
+AssignRule = Literal["distance", "squared"]
+"""What an assignment minimizes: total travel, or the sum of squared travel distances."""
+
+
+def assign_relays(relay_xy: np.ndarray, available: np.ndarray, target_xy: np.ndarray,
+                  rule: AssignRule = "distance") -> np.ndarray:
+    """Relay index for each target, `(K,)` int, minimizing total travel (`rule="distance"`) or
+    the sum of squared travel distances (`"squared"`).
 
     relay_xy (M, 2) measured positions; available (M,) bool (not failed); target_xy (K, 2)
     with K <= available.sum() (cap the plan first). Raises ValueError otherwise.
@@ -39,8 +52,10 @@ def assign_relays(relay_xy: np.ndarray, available: np.ndarray, target_xy: np.nda
         raise ValueError(f"{len(target_xy)} targets but only {len(avail)} relays available; cap the plan first")
     if len(target_xy) == 0:
         return np.zeros(0, dtype=int)
+    if rule not in ("distance", "squared"):
+        raise ValueError(f"assignment rule {rule!r}: use 'distance' or 'squared'")
     cost = travel_cost(relay_xy[avail], target_xy)  # (A, K)
-    rows, cols = linear_sum_assignment(cost)
+    rows, cols = linear_sum_assignment(cost if rule == "distance" else cost * cost)
     out = np.empty(len(target_xy), dtype=int)
     out[cols] = avail[rows]
     return out

@@ -30,7 +30,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from controllers.assignment import assign_relays
+from controllers.assignment import AssignRule, assign_relays
 from controllers.expert import ExpertConfig, mst_seed, optimize
 from controllers.transition import staging_goals, transition_certificate
 from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, adjacency, algebraic_connectivity,
@@ -81,6 +81,9 @@ class HighLevelConfig:
     # minimum of the two ends' adjacencies below this) are replaced by the best-certified staging
     # configuration, where one is (`controllers.transition`); 0: off.
     certify_floor: float = 4 * CONNECTED_TOL
+    # How posts are assigned at a tick after the task robots waited for their relays: "squared"
+    # shares the moves among many relays (`controllers.assignment`), "distance" as at other ticks.
+    stalled_assignment: AssignRule = "squared"
 
     @cached_property
     def channel(self) -> ChannelModel:
@@ -438,7 +441,8 @@ class HighLevelController:
         if kept is not None:
             targets, target_relay = kept
         else:
-            target_relay = assign_relays(relay_xy, self.available, targets)
+            rule = self.cfg.stalled_assignment if stalled else "distance"
+            target_relay = assign_relays(relay_xy, self.available, targets, rule)
         res = self._finish(plan, task_xy, targets, target_relay, ms, relay_xy)
         self.staging = False
         if stalled:

@@ -104,6 +104,32 @@ def test_assignment_is_optimal_and_uncrossed() -> None:
         assert crossing_pairs(relay, target, got) == 0
 
 
+def test_squared_assignment_is_optimal_and_shares_the_move() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        relay = rng.uniform(-100, 100, (5, 2))
+        target = rng.uniform(-100, 100, (4, 2))
+        got = assign_relays(relay, np.ones(5, bool), target, "squared")
+
+        def sq(p: np.ndarray) -> float:
+            return float(np.sum((relay[p] - target) ** 2))
+
+        assert sq(got) == pytest.approx(min(sq(np.array(p)) for p in itertools.permutations(range(5), 4)))
+    # A chain (0, 0) - (50, 0) - (100, 0) that the plan extends to (150, 0) while the relay at
+    # (-30, 40) is no longer needed: least total travel sends that relay the whole way (184 m),
+    # least squared travel shifts every relay one post (50 m each).
+    relay = np.array([[0.0, 0.0], [50.0, 0.0], [100.0, 0.0], [-30.0, 40.0]])
+    target = np.array([[0.0, 0.0], [50.0, 0.0], [100.0, 0.0], [150.0, 0.0]])
+
+    def longest(p: np.ndarray) -> float:
+        return float(np.max(np.hypot(*(relay[p] - target).T)))
+
+    assert longest(assign_relays(relay, np.ones(4, bool), target)) == pytest.approx(np.hypot(180, 40))
+    assert longest(assign_relays(relay, np.ones(4, bool), target, "squared")) == pytest.approx(50.0)
+    with pytest.raises(ValueError, match="assignment rule"):
+        assign_relays(relay, np.ones(4, bool), target, "nearest")  # type: ignore[arg-type]
+
+
 def test_failed_relays_are_never_assigned() -> None:
     relay = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
     target = np.array([[0.5, 0.0], [19.0, 0.0]])
@@ -142,6 +168,21 @@ def test_failure_caps_the_plan_and_records_the_shortfall() -> None:
     assert 1 not in res.target_relay and len(res.target_xy) == 2
     assert res.relays_needed == 3
     assert any("needs 3 relays, 2 available" in e for e in res.events)
+
+
+def test_a_stalled_tick_shifts_the_chain_instead_of_sending_one_relay_across() -> None:
+    before = np.array([[-30.0, 40.0], [0.0, 0.0], [50.0, 0.0], [100.0, 0.0]])
+    after = np.array([[0.0, 0.0], [50.0, 0.0], [100.0, 0.0], [150.0, 0.0]])
+    tasks = np.array([[-40.0, 0.0], [190.0, 0.0]])
+    moved = {}
+    for stalled in (False, True):
+        cfg = HighLevelConfig(power_dbm=21.0, keep_ratio=0.0, certify_floor=0.0)
+        hl = HighLevelController(_Scripted([before, after]), 4, cfg)
+        _, start = hl.start(tasks)
+        res = hl.tick(0.5, tasks, start, stalled=stalled)
+        moved[stalled] = np.hypot(*(start[res.target_relay] - res.target_xy).T).max()
+    assert moved[False] == pytest.approx(np.hypot(180, 40))  # least total travel: one relay goes the whole way
+    assert moved[True] == pytest.approx(50.0)  # while the team waits: every relay shifts one post
 
 
 class _Rotating:
