@@ -62,8 +62,8 @@ def plans(cfg: patrol.PatrolConfig) -> None:
     rows = []
     tick = high_level.HighLevelController.tick
 
-    def traced(self, t, task_xy, relay_xy):
-        res = tick(self, t, task_xy, relay_xy)
+    def traced(self, t, task_xy, relay_xy, stalled=False):
+        res = tick(self, t, task_xy, relay_xy, stalled=stalled)
         w, ch = self.available, self._channel
         lead = self.cfg.task_forecast(t + self.cfg.plan_lead_s) if self.cfg.task_forecast else task_xy
         rows.append((algebraic_connectivity(np.vstack([lead, self.goal_xy[w]]), ch),
