@@ -15,7 +15,8 @@ no connected motion makes (the relay is load-bearing where it stands).
 
 Relays that are failed are never assigned. Relays left over (more available than targets)
 are *parked*: they stay where they are, stopped, until a later plan needs them. Parking in
-place costs no travel and keeps them out of the way of relays that are moving."""
+place costs no travel and keeps them out of the way of relays that are moving.
+"""
 
 from __future__ import annotations
 

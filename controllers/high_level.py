@@ -245,6 +245,8 @@ class HighLevelController:
     """Keeps the relay team's state (failed, waypoints, previous plan) between planning ticks."""
 
     def __init__(self, planner: Planner, n_relay: int, cfg: HighLevelConfig = HighLevelConfig()) -> None:
+        if cfg.stalled_assignment not in ("distance", "squared"):
+            raise ValueError(f"stalled_assignment {cfg.stalled_assignment!r}: use 'distance' or 'squared'")
         self.planner = planner
         self.cfg = cfg
         self.n_relay = n_relay

@@ -183,6 +183,8 @@ def test_a_stalled_tick_shifts_the_chain_instead_of_sending_one_relay_across() -
         moved[stalled] = np.hypot(*(start[res.target_relay] - res.target_xy).T).max()
     assert moved[False] == pytest.approx(np.hypot(180, 40))  # least total travel: one relay goes the whole way
     assert moved[True] == pytest.approx(50.0)  # while the team waits: every relay shifts one post
+    with pytest.raises(ValueError, match="stalled_assignment 'nearest'"):
+        HighLevelController(_Scripted([before]), 4, HighLevelConfig(stalled_assignment="nearest"))  # type: ignore[arg-type]
 
 
 class _Rotating:
