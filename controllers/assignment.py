@@ -20,7 +20,7 @@ place costs no travel and keeps them out of the way of relays that are moving.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -38,6 +38,14 @@ AssignRule = Literal["distance", "squared"]
 """What an assignment minimizes: total travel, or the sum of squared travel distances."""
 
 
+def check_assign_rule(rule: str, what: str = "assignment rule") -> AssignRule:
+    """`rule` if it is an `AssignRule`, else a one-line ValueError naming `what` and the choices."""
+    choices = get_args(AssignRule)
+    if rule not in choices:
+        raise ValueError(f"{what} {rule!r}: use " + " or ".join(repr(c) for c in choices))
+    return rule  # type: ignore[return-value]
+
+
 def assign_relays(relay_xy: np.ndarray, available: np.ndarray, target_xy: np.ndarray,
                   rule: AssignRule = "distance") -> np.ndarray:
     """Relay index for each target, `(K,)` int, minimizing total travel (`rule="distance"`) or
@@ -53,8 +61,7 @@ def assign_relays(relay_xy: np.ndarray, available: np.ndarray, target_xy: np.nda
         raise ValueError(f"{len(target_xy)} targets but only {len(avail)} relays available; cap the plan first")
     if len(target_xy) == 0:
         return np.zeros(0, dtype=int)
-    if rule not in ("distance", "squared"):
-        raise ValueError(f"assignment rule {rule!r}: use 'distance' or 'squared'")
+    check_assign_rule(rule)
     cost = travel_cost(relay_xy[avail], target_xy)  # (A, K)
     rows, cols = linear_sum_assignment(cost if rule == "distance" else cost * cost)
     out = np.empty(len(target_xy), dtype=int)

@@ -30,7 +30,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from controllers.assignment import AssignRule, assign_relays
+from controllers.assignment import AssignRule, assign_relays, check_assign_rule
 from controllers.expert import ExpertConfig, mst_seed, optimize
 from controllers.transition import staging_goals, transition_certificate
 from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, adjacency, algebraic_connectivity,
@@ -245,8 +245,7 @@ class HighLevelController:
     """Keeps the relay team's state (failed, waypoints, previous plan) between planning ticks."""
 
     def __init__(self, planner: Planner, n_relay: int, cfg: HighLevelConfig = HighLevelConfig()) -> None:
-        if cfg.stalled_assignment not in ("distance", "squared"):
-            raise ValueError(f"stalled_assignment {cfg.stalled_assignment!r}: use 'distance' or 'squared'")
+        check_assign_rule(cfg.stalled_assignment, "stalled_assignment")
         self.planner = planner
         self.cfg = cfg
         self.n_relay = n_relay
