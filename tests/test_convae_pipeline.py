@@ -16,7 +16,7 @@ from controllers.training import dataset as dsmod
 from controllers.convae.extract import (ExtractConfig, _support, blur, extract_relays, find_peaks, lloyd, prune,
                                         prune_best_first, window_max)
 from controllers.convae.images import METERS_PER_PX, SIGMA_M, pixel_to_world, render, size_for_extent, usable_half_extent
-from controllers.convae.model import ConvAE, ConvAEConfig, load_model, save_model
+from controllers.convae.model import ConvAE, ConvAEConfig, cpu_has_bf16, load_model, save_model
 from controllers.training import train as trainmod
 from controllers.training.train import DIHEDRAL, TrainConfig, batch_images, draw_rows, row_sampler, train
 from controllers.planner import ConvAEPlanner, ExpertPlanner, allocate_relays
@@ -432,12 +432,15 @@ def test_precision_options(tmp_path):
     assert np.abs(a - b).max() < 0.1 * max(np.abs(a).max(), 1e-3)  # bf16 keeps ~3 digits per layer
     with pytest.raises(ValueError, match="precision"):
         ConvAEPlanner.load(tmp_path / "m.pt", precision="fp16")
-    # the planner's bf16 weights, cast once, compute what autocast computes
+    # the planner's bf16 weights, cast once, compute what autocast computes: bit for bit where the
+    # CPU has bf16 units; where bf16 is emulated, channels-last and autocast's layout sum in a
+    # different order, so they agree to a few bf16 roundings (8 bits of mantissa) of the output
     model, _ = load_model(tmp_path / "m.pt")
     x = torch.from_numpy(img)[:, None]
     with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
         ref = model(x).float()[:, 0].clamp(0, 1).numpy()
-    np.testing.assert_array_equal(b, ref)
+    tol = 0.0 if cpu_has_bf16() else 2.0 ** -5 * float(np.abs(ref).max())
+    assert np.abs(b - ref).max() <= tol
 
 
 def test_planner_draws_teams_in_the_smallest_frame_training_used(tmp_path):
