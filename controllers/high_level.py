@@ -84,6 +84,15 @@ class HighLevelConfig:
     # How posts are assigned at a tick after the task robots waited for their relays: "squared"
     # shares the moves among many relays (`controllers.assignment`), "distance" as at other ticks.
     stalled_assignment: AssignRule = "squared"
+    # After the task robots waited, and from the tick a relay the team as it stands cannot lose is
+    # found stuck on its way (more than `transit_m` from its waypoint, closing in by less than
+    # `transit_progress_m` since the last tick) until no such relay is far from its waypoint, the
+    # spares reinforce the team's weakest links (`weak_link_posts` on the measured positions)
+    # instead of waiting at their posts. Off by default: it removed a traced deadlock but lost on
+    # the held-out scenarios (docs/DESIGN.md "Spares reinforce the team ...").
+    reinforce: bool = False
+    transit_m: float = 10.0  # m
+    transit_progress_m: float = 1.0  # m per planning tick (2 m/s at 2 Hz)
 
     @cached_property
     def channel(self) -> ChannelModel:
@@ -162,17 +171,37 @@ def spare_posts(task_xy: np.ndarray, target_xy: np.ndarray, n_spare: int, channe
         angle = np.pi / 4 + 2.0 * np.pi * critical[:n_shadow] / len(target_xy)
         posts += list(target_xy[critical[:n_shadow]] + radius * np.stack([np.cos(angle), np.sin(angle)], axis=1))
     team = np.vstack([task_xy, target_xy, *(p[None] for p in posts)]) if posts else np.vstack([task_xy, target_xy])
-    while len(posts) < n_spare:
+    posts += list(weak_link_posts(team, n_spare - len(posts), channel, radius=radius))
+    return np.array(posts).reshape(-1, 2)
+
+
+def weak_link_posts(team_xy: np.ndarray, count: int, channel: ChannelModel, radius: float = 0.0,
+                    project: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+    """`count` posts `(count, 2)` for relays that join the team `team_xy` `(P, 2)` one by one, each
+    at the midpoint of the team's minimum-spanning-tree edge (the team grown by the posts before
+    it) where it raises λ2 most: the longest, weakest links, which give way first.
+
+    `project` maps candidate midpoints to where a relay may stop (e.g. off the lanes) before they
+    are scored; a team of one gets posts `radius` m off it.
+    """
+    team = np.asarray(team_xy, dtype=float).reshape(-1, 2)
+    posts: list[np.ndarray] = []
+    while len(posts) < count:
         if len(team) < 2:
             cand = team + radius
         else:
             i, j, _ = mst_edges(team)
             cand = 0.5 * (team[i] + team[j])  # (C, 2) midpoints of the tree's edges
+            if project is not None:
+                cand = project(cand)
         stacks = np.concatenate([np.broadcast_to(team, (len(cand),) + team.shape), cand[:, None, :]], axis=1)
         best = int(np.argmax(batch_algebraic_connectivity(stacks, channel))) if len(cand) > 1 else 0
         posts.append(cand[best])
         team = np.vstack([team, cand[best][None]])
     return np.array(posts).reshape(-1, 2)
+
+
+SEPARATE_TOL_M = 1e-6  # m; `separate` stops once no two points are closer than min_sep less this
 
 
 def separate(xy: np.ndarray, fixed: np.ndarray, min_sep: float, iters: int = 20,
@@ -184,6 +213,10 @@ def separate(xy: np.ndarray, fixed: np.ndarray, min_sep: float, iters: int = 20,
     if len(xy) == 0:
         return xy
     n_fix = len(fixed)
+    # a fixed point does not move, so the point it is too close to covers the whole gap; two
+    # movable points cover half each (halves against a fixed point would only close the gap
+    # geometrically, never within `iters`)
+    share = np.concatenate([np.ones(n_fix), np.full(len(xy), 0.5)])  # (F + S,)
     for it in range(iters):
         # coincident points part along a fixed direction each, turned every round (a projection may undo one)
         ang = np.arange(len(xy)) * 2.4 + (0.9 * it if project is not None else 0.0)
@@ -192,13 +225,13 @@ def separate(xy: np.ndarray, fixed: np.ndarray, min_sep: float, iters: int = 20,
         d = xy[:, None, :] - allp[None, :, :]  # (S, F + S, 2)
         dist = np.sqrt(np.einsum("sok,sok->so", d, d))
         dist[np.arange(len(xy)), n_fix + np.arange(len(xy))] = np.inf
-        close = dist < min_sep
+        close = dist < min_sep - SEPARATE_TOL_M
         if not close.any():
             break
         d = np.where((dist < 1e-9)[:, :, None], jitter[:, None, :], d)  # coincident: a fixed direction each
         safe = np.minimum(dist, 1e9)
-        step = np.where(close, 0.5 * (min_sep - safe) / np.maximum(safe, 1e-9), 0.0)  # (S, F + S)
-        step = np.where(dist < 1e-9, 0.5 * min_sep, step)
+        step = np.where(close, share * (min_sep - safe) / np.maximum(safe, 1e-9), 0.0)  # (S, F + S)
+        step = np.where(dist < 1e-9, share * min_sep, step)
         xy = xy + np.einsum("so,sok->sk", np.where(close, step, 0.0), d)
         if project is not None:
             xy = project(xy)
@@ -268,6 +301,9 @@ class HighLevelController:
         self.seed_fallbacks = 0  # plans replaced by the MST seed because they did not connect
         self.staging = False  # this tick's waypoints are a staging configuration (relays move in step)
         self.staged_ticks = 0  # ticks whose waypoints were replaced by a staging configuration
+        self.reinforced_ticks = 0  # ticks whose spares went to the weakest links of the team as it stood
+        self._transit_stuck = False  # a relay the team cannot lose was found stuck on its way (latched)
+        self._last_relay_xy: np.ndarray | None = None  # (M, 2) measured at the last tick
 
     @property
     def available(self) -> np.ndarray:
@@ -448,8 +484,57 @@ class HighLevelController:
         self.staging = False
         if stalled:
             res = self._certify(res, task_xy, relay_xy, planned_for)
+        if self.cfg.reinforce and not self.staging and (stalled or self._stuck_in_transit(task_xy, relay_xy)):
+            res = self._reinforce(res, task_xy, relay_xy)
+        self._last_relay_xy = relay_xy.copy()
         self._carry_ahead()
         return res
+
+    def _stuck_in_transit(self, task_xy: np.ndarray, relay_xy: np.ndarray) -> bool:
+        """True from the tick a working relay that the team as it stands (task `(N, 2)`, relays
+        `(M, 2)`) cannot lose (λ2 without it below 4x the tolerance) is found more than `transit_m`
+        from its waypoint and closing in by less than `transit_progress_m` since the last tick,
+        until no relay the team cannot lose is that far from its waypoint.
+
+        Why latched: once a spare has reinforced the link such a relay holds, the relay moves
+        again; recalling the spare then would stop it where it was stuck."""
+        w = np.flatnonzero(self.available)
+        away = np.hypot(*(self.goal_xy[w] - relay_xy[w]).T)  # (W,)
+        far = away > self.cfg.transit_m
+        if len(w) >= 2 and far.any():
+            team = np.vstack([task_xy, relay_xy[w]])
+            far &= removal_lambda2(team, len(task_xy) + np.arange(len(w)), self._channel) < 4 * CONNECTED_TOL
+        if len(w) < 2 or not far.any():
+            self._transit_stuck = False
+            return False
+        if not self._transit_stuck and self._last_relay_xy is not None:
+            heading = (self.goal_xy[w] - relay_xy[w]) / np.maximum(away, 1e-9)[:, None]  # (W, 2) toward the waypoint
+            progress = np.einsum("wk,wk->w", relay_xy[w] - self._last_relay_xy[w], heading)  # (W,) m
+            self._transit_stuck = bool(np.any(far & (progress < self.cfg.transit_progress_m)))
+        return self._transit_stuck
+
+    def _reinforce(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray) -> TickResult:
+        """Send this tick's spares to the weakest links of the team as it stands (task `(N, 2)`, the
+        other working relays where they are `(M, 2)`) instead of their posts.
+
+        Why: a relay the team cannot lose cannot leave for a waypoint across open ground, and a
+        link at the edge of the range cannot stretch for the task robots; a spare on that link
+        makes both possible, where the posts of the *planned* team leave it idle (docs/DESIGN.md).
+        """
+        spare = np.asarray(res.spare_relay, dtype=int)
+        if not len(spare):
+            return res
+        w = self.available.copy()
+        w[spare] = False
+        team = np.vstack([task_xy, relay_xy[w]])
+        if len(team) < 2:
+            return res
+        posts = weak_link_posts(team, len(spare), self._channel, project=self._clear)
+        self.goal_xy[spare] = posts
+        first = [] if self.reinforced_ticks else ["spares reinforce the team's weakest links while a relay it "
+                                                  "cannot lose is stuck on its way (counted in reinforced_ticks)"]
+        self.reinforced_ticks += 1
+        return replace(res, spare_xy=posts, events=res.events + first)
 
     def _certify(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray, planned_for: np.ndarray
                  ) -> TickResult:

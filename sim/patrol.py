@@ -184,6 +184,7 @@ class PatrolResult:
     building_contacts: int = 0  # record ticks with a robot-building contact
     max_task_lag: float = 0.0  # s, the most any task robot ran behind its timetable (it yields to its relays)
     staged_ticks: int = 0  # planning ticks whose waypoints were a certified staging configuration
+    reinforced_ticks: int = 0  # planning ticks whose spares reinforced the weakest links of the team as it stood
     final_task_lag: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) s behind at the end
     interrupted: str = ""  # "SIGINT" / "SIGTERM" when a signal ended the run early (the files are complete)
 
@@ -485,7 +486,7 @@ class _PatrolLoop:
             timing=self.timing, wall=wall, paths=paths, events=self.events, warnings=self.world.warnings(),
             min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1],
             max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag(),
-            staged_ticks=self.hl.staged_ticks)
+            staged_ticks=self.hl.staged_ticks, reinforced_ticks=self.hl.reinforced_ticks)
 
 
 def run_metadata(cfg: PatrolConfig) -> dict[str, str]:
@@ -945,7 +946,8 @@ def summary(res: PatrolResult) -> str:
         f"{100 * res.connected_share:.1f}% of {len(res.lambda2)}; relays drove {res.relay_distance / 1e3:.2f} km",
         f"task robots yielded to their relays: at most {res.max_task_lag:.1f} s behind their timetable, "
         f"{float(np.max(res.final_task_lag, initial=0.0)):.1f} s at the end; while they waited, relays staged "
-        f"through a certified configuration at {res.staged_ticks} planning ticks",
+        f"through a certified configuration at {res.staged_ticks} planning ticks"
+        + (f"; spares reinforced the team's weakest links at {res.reinforced_ticks}" if res.reinforced_ticks else ""),
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
         f"of {cfg.n_relay}; planner wanted more than were available at "
         f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()})",
@@ -1004,6 +1006,7 @@ def summary_record(res: PatrolResult) -> dict:
                            "mean": float(res.relays_in_use.mean())} if len(res.relays_in_use)
                           else {"min": 0, "max": 0, "mean": 0.0}),
         "relay_km": res.relay_distance / 1e3, "staged_ticks": int(res.staged_ticks),
+        "reinforced_ticks": int(res.reinforced_ticks),
         "task_delay_s": {"max": res.max_task_lag, "end": float(np.max(res.final_task_lag, initial=0.0))},
         "real_time_factor": res.real_time_factor, "wall_s": res.wall,
         "timing_s": {k: getattr(res.timing, k) for k in ("physics", "control", "planning", "recording", "setup")},

@@ -21,7 +21,8 @@ import pytest
 
 from controllers.assignment import assign_relays, crossing_pairs, total_travel
 from controllers.motion import MotionConfig
-from controllers.high_level import HighLevelConfig, HighLevelController, removal_lambda2, separate, spare_posts
+from controllers.high_level import (HighLevelConfig, HighLevelController, removal_lambda2, separate, spare_posts,
+                                    weak_link_posts)
 from sim import patrol
 from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity
 from sim.world.routes import (CORNER_RADIUS, CROSSING_CLEAR_M, GRID, KEEP_CLEAR_M, LANE, RING, default_routes,
@@ -187,6 +188,61 @@ def test_a_stalled_tick_shifts_the_chain_instead_of_sending_one_relay_across() -
         HighLevelController(_Scripted([before]), 4, HighLevelConfig(stalled_assignment="nearest"))  # type: ignore[arg-type]
 
 
+def test_weak_link_posts_go_to_the_longest_link_first() -> None:
+    ch = ChannelModel(21.0)  # d_c 203 m
+    team = np.array([[0.0, 0.0], [100.0, 0.0], [290.0, 0.0]])
+    posts = weak_link_posts(team, 2, ch)
+    np.testing.assert_allclose(posts[0], [195.0, 0.0])  # the 190 m link, near the cutoff
+    lam = [algebraic_connectivity(np.vstack([team, posts[:k]]), ch) for k in range(3)]
+    assert lam[0] < lam[1] < lam[2]
+
+
+@pytest.mark.parametrize("reinforce", [True, False])
+def test_spares_reinforce_the_team_while_a_relay_it_cannot_lose_is_on_its_way(reinforce: bool) -> None:
+    """Two task robots 390 m apart at 21 dBm held by one relay between them, whose next post is 40 m
+    off: once it is found stuck on its way, the spare goes to the weakest link of the team as it
+    stands (where it lets the relay leave), not to its post beside the planned relay."""
+    tasks = np.array([[0.0, 0.0], [390.0, 0.0]])
+    plans = [np.array([[195.0, 0.0]]), np.array([[195.0, 40.0]])]
+    cfg = HighLevelConfig(power_dbm=21.0, keep_ratio=0.0, certify_floor=0.0, plan_margin_db=0.0, reinforce=reinforce)
+    hl = HighLevelController(_Scripted(plans), 2, cfg)
+    first, start = hl.start(tasks)
+    start[int(first.spare_relay[0])] = [-20.0, 60.0]  # the spare away from its post, by the first task robot
+    ch = ChannelModel(21.0)
+    assert removal_lambda2(np.vstack([tasks, start]), np.array([2]), ch)[0] < CONNECTED_TOL  # relay 0 holds the team
+    res = hl.tick(0.5, tasks, start)
+    assert hl.reinforced_ticks == 0  # the first tick has nothing to compare with
+    res = hl.tick(1.0, tasks, start)  # the relay did not move toward its post: stuck
+    spare = int(res.spare_relay[0])
+    if reinforce:
+        assert hl.reinforced_ticks == 1 and any("reinforce" in e for e in res.events)
+        assert min(np.linalg.norm(hl.goal_xy[spare] - m) for m in ([97.5, 0.0], [292.5, 0.0])) < 1e-9
+        np.testing.assert_allclose(res.spare_xy[0], hl.goal_xy[spare])
+    else:
+        assert hl.reinforced_ticks == 0
+        assert np.linalg.norm(hl.goal_xy[spare] - [195.0, 40.0]) == pytest.approx(cfg.shadow_m, abs=0.5)
+    # once the relay is at its post nobody is on the way: the spare waits at its post again
+    moved = start.copy()
+    moved[int(res.target_relay[0])] = [195.0, 40.0]
+    hl.tick(1.5, tasks, moved)
+    assert hl.reinforced_ticks == int(reinforce)
+    assert np.linalg.norm(hl.goal_xy[spare] - [195.0, 40.0]) == pytest.approx(cfg.shadow_m, abs=0.5)
+
+
+def test_spares_keep_their_posts_while_the_relay_on_its_way_makes_progress() -> None:
+    tasks = np.array([[0.0, 0.0], [390.0, 0.0]])
+    plans = [np.array([[195.0, 0.0]]), np.array([[195.0, 40.0]])]
+    hl = HighLevelController(_Scripted(plans), 2, HighLevelConfig(power_dbm=21.0, keep_ratio=0.0, certify_floor=0.0,
+                                                                  plan_margin_db=0.0, reinforce=True))
+    first, start = hl.start(tasks)
+    start[int(first.spare_relay[0])] = [-20.0, 60.0]
+    res = hl.tick(0.5, tasks, start)
+    on_way = start.copy()
+    on_way[int(res.target_relay[0])] += [0.0, 2.5]  # 5 m/s toward its post
+    hl.tick(1.0, tasks, on_way)
+    assert hl.reinforced_ticks == 0
+
+
 class _Rotating:
     """The expert's plan for a triangle team, turned a third of a turn more at every call: each
     plan is as good as the last (the team is symmetric), but the posts jump by tens of metres."""
@@ -275,6 +331,15 @@ def test_spare_posts_are_never_on_top_of_each_other() -> None:
     allp = np.vstack([pts, [[0.5, 0.0]]])
     d = np.linalg.norm(allp[:, None] - allp[None], axis=2) + np.eye(6) * 1e9
     assert d.min() >= 3.0 - 1e-6
+
+
+def test_a_post_too_close_to_a_fixed_point_is_pushed_the_whole_gap_at_once() -> None:
+    # the fixed point cannot move, so one nudge must cover the gap (halves would only approach it)
+    one = separate(np.array([[1.0, 0.0]]), np.array([[0.0, 0.0]]), 3.0, iters=1)
+    np.testing.assert_allclose(one, [[3.0, 0.0]])
+    # on top of a fixed point: moved the full spacing along its own direction
+    on = separate(np.array([[5.0, 5.0]]), np.array([[5.0, 5.0], [40.0, 0.0]]), 3.0, iters=1)
+    assert np.linalg.norm(on[0] - [5.0, 5.0]) == pytest.approx(3.0)
 
 
 def test_spare_posts_kept_off_the_lanes_while_separated_from_a_target_at_a_corner() -> None:
