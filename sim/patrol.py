@@ -604,13 +604,23 @@ class _OneInterrupt:
         raise KeyboardInterrupt("SIGTERM" if signum == signal.SIGTERM else "SIGINT")
 
     def finishing(self) -> None:
-        """From now on the signals are ignored."""
+        """From now on, until `__exit__` restores the handlers before, the signals are ignored.
+
+        By a Python handler that does nothing, not SIG_IGN: a signal that arrives while `_first`
+        runs is still pending when it returns, and CPython raises "OSError: Signal N ignored due
+        to race condition" for a pending signal whose handler became SIG_IGN, at whatever line
+        runs then (a traceback in the middle of finishing the files).
+        """
         for s in self.old:
-            signal.signal(s, signal.SIG_IGN)
+            signal.signal(s, _ignore_signal)
 
     def __exit__(self, *exc: object) -> None:
         for s, handler in self.old.items():
             signal.signal(s, handler)
+
+
+def _ignore_signal(signum: int, frame: object) -> None:
+    """A signal handler that does nothing (`_OneInterrupt.finishing`)."""
 
 
 def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: RouteProgress, t_setup: float
