@@ -33,7 +33,7 @@ from controllers.convae.extract import ExtractConfig, extract_relays, prune, tea
 from controllers.convae.images import image_extent, render, size_for_extent
 from controllers.expert import FAST_METHOD, DisconnectedPlanWarning, ExpertConfig, Method, mst_seed, optimize
 from controllers.limits import check_image_size, check_team_size
-from sim.radio import ChannelModel, algebraic_connectivity, check_positions, check_power, connected, mst_edges, split_edges
+from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity, check_positions, check_power, connected, mst_edges, split_edges
 
 DEFAULT_WEIGHTS = assets.path("models", "convae.pt")
 # The distilled student (controllers.training.distill): a narrower net for CPUs without bf16 units;
@@ -128,7 +128,7 @@ def _finish(task_xy: np.ndarray, relay_xy: np.ndarray, needed: int, channel: Cha
     team = np.vstack([task_xy, relay_xy])
     lam = algebraic_connectivity(team, channel) if len(team) >= 2 else 0.0
     inp, out, extent = images if images is not None else (None, None, None)
-    return Plan(relay_xy, needed, inp, out, lam, len(team) >= 2 and connected(team, channel), extent)
+    return Plan(relay_xy, needed, inp, out, lam, len(team) >= 2 and lam > CONNECTED_TOL, extent)  # = connected()
 
 
 def _bf16_copy(model: "ConvAE") -> "ConvAE":

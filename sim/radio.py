@@ -185,8 +185,27 @@ def algebraic_connectivity(xy: np.ndarray, channel: ChannelModel) -> float:
 
 
 def connected(xy: np.ndarray, channel: ChannelModel, tol: float = CONNECTED_TOL) -> bool:
-    """True when λ2 exceeds the paper's connectivity tolerance (5e-4)."""
+    """True when λ2 exceeds the paper's connectivity tolerance (5e-4).
+
+    A team whose links shorter than d_c do not join it has λ2 = 0: that answer costs a few
+    boolean matrix products instead of the rates and an eigensolve (relay extraction asks
+    this of many candidate sets, most of them split).
+    """
+    if tol > 0.0 and not links_join(check_positions(xy, min_agents=2), channel.cutoff_distance):
+        return False
     return algebraic_connectivity(xy, channel) > tol
+
+
+def links_join(xy: np.ndarray, reach: float) -> bool:
+    """Whether the graph with an edge between agents closer than `reach` m is connected; `xy` `(N, 2)`."""
+    d = xy[:, None, :] - xy[None, :, :]
+    hop = ((d * d).sum(-1) < reach * reach).astype(np.float32)  # (N, N), the diagonal included
+    for _ in range(max(1, int(np.ceil(np.log2(max(len(xy), 2)))))):  # paths of 2^k hops after k squarings
+        if hop[0].all():
+            break
+        hop = (hop @ hop > 0.0).astype(np.float32)
+    seen = hop[0]
+    return bool(seen.all())
 
 
 def rate_gradient(xy: np.ndarray, channel: ChannelModel) -> np.ndarray:

@@ -171,6 +171,47 @@ def test_lloyd_owner_is_the_nearest_centre_first_on_ties():
     assert np.all(sup.owner(np.array([[10.0, 10.0], [10.0, 10.0]])) == 0)  # a duplicate centre owns nothing
 
 
+def test_compiled_lloyd_gives_the_numpy_reference_bit_for_bit():
+    """The numba loops and the NumPy arrays compute the same steps (nearest centre, first on ties;
+    sums in pixel order), so extraction does not depend on whether numba is installed. Integer
+    pixels and centres make exact ties common."""
+    from controllers.convae.lloyd import _compiled, lloyd_numpy, lloyd_steps
+
+    if _compiled() is None:
+        pytest.skip("numba is not installed (or RELAYNET_NO_NUMBA is set)")
+    rng = np.random.default_rng(11)
+    for _ in range(60):
+        p, k = int(rng.integers(1, 2000)), int(rng.integers(1, 14))
+        rc_t = np.ascontiguousarray(rng.integers(0, 96, (2, p)).astype(float))
+        w, c = rng.uniform(0.1, 1.0, p), rng.integers(0, 96, (k, 2)).astype(float)
+        fixed = rng.random(k) < 0.2
+        for iters, tol in ((8, 0.05), (3, 0.0), (1, 1e9)):
+            assert np.array_equal(lloyd_steps(rc_t, w, c, fixed, iters, tol), lloyd_numpy(rc_t, w, c, fixed, iters, tol))
+    assert np.array_equal(lloyd_steps(rc_t, w, c, None, 0, 0.05), c)  # no steps: the start
+
+
+def test_best_first_pruning_equals_a_one_subset_at_a_time_scan():
+    """prune_best_first solves every "all but one" subset of a step in one stacked call: the same
+    choices as solving them one by one (first of equal λ2 kept)."""
+    from controllers.convae.extract import _subset_lambda2
+    from sim.radio import CONNECTED_TOL, adjacency
+
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        task = rng.uniform(-40, 40, (int(rng.integers(2, 6)), 2))
+        relays = np.vstack([task[rng.integers(len(task), size=8)] * 0.5, rng.uniform(-40, 40, (4, 2))])
+        a, n, keep = adjacency(np.vstack([task, relays]), CH), len(task), np.ones(len(relays), bool)
+        if np.linalg.eigvalsh(np.diag(a.sum(1)) - a)[1] > CONNECTED_TOL:
+            while keep.any():
+                lams = [(_subset_lambda2(a, np.r_[np.arange(n), n + np.flatnonzero(keep & (np.arange(len(keep)) != k))]), k)
+                        for k in np.flatnonzero(keep)]
+                lam, k = max(lams, key=lambda t: (t[0], -t[1]))
+                if lam <= CONNECTED_TOL:
+                    break
+                keep[k] = False
+        assert np.array_equal(prune_best_first(task, relays, CH), keep)
+
+
 def test_best_first_pruning_keeps_the_relay_that_carries_the_network():
     """One relay in the middle connects the pair alone; two off-axis relays connect it too. Greedy
     pruning that tries the middle one first keeps the two; best-first keeps the one."""

@@ -163,3 +163,20 @@ def test_mst_edges_match_scipy_and_keep_coincident_points() -> None:
     xy = np.array([[0.0, 0.0], [0.0, 0.0], [100.0, 0.0]])
     assert sorted(mst_edges(xy)[2].tolist()) == [0.0, 100.0]
     assert mst_relays(xy, 29.0) == 3
+
+
+def test_split_teams_are_not_connected_whatever_the_shortcut():
+    """connected() answers split teams from the d < d_c links alone: the same answer as λ2 > 5e-4
+    on random teams, chains at the range's edge and one robot off by a hair."""
+    from sim.radio import algebraic_connectivity, links_join
+
+    ch, rng = ChannelModel(0.0), np.random.default_rng(5)
+    teams = [rng.uniform(0, 30 * np.sqrt(n), (n, 2)) for n in range(2, 30) for _ in range(30)]
+    dc = ch.cutoff_distance
+    for n in (2, 5, 17):
+        for gap in (dc - 1e-6, dc, dc + 1e-6, 0.99 * dc):
+            teams.append(np.c_[np.arange(n) * gap, np.zeros(n)])
+    for team in teams:
+        assert connected(team, ch) == (algebraic_connectivity(team, ch) > 5e-4)
+        if not links_join(team, dc):
+            assert algebraic_connectivity(team, ch) < 1e-9

@@ -40,6 +40,7 @@ from scipy.ndimage import correlate1d
 from scipy.sparse.csgraph import connected_components
 
 from controllers.convae.images import pixel_to_world
+from controllers.convae.lloyd import first_min_row, lloyd_steps
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, connected, laplacian, pairwise_distances
 
 
@@ -145,7 +146,7 @@ class _Support:
 
     pix: np.ndarray  # (P, 2) float (row, col)
     w: np.ndarray  # (P,) intensity
-    wx: np.ndarray  # (P, 2) w * pix: the centroid moments' summands
+    rc_t: np.ndarray  # (2, P) float64 rows and columns, contiguous: what Lloyd reads
     pix_t: np.ndarray  # (2, P) float32, contiguous: one (K, 2) @ (2, P) product per step
     pp: np.ndarray  # (P,) float32 |p|²
 
@@ -156,23 +157,12 @@ class _Support:
         faster than float64 (P, K) with argmin along rows; the float32 error (~0.01 px²) only
         matters for pixels a hair from a Voronoi boundary.
         """
-        m = self._scores(c)
-        best = m.min(0)
-        return (m == best).argmax(0), np.maximum(best + self.pp, 0.0)
+        idx, best = first_min_row(self._scores(c))
+        return idx, np.maximum(best + self.pp, 0.0)
 
     def owner(self, c: np.ndarray) -> np.ndarray:
-        """Nearest centre `(P,)` of every pixel (the first on ties, as `owner_and_sq_dist`), for Lloyd.
-
-        A running minimum over the K rows: numpy's argmin along the short, strided axis of a
-        (K, P) array costs 34 µs at K = 7, P = 2,400, the K passes here ~20.
-        """
-        m = self._scores(c)
-        best = m[0].copy()
-        idx = np.zeros(m.shape[1], np.intp)
-        for k in range(1, len(m)):
-            idx[m[k] < best] = k
-            np.minimum(best, m[k], out=best)
-        return idx
+        """Nearest centre `(P,)` of every pixel (the first on ties, as `owner_and_sq_dist`)."""
+        return first_min_row(self._scores(c))[0]
 
     def _scores(self, c: np.ndarray) -> np.ndarray:
         """`(K, P)` float32 |c|² - 2 c·p: the squared distances less |p|², which ranks the same."""
@@ -187,28 +177,14 @@ def _support(img: np.ndarray, cfg: ExtractConfig) -> _Support:
     mask = w >= cfg.support * w.max()
     pix = np.argwhere(mask).astype(float)
     pix_t = np.ascontiguousarray(pix.T, np.float32)
-    return _Support(pix, w[mask], w[mask][:, None] * pix, pix_t, (pix_t * pix_t).sum(0))
+    return _Support(pix, w[mask], np.ascontiguousarray(pix.T), pix_t, (pix_t * pix_t).sum(0))
 
 
 def _lloyd(sup: _Support, centers_rc: np.ndarray, iters: int, tol_px: float = 0.05,
            fixed: np.ndarray | None = None) -> np.ndarray:
     """At most `iters` Lloyd steps, stopping once no centre moves more than `tol_px` (6 cm); centres
     flagged `fixed` `(K,)` keep their cells but do not move."""
-    c = centers_rc.astype(float)
-    if len(c) == 0 or len(sup.w) == 0:
-        return c
-    for _ in range(iters):
-        owner = sup.owner(c)  # (P,)
-        mass = np.bincount(owner, sup.w, len(c))  # (K,)
-        moments = np.stack([np.bincount(owner, sup.wx[:, j], len(c)) for j in range(2)], 1)  # (K, 2)
-        moved = mass > 0 if fixed is None else (mass > 0) & ~fixed
-        new = c.copy()
-        new[moved] = moments[moved] / mass[moved, None]
-        step = np.abs(new - c).max()
-        c = new
-        if step <= tol_px:
-            break
-    return c
+    return lloyd_steps(sup.rc_t, sup.w, centers_rc, fixed, iters, tol_px)
 
 
 def lloyd(img: np.ndarray, centers_rc: np.ndarray, cfg: ExtractConfig = ExtractConfig()) -> np.ndarray:
@@ -255,18 +231,27 @@ def prune_best_first(task_xy: np.ndarray, relay_xy: np.ndarray, channel: Channel
     a = adjacency(np.vstack([task_xy, relay_xy]), channel)  # (N + M, N + M)
     n = len(task_xy)
     while keep.any():
-        best, best_lam = -1, CONNECTED_TOL
-        for k in np.flatnonzero(keep):
-            idx = np.concatenate([np.arange(n), n + np.flatnonzero(keep & (np.arange(len(keep)) != k))])
-            if len(idx) < 2:
-                continue
-            lam = _subset_lambda2(a, idx)
-            if lam > best_lam:
-                best, best_lam = k, lam
-        if best < 0:
+        alive = np.flatnonzero(keep)  # (S,)
+        if n + len(alive) - 1 < 2:
             break
-        keep[best] = False
+        # every "all but one" subset at once: one stacked eigensolve per step, not S
+        others = np.array([np.delete(alive, j) for j in range(len(alive))]).reshape(len(alive), -1)  # (S, S - 1)
+        idx = np.concatenate([np.broadcast_to(np.arange(n), (len(alive), n)), n + others], 1)  # (S, n + S - 1)
+        sub = a[idx[:, :, None], idx[:, None, :]]  # (S, n + S - 1, n + S - 1)
+        lam = np.linalg.eigvalsh(_laplacians(sub))[:, 1]  # (S,)
+        best = int(np.argmax(lam))  # the first of equal maxima, as a scan would pick
+        if lam[best] <= CONNECTED_TOL:
+            break
+        keep[alive[best]] = False
     return keep
+
+
+def _laplacians(a: np.ndarray) -> np.ndarray:
+    """`laplacian` of each adjacency in a stack `(B, K, K)`, computed the same way (so the same bits)."""
+    lap = -a
+    k = a.shape[-1]
+    lap.reshape(len(a), -1)[:, :: k + 1] = a.sum(axis=-1)
+    return lap
 
 
 def prune(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel, order: np.ndarray | None = None
