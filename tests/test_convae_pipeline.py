@@ -190,6 +190,31 @@ def test_compiled_lloyd_gives_the_numpy_reference_bit_for_bit():
     assert np.array_equal(lloyd_steps(rc_t, w, c, None, 0, 0.05), c)  # no steps: the start
 
 
+def test_lloyd_without_a_cache_folder_compiles_in_memory_or_falls_back(monkeypatch):
+    """A read-only install (numba cannot write its cache) must not turn extraction into an error."""
+    numba = pytest.importorskip("numba")
+    from controllers.convae import lloyd
+
+    real = numba.njit
+
+    def no_cache(*args, **kwargs):
+        if kwargs.get("cache"):
+            raise RuntimeError("cannot cache function '_lloyd_loops': no locator available")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(numba, "njit", no_cache)
+    lloyd._compiled.cache_clear()
+    try:
+        assert lloyd._compiled() is not None
+        monkeypatch.setattr(numba, "njit", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("no LLVM")))
+        lloyd._compiled.cache_clear()
+        assert lloyd._compiled() is None
+        c = np.array([[1.0, 1.0]])
+        assert np.array_equal(lloyd.lloyd_steps(np.zeros((2, 1)), np.ones(1), c, None, 3, 0.05), [[0.0, 0.0]])
+    finally:
+        lloyd._compiled.cache_clear()
+
+
 def test_best_first_pruning_equals_a_one_subset_at_a_time_scan():
     """prune_best_first solves every "all but one" subset of a step in one stacked call: the same
     choices as solving them one by one (first of equal λ2 kept)."""

@@ -67,34 +67,44 @@ def lloyd_numpy(rc_t: np.ndarray, w: np.ndarray, centres: np.ndarray, fixed: np.
 
 def _lloyd_loops(rc_t: np.ndarray, w: np.ndarray, centres: np.ndarray, fixed: np.ndarray, iters: int,
                  tol_px: float) -> np.ndarray:
-    """`lloyd_numpy` as loops, for numba (plain Python would be far too slow)."""
+    """`lloyd_numpy` as loops, for numba (plain Python would be far too slow).
+
+    Centre by centre over all pixels, with selects rather than branches, so that LLVM
+    vectorizes the distance loop (1.2-1.8x a pixel-by-pixel loop over the centres).
+    """
     n_pix, k_c = rc_t.shape[1], centres.shape[0]
+    r, q = rc_t[0], rc_t[1]
     cr = centres[:, 0].copy()
     cq = centres[:, 1].copy()
+    best = np.empty(n_pix)
+    owner = np.empty(n_pix, np.int64)
     mass = np.zeros(k_c)
     mr = np.zeros(k_c)
     mq = np.zeros(k_c)
     for _ in range(iters):
+        c0, c1 = cr[0], cq[0]
+        for p in range(n_pix):
+            dr = r[p] - c0
+            dq = q[p] - c1
+            best[p] = dr * dr + dq * dq
+            owner[p] = 0
+        for k in range(1, k_c):
+            c0, c1 = cr[k], cq[k]
+            for p in range(n_pix):
+                dr = r[p] - c0
+                dq = q[p] - c1
+                d = dr * dr + dq * dq
+                closer = d < best[p]  # strict: the first of equal minima keeps the pixel
+                best[p] = d if closer else best[p]
+                owner[p] = k if closer else owner[p]
         mass[:] = 0.0
         mr[:] = 0.0
         mq[:] = 0.0
         for p in range(n_pix):
-            r = rc_t[0, p]
-            q = rc_t[1, p]
-            dr = r - cr[0]
-            dq = q - cq[0]
-            best = dr * dr + dq * dq
-            owner = 0
-            for k in range(1, k_c):
-                dr = r - cr[k]
-                dq = q - cq[k]
-                d = dr * dr + dq * dq
-                if d < best:
-                    best = d
-                    owner = k
-            mass[owner] += w[p]
-            mr[owner] += w[p] * r
-            mq[owner] += w[p] * q
+            o = owner[p]
+            mass[o] += w[p]
+            mr[o] += w[p] * r[p]
+            mq[o] += w[p] * q[p]
         step = 0.0
         for k in range(k_c):
             if mass[k] > 0.0 and not fixed[k]:
@@ -123,7 +133,14 @@ def _compiled() -> Callable | None:
         import numba
     except ImportError:
         return None
-    return numba.njit(_SIGNATURE, cache=True, nogil=True)(_lloyd_loops)
+    try:
+        return numba.njit(_SIGNATURE, cache=True, nogil=True)(_lloyd_loops)
+    except Exception:  # e.g. no writable cache folder (a read-only install): compile in memory
+        pass
+    try:
+        return numba.njit(_SIGNATURE, nogil=True)(_lloyd_loops)
+    except Exception:  # a numba that cannot compile here: the NumPy twin gives the same bits
+        return None
 
 
 def lloyd_steps(rc_t: np.ndarray, w: np.ndarray, centres: np.ndarray, fixed: np.ndarray | None, iters: int,
