@@ -191,7 +191,7 @@ def connected(xy: np.ndarray, channel: ChannelModel, tol: float = CONNECTED_TOL)
     boolean matrix products instead of the rates and an eigensolve (relay extraction asks
     this of many candidate sets, most of them split).
     """
-    if tol > 0.0 and not links_join(check_positions(xy, min_agents=2), channel.cutoff_distance):
+    if tol > 0.0 and not links_join(check_positions(xy, min_agents=2), check_channel(channel).cutoff_distance):
         return False
     return algebraic_connectivity(xy, channel) > tol
 
