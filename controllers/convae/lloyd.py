@@ -143,6 +143,12 @@ def _compiled() -> Callable | None:
         return None
 
 
+def precompile() -> bool:
+    """Compile the loops now (or load them from numba's cache): True, or False where NumPy runs them.
+    `make setup` calls it, so that a patrol's first plan does not wait for the compiler."""
+    return _compiled() is not None
+
+
 def lloyd_steps(rc_t: np.ndarray, w: np.ndarray, centres: np.ndarray, fixed: np.ndarray | None, iters: int,
                 tol_px: float) -> np.ndarray:
     """`lloyd_numpy`'s contract, compiled where numba is installed."""
@@ -157,4 +163,4 @@ def lloyd_steps(rc_t: np.ndarray, w: np.ndarray, centres: np.ndarray, fixed: np.
                 int(iters), float(tol_px))
 
 
-__all__ = ["lloyd_steps", "lloyd_numpy", "first_min_row", "NO_NUMBA_ENV"]
+__all__ = ["lloyd_steps", "lloyd_numpy", "first_min_row", "precompile", "NO_NUMBA_ENV"]
