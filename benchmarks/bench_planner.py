@@ -5,7 +5,7 @@ Teams are drawn as the paper's test set with enough task agents that the plan ha
 precision asked (fp32 is what a CPU without bf16 units runs), on one torch thread, and
 which CPU features ran.
 
-    python benchmarks/bench_planner.py [--total 20] [--teams 30] [--weights PATH ...] [--precision fp32] [--runtime torch]
+    python benchmarks/bench_planner.py [--total 20] [--teams 30] [--weights PATH ...] [--precision fp32] [--runtime torch] [--repeat 5]
     python benchmarks/bench_planner.py --total 10 --weights assets/models/convae.pt assets/models/student.pt
 """
 
@@ -83,6 +83,9 @@ def main() -> None:
                     help="what runs the fp32 net (default auto: ONNX Runtime where the weights have an ONNX twin)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--no-expert", action="store_true", help="skip the expert's column")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="time every team this many times and report the smallest median (a shared VM's noise "
+                         "only adds time; default 1)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", message="the plan")  # raw plans that do not connect: timed all the same
@@ -91,8 +94,9 @@ def main() -> None:
     print(f"{args.teams} teams of ~{args.total} total agents (task + expert relays), 256-px test distribution; "
           f"precision {args.precision}, {args.threads} torch thread(s); {cpu_features()}")
     for k, weights in enumerate(args.weights):
-        stages = bench_model(weights, args.precision, teams, expert=k == 0 and not args.no_expert,
-                             runtime=args.runtime)
+        reps = [bench_model(weights, args.precision, teams, expert=k == 0 and not args.no_expert, runtime=args.runtime)
+                for _ in range(max(1, args.repeat))]
+        stages = {name: min((r[name] for r in reps), key=np.median) for name in reps[0]}  # per stage, the repeat with the smallest median
         runs = ConvAEPlanner.load(weights, precision=args.precision, runtime=args.runtime).runtime
         print(f"\n{weights or 'shipped model'} (net on {runs})")
         print(f"{'stage':>16} {'median':>10} {'p90':>10}")
