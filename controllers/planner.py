@@ -232,7 +232,7 @@ class ConvAEPlanner:
         self._extract = extract
         self.refine_config = ExpertConfig(max_iters=refine_iters, polish_iters=refine_iters // 2)
         self.min_size = min_image_size(self.meta)
-        # numba's compiled Lloyd loads (~1 s) here, with the weights, not inside the first plan()
+        # numba's compiled Lloyd loads here, with the weights, so that the first plan() does not wait for it
         from controllers.convae.lloyd import precompile
 
         precompile()

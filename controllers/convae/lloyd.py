@@ -2,7 +2,7 @@
 
 Each step gives every pixel to its nearest centre and moves each centre to the intensity-weighted
 centroid of its pixels. This loop is most of relay extraction's time, and in NumPy a step is ~15
-passes over (K, P) arrays; numba compiles it to one pass over the pixels (cached on disk after
+passes over (K, P) temporaries; numba compiles it to loops without them (cached on disk after
 the first run). Without numba, `lloyd_numpy` does the same arithmetic in the same order, so both
 give the same bits (tests/test_convae_pipeline.py holds them to it).
 """
@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-# set to 1 to run the NumPy implementation (no compilation; ~3x slower at 20 agents)
+# set to 1 to run the NumPy implementation (no compilation, slower; docs/DESIGN.md has the figures)
 NO_NUMBA_ENV = "RELAYNET_NO_NUMBA"
 
 
@@ -23,7 +23,7 @@ def first_min_row(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(row of the first minimum `(P,)`, the minimum `(P,)`) of each column of `m` `(K, P)`.
 
     Contiguous row-wise reductions only: numpy's argmin along the short, strided axis K costs
-    8x as much.
+    several times as much.
     """
     best = m.min(0)
     k = len(m)
@@ -70,7 +70,7 @@ def _lloyd_loops(rc_t: np.ndarray, w: np.ndarray, centres: np.ndarray, fixed: np
     """`lloyd_numpy` as loops, for numba (plain Python would be far too slow).
 
     Centre by centre over all pixels, with selects rather than branches, so that LLVM
-    vectorizes the distance loop (1.2-1.8x a pixel-by-pixel loop over the centres).
+    vectorizes the distance loop (faster than a pixel-by-pixel loop over the centres: docs/DESIGN.md).
     """
     n_pix, k_c = rc_t.shape[1], centres.shape[0]
     r, q = rc_t[0], rc_t[1]
