@@ -31,6 +31,7 @@ if TYPE_CHECKING:  # torch loads only with the ConvAE: the expert planner does n
     from controllers.convae.onnx_runtime import OnnxConvAE
 from controllers.convae.extract import ExtractConfig, extract_relays, prune, team_connects
 from controllers.convae.images import image_extent, render, size_for_extent
+from controllers.convae.lloyd import precompile
 from controllers.expert import FAST_METHOD, DisconnectedPlanWarning, ExpertConfig, Method, mst_seed, optimize
 from controllers.limits import check_image_size, check_team_size
 from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity, check_positions, check_power, connected, mst_edges, split_edges
@@ -232,10 +233,7 @@ class ConvAEPlanner:
         self._extract = extract
         self.refine_config = ExpertConfig(max_iters=refine_iters, polish_iters=refine_iters // 2)
         self.min_size = min_image_size(self.meta)
-        # numba's compiled Lloyd loads here, with the weights, so that the first plan() does not wait for it
-        from controllers.convae.lloyd import precompile
-
-        precompile()
+        precompile()  # numba's compiled Lloyd loads here, with the weights, not in the first plan()
 
     @property
     def runtime(self) -> str:

@@ -160,7 +160,11 @@ def adjacency(xy: np.ndarray, channel: ChannelModel) -> np.ndarray:
     """Weighted adjacency A_ij = R(|x_i - x_j|), A_ii = 0; `(N, N)`."""
     xy = check_positions(xy)
     check_channel(channel)
-    _, dist = pairwise_distances(xy)
+    return _rates(pairwise_distances(xy)[1], channel)
+
+
+def _rates(dist: np.ndarray, channel: ChannelModel) -> np.ndarray:
+    """The adjacency `(N, N)` of pair distances `dist` `(N, N)`."""
     a = channel.rate(dist)
     np.fill_diagonal(a, 0.0)
     return a
@@ -191,21 +195,27 @@ def connected(xy: np.ndarray, channel: ChannelModel, tol: float = CONNECTED_TOL)
     boolean matrix products instead of the rates and an eigensolve (relay extraction asks
     this of many candidate sets, most of them split).
     """
-    if tol > 0.0 and not links_join(check_positions(xy, min_agents=2), check_channel(channel).cutoff_distance):
+    xy = check_positions(xy, min_agents=2)
+    check_channel(channel)
+    _, dist = pairwise_distances(xy)
+    if tol > 0.0 and not _joined(dist < channel.cutoff_distance):
         return False
-    return algebraic_connectivity(xy, channel) > tol
+    return float(np.linalg.eigvalsh(laplacian(_rates(dist, channel)))[1]) > tol  # = algebraic_connectivity
 
 
 def links_join(xy: np.ndarray, reach: float) -> bool:
     """Whether the graph with an edge between agents closer than `reach` m is connected; `xy` `(N, 2)`."""
-    d = xy[:, None, :] - xy[None, :, :]
-    hop = ((d * d).sum(-1) < reach * reach).astype(np.float32)  # (N, N), the diagonal included
-    for _ in range(max(1, int(np.ceil(np.log2(max(len(xy), 2)))))):  # paths of 2^k hops after k squarings
-        if hop[0].all():
+    return _joined(pairwise_distances(check_positions(xy))[1] < reach)
+
+
+def _joined(hop: np.ndarray) -> bool:
+    """Whether the graph of a boolean adjacency `(N, N)` with a true diagonal is connected."""
+    reach = hop.astype(np.float32)
+    for _ in range(max(1, int(np.ceil(np.log2(max(len(hop), 2)))))):  # paths of 2^k hops after k squarings
+        if reach[0].all():
             break
-        hop = (hop @ hop > 0.0).astype(np.float32)
-    seen = hop[0]
-    return bool(seen.all())
+        reach = (reach @ reach > 0.0).astype(np.float32)
+    return bool(reach[0].all())
 
 
 def rate_gradient(xy: np.ndarray, channel: ChannelModel) -> np.ndarray:

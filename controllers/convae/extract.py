@@ -247,7 +247,9 @@ def prune_best_first(task_xy: np.ndarray, relay_xy: np.ndarray, channel: Channel
 
 
 def _laplacians(a: np.ndarray) -> np.ndarray:
-    """`laplacian` of each adjacency in a stack `(B, K, K)`, computed the same way (so the same bits)."""
+    """`laplacian` of each adjacency in a stack `(B, K, K)`, computed the same way, so the same bits as
+    one subset at a time (`sim.radio.lambda2_of_adjacencies` sums rows with einsum: other bits, which
+    pick differently among exactly tied subsets, e.g. two relays on one spot)."""
     lap = -a
     k = a.shape[-1]
     lap.reshape(len(a), -1)[:, :: k + 1] = a.sum(axis=-1)
