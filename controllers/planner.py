@@ -17,6 +17,7 @@ else in PyTorch fp32: `ConvAEPlanner.load(precision=..., runtime=...)` picks one
 
 from __future__ import annotations
 
+import numbers
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,6 +63,15 @@ def _team_frame(task_xy: np.ndarray, channel: ChannelModel) -> tuple[np.ndarray,
     return centre, channel.distance_scale(REFERENCE)
 
 
+def check_max_relays(max_relays: object) -> int | None:
+    """Validate a relay cap: None (no cap) or a whole number >= 0, else a one-line ValueError."""
+    if max_relays is None:
+        return None
+    if isinstance(max_relays, (bool, np.bool_)) or not isinstance(max_relays, numbers.Integral) or max_relays < 0:
+        raise ValueError(f"max_relays must be None or a whole number >= 0, got {max_relays!r}")
+    return int(max_relays)
+
+
 def _check_team(task_xy: np.ndarray) -> np.ndarray:
     task_xy = check_positions(task_xy, "task_xy")
     if len(task_xy) == 0:
@@ -102,6 +112,7 @@ class ExpertPlanner:
 
     def plan_detailed(self, task_xy: np.ndarray, power_dbm: float = 0.0, max_relays: int | None = None) -> Plan:
         task_xy = _check_team(task_xy)
+        max_relays = check_max_relays(max_relays)
         channel = ChannelModel(check_power(power_dbm))
         check_team_size(task_xy, channel)
         needed = len(mst_seed(task_xy, channel))
@@ -298,6 +309,7 @@ class ConvAEPlanner:
 
     def plan_detailed(self, task_xy: np.ndarray, power_dbm: float = 0.0, max_relays: int | None = None) -> Plan:
         task_xy = _check_team(task_xy)
+        max_relays = check_max_relays(max_relays)
         channel = ChannelModel(check_power(power_dbm))
         check_team_size(task_xy, channel)
         centre, s = _team_frame(task_xy, channel)

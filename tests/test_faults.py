@@ -113,6 +113,19 @@ def test_a_team_too_wide_is_refused_up_front(make) -> None:  # noqa: ANN001
     assert time.perf_counter() - t0 < 2.0
 
 
+@pytest.mark.parametrize("make", [lambda: ExpertPlanner(), lambda: ConvAEPlanner.load()])
+@pytest.mark.parametrize("cap", [-1, 1.5, "2", True, np.float64(2.0)])
+def test_a_bad_relay_cap_is_refused(make, cap: object) -> None:  # noqa: ANN001
+    # -1 used to slice the ConvAE's relays as [:-1] (one fewer than found) and the others failed deep inside
+    with pytest.raises(ValueError, match="max_relays must be None or a whole number >= 0"):
+        make().plan_detailed(np.array([[0.0, 0.0], [100.0, 0.0]]), max_relays=cap)
+
+
+def test_a_relay_cap_may_be_a_numpy_integer() -> None:
+    plan = ExpertPlanner().plan_detailed(np.array([[0.0, 0.0], [100.0, 0.0]]), max_relays=np.int64(1))
+    assert len(plan.relay_xy) == 1 and plan.relays_needed > 1
+
+
 @pytest.mark.parametrize("make", [lambda: optimize, lambda: ExpertPlanner().plan])
 def test_more_task_agents_than_the_limit_are_refused_by_count(make) -> None:  # noqa: ANN001
     crowd = np.random.default_rng(0).uniform(0.0, 50.0, (MAX_AGENTS + 1, 2))  # no relays needed: the count alone
