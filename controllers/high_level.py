@@ -84,13 +84,13 @@ class HighLevelConfig:
     # How posts are assigned at a tick after the task robots waited for their relays: "squared"
     # shares the moves among many relays (`controllers.assignment`), "distance" as at other ticks.
     stalled_assignment: AssignRule = "squared"
-    # After the task robots waited, and from the tick a relay the team as it stands cannot lose is
-    # found stuck on its way (more than `transit_m` from its waypoint, closing in by less than
-    # `transit_progress_m` since the last tick) until no such relay is far from its waypoint, the
-    # spares reinforce the team's weakest links (`weak_link_posts` on the measured positions)
-    # instead of waiting at their posts. Off by default: it removed a traced deadlock but lost on
-    # the held-out scenarios (docs/DESIGN.md "Spares reinforce the team ...").
-    reinforce: bool = False
+    # Once the task robots have waited `reinforce_after_s` in a row while a relay the team as it
+    # stands cannot lose is stuck on its way (more than `transit_m` from its waypoint, closing in
+    # by less than `transit_progress_m` since the last tick), and until no such relay is far from
+    # its waypoint, the spares reinforce the team's weakest links (`weak_link_posts` on the measured
+    # positions) instead of waiting at their posts (docs/DESIGN.md "Spares reinforce the team ...").
+    reinforce: bool = True
+    reinforce_after_s: float = 10.0  # s
     transit_m: float = 10.0  # m
     transit_progress_m: float = 1.0  # m per planning tick (2 m/s at 2 Hz)
 
@@ -303,6 +303,8 @@ class HighLevelController:
         self.staged_ticks = 0  # ticks whose waypoints were replaced by a staging configuration
         self.reinforced_ticks = 0  # ticks whose spares went to the weakest links of the team as it stood
         self._transit_stuck = False  # a relay the team cannot lose was found stuck on its way (latched)
+        self._stalled_s = 0.0  # s the task robots have waited in a row, at planning ticks
+        self._reinforcing = False  # the spares reinforce the measured team (latched with _transit_stuck)
         self._last_relay_xy: np.ndarray | None = None  # (M, 2) measured at the last tick
 
     @property
@@ -484,7 +486,8 @@ class HighLevelController:
         self.staging = False
         if stalled:
             res = self._certify(res, task_xy, relay_xy, planned_for)
-        if self.cfg.reinforce and not self.staging and (stalled or self._stuck_in_transit(task_xy, relay_xy)):
+        self._stalled_s = self._stalled_s + self.cfg.plan_dt if stalled else 0.0
+        if self.cfg.reinforce and self._deadlocked(task_xy, relay_xy) and not self.staging:
             res = self._reinforce(res, task_xy, relay_xy)
         self._last_relay_xy = relay_xy.copy()
         self._carry_ahead()
@@ -512,6 +515,17 @@ class HighLevelController:
             progress = np.einsum("wk,wk->w", relay_xy[w] - self._last_relay_xy[w], heading)  # (W,) m
             self._transit_stuck = bool(np.any(far & (progress < self.cfg.transit_progress_m)))
         return self._transit_stuck
+
+    def _deadlocked(self, task_xy: np.ndarray, relay_xy: np.ndarray) -> bool:
+        """True from the tick the task robots have waited `reinforce_after_s` in a row while a relay the
+        team cannot lose is stuck on its way (`_stuck_in_transit`) until no such relay is far from its
+        waypoint. Why the wait first: spares off their shadow posts cost fault tolerance, which a
+        stall that resolves itself does not need to pay."""
+        if not self._stuck_in_transit(task_xy, relay_xy):
+            self._reinforcing = False
+        elif self._stalled_s >= self.cfg.reinforce_after_s:
+            self._reinforcing = True
+        return self._reinforcing
 
     def _reinforce(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray) -> TickResult:
         """Send this tick's spares to the weakest links of the team as it stands (task `(N, 2)`, the

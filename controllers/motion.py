@@ -68,7 +68,9 @@ class MotionConfig:
     task_weight: float = 4.0
     catchup_s: float = 20.0
     max_task_scale: float = 1.0
-    max_lag_s: float = 30.0
+    # 60 s, not 30: more connectivity on every scenario set for a few seconds more delay
+    # (docs/DESIGN.md "The yield budget")
+    max_lag_s: float = 60.0
     forgive_rate: float = 0.5  # s of lag forgiven per s driven on schedule (0: lag is owed for good)
     # Guard (a backup-set check, see the module docstring): braking paths are checked with every
     # distance `guard_margin_m` longer than it is (slack for wheel slip and turns a step cannot model).

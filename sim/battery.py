@@ -47,6 +47,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from controllers.limits import check_robot_count
+from controllers.motion import MotionConfig
 from controllers.planner import PRECISIONS
 from sim.radio import check_power
 from sim.workers import (RayUnavailable, ignore_further_interrupts, quiet_worker, ray_map, sigterm_as_interrupt,
@@ -74,8 +75,8 @@ class Scenario:
     planner: str = "convae"
     plan_margin: float = 2.0  # dB
     filter: bool = True  # the connectivity filter of the motion layer
-    max_wait: float = 30.0  # s a task robot waits for its relays at most (`--max-wait`)
-    forgive_rate: float = 0.5  # s of delay forgiven per s driven on schedule (`--forgive-rate`)
+    max_wait: float = MotionConfig.max_lag_s  # s a task robot waits for its relays at most (`--max-wait`)
+    forgive_rate: float = MotionConfig.forgive_rate  # s of delay forgiven per s driven on schedule (`--forgive-rate`)
     # ConvAE inference: "auto" (bf16 and the full model where the CPU has bf16 units), "fp32" (the
     # distilled model on ONNX Runtime: what other CPUs run) or "bf16"
     precision: str = "auto"
@@ -213,7 +214,6 @@ def run_scenario(sc: Scenario, record_dir: str | None = None) -> Row:
 
 def _measure(sc: Scenario, record_dir: str | None) -> Row:
     """`run_scenario` without the error row."""
-    from controllers.motion import MotionConfig
     from sim.patrol import PatrolConfig, run_patrol
 
     failures = tuple(_failure(f, sc.relays, sc.name) for f in sc.failures)

@@ -83,6 +83,10 @@ class PatrolConfig:
     plan_thread: bool = False  # ...computed in a background thread (HighLevelConfig.plan_thread)
     plan_margin_db: float = 2.0  # dB; plan for a weaker radio while that leaves a spare (HighLevelConfig)
     plan_lead_s: float = 3.0  # s; plan for where the task robots will be this much later (their routes)
+    # spares reinforce the measured team's weakest links once the task robots have waited this long
+    # in a row while a relay the team cannot lose is stuck on its way (HighLevelConfig.reinforce)
+    reinforce: bool = True
+    reinforce_after_s: float = 10.0
     motion: MotionConfig = MotionConfig()  # the connectivity filter between plan and wheels
     weights: Path | None = None  # ConvAE weights; None: by precision (patrol_weights)
     out_dir: Path = Path("recordings")
@@ -572,7 +576,8 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
                                              pipelined=cfg.pipelined, plan_thread=cfg.plan_thread,
                                              plan_margin_db=cfg.plan_margin_db,
                                              keep_clear=off_street, plan_lead_s=cfg.plan_lead_s,
-                                             task_forecast=progress.forecast))
+                                             task_forecast=progress.forecast, reinforce=cfg.reinforce,
+                                             reinforce_after_s=cfg.reinforce_after_s))
     try:
         return _run(cfg, world, hl, progress, t_setup)
     finally:
@@ -830,6 +835,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds of a task robot's delay forgiven per second it drives on schedule, so that it may "
                         f"wait again after one long wait (default {MotionConfig.forgive_rate:g}; 0: --max-wait is "
                         "spent for good once reached)")
+    p.add_argument("--reinforce-after", type=float, default=PatrolConfig.reinforce_after_s, metavar="S",
+                   help="once the task robots have waited S seconds in a row while a relay the team cannot lose is "
+                        "stuck on its way, spares leave their posts for the team's weakest links until it is "
+                        f"through (default {PatrolConfig.reinforce_after_s:g})")
+    p.add_argument("--no-reinforce", action="store_true",
+                   help="spares always wait at their posts beside the plan's critical relays (for comparison)")
     p.add_argument("--no-filter", action="store_true",
                    help="without the motion layer: relays drive straight to their waypoints and task robots keep "
                         "their timetable (no connectivity filter, no braking guard; for comparison)")
@@ -886,6 +897,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--max-wait must be between 0 and 3600 s, got {a.max_wait:g}")
     if not math.isfinite(a.forgive_rate) or not 0.0 <= a.forgive_rate <= 10.0:
         raise InputError(f"--forgive-rate must be between 0 and 10 s per s, got {a.forgive_rate:g}")
+    if not math.isfinite(a.reinforce_after) or not 0.0 <= a.reinforce_after <= 3600.0:
+        raise InputError(f"--reinforce-after must be between 0 and 3600 s, got {a.reinforce_after:g}")
     if not math.isfinite(a.plan_margin) or not 0.0 <= a.plan_margin <= 10.0:
         raise InputError(f"--plan-margin must be between 0 and 10 dB, got {a.plan_margin:g}")
     for rid, _ in a.fail_relay:
@@ -907,7 +920,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
                         planner=a.planner, raw=a.raw, refine_iters=a.refine_iters,
                         refine_ascent=a.refine_ascent, pipelined=a.pipelined, plan_thread=a.plan_thread,
                         plan_margin_db=a.plan_margin,
-                        plan_lead_s=a.plan_lead, motion=MotionConfig(enabled=not a.no_filter, task_yield=a.max_wait > 0,
+                        plan_lead_s=a.plan_lead, reinforce=not a.no_reinforce, reinforce_after_s=a.reinforce_after,
+                        motion=MotionConfig(enabled=not a.no_filter, task_yield=a.max_wait > 0,
                                                                      max_lag_s=a.max_wait,
                                                                      forgive_rate=a.forgive_rate,
                                                                      avoid=AvoidConfig(enabled=not a.no_avoid)),
@@ -957,7 +971,8 @@ def summary(res: PatrolResult) -> str:
         f"task robots yielded to their relays: at most {res.max_task_lag:.1f} s behind their timetable, "
         f"{float(np.max(res.final_task_lag, initial=0.0)):.1f} s at the end; while they waited, relays staged "
         f"through a certified configuration at {res.staged_ticks} planning ticks"
-        + (f"; spares reinforced the team's weakest links at {res.reinforced_ticks}" if res.reinforced_ticks else ""),
+        + (f"; spares reinforced the team's weakest links at {res.reinforced_ticks} planning ticks"
+           if res.reinforced_ticks else ""),
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
         f"of {cfg.n_relay}; planner wanted more than were available at "
         f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()})",
@@ -1005,6 +1020,7 @@ def summary_record(res: PatrolResult) -> dict:
             ("failures", [list(f) for f in cfg.failures]), ("plan_margin_db", cfg.plan_margin_db),
             ("plan_lead_s", cfg.plan_lead_s), ("max_wait_s", cfg.motion.max_lag_s),
             ("forgive_rate", cfg.motion.forgive_rate), ("filter", cfg.motion.enabled),
+            ("reinforce_after_s", cfg.reinforce_after_s if cfg.reinforce else None),
             ("precision", cfg.precision), ("runtime", cfg.runtime), ("name", cfg.run_name()))},
         "simulated_s": res.sim_time, "interrupted": res.interrupted or None,
         "control_steps": int(len(res.ctrl_times)), "feasible_steps": int(res.ctrl_feasible.sum()),

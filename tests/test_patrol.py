@@ -197,17 +197,25 @@ def test_weak_link_posts_go_to_the_longest_link_first() -> None:
     assert lam[0] < lam[1] < lam[2]
 
 
-@pytest.mark.parametrize("reinforce", [True, False])
-def test_spares_reinforce_the_team_while_a_relay_it_cannot_lose_is_on_its_way(reinforce: bool) -> None:
+def _one_relay_bridge(reinforce: bool, after_s: float) -> tuple:
     """Two task robots 390 m apart at 21 dBm held by one relay between them, whose next post is 40 m
-    off: once it is found stuck on its way, the spare goes to the weakest link of the team as it
-    stands (where it lets the relay leave), not to its post beside the planned relay."""
+    off, and a spare away from its post by the first task robot: (tasks, controller, start, cfg)."""
     tasks = np.array([[0.0, 0.0], [390.0, 0.0]])
     plans = [np.array([[195.0, 0.0]]), np.array([[195.0, 40.0]])]
-    cfg = HighLevelConfig(power_dbm=21.0, keep_ratio=0.0, certify_floor=0.0, plan_margin_db=0.0, reinforce=reinforce)
+    cfg = HighLevelConfig(power_dbm=21.0, keep_ratio=0.0, certify_floor=0.0, plan_margin_db=0.0, reinforce=reinforce,
+                          reinforce_after_s=after_s)
     hl = HighLevelController(_Scripted(plans), 2, cfg)
     first, start = hl.start(tasks)
-    start[int(first.spare_relay[0])] = [-20.0, 60.0]  # the spare away from its post, by the first task robot
+    start[int(first.spare_relay[0])] = [-20.0, 60.0]
+    return tasks, hl, start, cfg
+
+
+@pytest.mark.parametrize("reinforce", [True, False])
+def test_spares_reinforce_the_team_while_a_relay_it_cannot_lose_is_on_its_way(reinforce: bool) -> None:
+    """The bridge of `_one_relay_bridge`: once its relay is found stuck on its way, the spare goes to
+    the weakest link of the team as it stands (where it lets the relay leave), not to its post
+    beside the planned relay."""
+    tasks, hl, start, cfg = _one_relay_bridge(reinforce, 0.0)
     ch = ChannelModel(21.0)
     assert removal_lambda2(np.vstack([tasks, start]), np.array([2]), ch)[0] < CONNECTED_TOL  # relay 0 holds the team
     res = hl.tick(0.5, tasks, start)
@@ -233,7 +241,8 @@ def test_spares_keep_their_posts_while_the_relay_on_its_way_makes_progress() -> 
     tasks = np.array([[0.0, 0.0], [390.0, 0.0]])
     plans = [np.array([[195.0, 0.0]]), np.array([[195.0, 40.0]])]
     hl = HighLevelController(_Scripted(plans), 2, HighLevelConfig(power_dbm=21.0, keep_ratio=0.0, certify_floor=0.0,
-                                                                  plan_margin_db=0.0, reinforce=True))
+                                                                  plan_margin_db=0.0, reinforce=True,
+                                                                  reinforce_after_s=0.0))
     first, start = hl.start(tasks)
     start[int(first.spare_relay[0])] = [-20.0, 60.0]
     res = hl.tick(0.5, tasks, start)
@@ -241,6 +250,25 @@ def test_spares_keep_their_posts_while_the_relay_on_its_way_makes_progress() -> 
     on_way[int(res.target_relay[0])] += [0.0, 2.5]  # 5 m/s toward its post
     hl.tick(1.0, tasks, on_way)
     assert hl.reinforced_ticks == 0
+
+
+def test_spares_reinforce_only_once_the_team_has_waited_long_enough() -> None:
+    """The stuck relay of `_one_relay_bridge`, with `reinforce_after_s` 1 s: no reinforcing while the
+    task robots drive on or have waited less than 1 s in a row; from then on the spare reinforces,
+    also at ticks where the robots move again, until the relay is through."""
+    tasks, hl, start, cfg = _one_relay_bridge(True, 1.0)
+    spare = int(np.flatnonzero(~np.isin(np.arange(2), hl.tick(0.0, tasks, start).target_relay))[0])
+    counts = []
+    for k, stalled in enumerate([False, False, True, False, True, True, False, False], start=1):
+        hl.tick(0.5 * k, tasks, start, stalled=stalled)  # the relay never moves: stuck from the second tick
+        counts.append(hl.reinforced_ticks)
+    # waits of 0.5 s, then 0.5 + 0.5 s in a row: reinforcing from the sixth tick on, latched after it
+    assert counts == [0, 0, 0, 0, 0, 1, 2, 3]
+    moved = start.copy()
+    moved[int(hl.tick(4.5, tasks, start).target_relay[0])] = [195.0, 40.0]
+    hl.tick(5.0, tasks, moved)  # through: the spare goes back to its post
+    assert hl.reinforced_ticks == 4
+    assert np.linalg.norm(hl.goal_xy[spare] - [195.0, 40.0]) == pytest.approx(cfg.shadow_m, abs=0.5)
 
 
 class _Rotating:
