@@ -13,8 +13,9 @@ the project's own acceptance battery); each `[[scenario]]` table names a patrol:
     failures = ["2@60"] # relay ID @ time s (optional)
 
 Optional too: `planner` ("convae" / "expert"), `plan_margin` (dB), `filter` (false: no motion
-layer), `max_wait` and `forgive_rate` (as `--max-wait` / `--forgive-rate` of `sim.patrol`),
-`precision` ("auto" / "fp32" / "bf16").
+layer), `max_wait`, `forgive_rate` and `reinforce_after` (as `--max-wait`, `--forgive-rate` and
+`--reinforce-after` of `sim.patrol`), `reinforce` (false: as `--no-reinforce`), `precision`
+("auto" / "fp32" / "bf16").
 
 Scenarios run in parallel in local processes (`--workers`, default the core count) or on a
 Ray cluster (`--ray`, `--ray-address`). Each finished scenario is written at once to
@@ -77,6 +78,10 @@ class Scenario:
     filter: bool = True  # the connectivity filter of the motion layer
     max_wait: float = MotionConfig.max_lag_s  # s a task robot waits for its relays at most (`--max-wait`)
     forgive_rate: float = MotionConfig.forgive_rate  # s of delay forgiven per s driven on schedule (`--forgive-rate`)
+    # spares reinforce a team that waited this long for a stuck relay (`--reinforce-after`, `--no-reinforce`);
+    # the same defaults as PatrolConfig's (a test holds them equal: sim.patrol is not imported here)
+    reinforce: bool = True
+    reinforce_after: float = 10.0  # s
     # ConvAE inference: "auto" (bf16 and the full model where the CPU has bf16 units), "fp32" (the
     # distilled model on ONNX Runtime: what other CPUs run) or "bf16"
     precision: str = "auto"
@@ -125,6 +130,7 @@ _KEY_TYPES: dict[str, tuple[type, ...]] = {
     "name": (str,), "agents": (int,), "power": (int, float), "relays": (int,), "seed": (int,),
     "duration": (int, float), "failures": (list,), "planner": (str,), "plan_margin": (int, float),
     "filter": (bool,), "max_wait": (int, float), "forgive_rate": (int, float), "precision": (str,),
+    "reinforce": (bool,), "reinforce_after": (int, float),
 }
 _TYPE_WORDS = {str: "a string", int: "a whole number", float: "a number", bool: "true or false", list: "a list"}
 
@@ -184,6 +190,8 @@ def load_scenarios(path: Path) -> list[Scenario]:
             raise BatteryError(f"{where}: {exc}") from None
         if not (0.0 <= sc.max_wait <= 3600.0 and 0.0 <= sc.forgive_rate <= 10.0):
             raise BatteryError(f"{where}: max_wait must be within 0-3600 s and forgive_rate within 0-10 s per s")
+        if not 0.0 <= sc.reinforce_after <= 3600.0:
+            raise BatteryError(f"{where}: reinforce_after must be within 0-3600 s, got {sc.reinforce_after}")
         try:
             check_robot_count(sc.agents, sc.relays)
         except ValueError as exc:
@@ -220,6 +228,7 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
     with tempfile.TemporaryDirectory(prefix="battery-") as scratch:
         cfg = PatrolConfig(n_task=sc.agents, n_relay=sc.relays, power_dbm=sc.power, duration=sc.duration,
                            seed=sc.seed, planner=sc.planner, plan_margin_db=sc.plan_margin, failures=failures,
+                           reinforce=sc.reinforce, reinforce_after_s=float(sc.reinforce_after),
                            motion=MotionConfig(enabled=sc.filter, task_yield=sc.max_wait > 0, max_lag_s=sc.max_wait,
                                                forgive_rate=sc.forgive_rate), progress=False, precision=sc.precision,
                            out_dir=Path(record_dir or scratch), name=sc.name)

@@ -71,6 +71,8 @@ def test_a_short_battery_holds_and_writes_its_tables(tmp_path: Path, capsys: pyt
     ("[[scenario]]\nname = 'a'\npower = nan\n", "outside the supported range"),
     ("[[scenario]]\nname = 'a'\nplanner = 'foo'\n", "planner must be convae or expert"),
     ("[[scenario]]\nname = 'a'\nmax_wait = nan\n", "max_wait must be within"),
+    ("[[scenario]]\nname = 'a'\nreinforce_after = -1\n", "reinforce_after must be within"),
+    ("[[scenario]]\nname = 'a'\nreinforce = 1\n", "reinforce must be true or false"),
 ])
 def test_bad_scenario_files_get_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
                                          message: str) -> None:
@@ -156,3 +158,31 @@ def test_a_folder_as_scenario_file_is_one_line(tmp_path: Path, capsys: pytest.Ca
     assert battery.main(["--scenarios", str(tmp_path), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert "cannot be read" in err and len(err.splitlines()) == 1
+
+
+def test_a_scenario_left_at_its_defaults_is_the_patrol_at_its_defaults() -> None:
+    """The battery keeps its own copies of the patrol's defaults (its driver does not import the
+    simulator); a default changed in one place must change in both."""
+    from sim.patrol import PatrolConfig
+
+    sc, cfg = battery.Scenario(name="a"), PatrolConfig()
+    assert (sc.agents, sc.power, sc.relays, sc.duration, sc.planner) == (cfg.n_task, cfg.power_dbm, cfg.n_relay,
+                                                                          cfg.duration, cfg.planner)
+    assert (sc.plan_margin, sc.max_wait, sc.forgive_rate, sc.filter) == (cfg.plan_margin_db, cfg.motion.max_lag_s,
+                                                                         cfg.motion.forgive_rate, cfg.motion.enabled)
+    assert (sc.reinforce, sc.reinforce_after, sc.precision) == (cfg.reinforce, cfg.reinforce_after_s, cfg.precision)
+
+
+def test_reinforce_settings_reach_the_patrol(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sim.patrol
+
+    seen = []
+
+    def capture(cfg, planner=None):  # noqa: ANN001, ANN202
+        seen.append(cfg)
+        raise RuntimeError("captured")
+
+    monkeypatch.setattr(sim.patrol, "run_patrol", capture)
+    row = battery.run_scenario(battery.Scenario(name="a", reinforce=False, reinforce_after=3.0))
+    assert "captured" in row.extra["error"]
+    assert seen[0].reinforce is False and seen[0].reinforce_after_s == 3.0
