@@ -85,8 +85,8 @@ class PatrolConfig:
     plan_lead_s: float = 3.0  # s; plan for where the task robots will be this much later (their routes)
     # spares reinforce the measured team's weakest links once the task robots have waited this long
     # in a row while a relay the team cannot lose is stuck on its way (HighLevelConfig.reinforce)
-    reinforce: bool = True
-    reinforce_after_s: float = 10.0
+    reinforce: bool = HighLevelConfig.reinforce
+    reinforce_after_s: float = HighLevelConfig.reinforce_after_s
     motion: MotionConfig = MotionConfig()  # the connectivity filter between plan and wheels
     weights: Path | None = None  # ConvAE weights; None: by precision (patrol_weights)
     out_dir: Path = Path("recordings")

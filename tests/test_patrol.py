@@ -238,13 +238,7 @@ def test_spares_reinforce_the_team_while_a_relay_it_cannot_lose_is_on_its_way(re
 
 
 def test_spares_keep_their_posts_while_the_relay_on_its_way_makes_progress() -> None:
-    tasks = np.array([[0.0, 0.0], [390.0, 0.0]])
-    plans = [np.array([[195.0, 0.0]]), np.array([[195.0, 40.0]])]
-    hl = HighLevelController(_Scripted(plans), 2, HighLevelConfig(power_dbm=21.0, keep_ratio=0.0, certify_floor=0.0,
-                                                                  plan_margin_db=0.0, reinforce=True,
-                                                                  reinforce_after_s=0.0))
-    first, start = hl.start(tasks)
-    start[int(first.spare_relay[0])] = [-20.0, 60.0]
+    tasks, hl, start, _ = _one_relay_bridge(True, 0.0)
     res = hl.tick(0.5, tasks, start)
     on_way = start.copy()
     on_way[int(res.target_relay[0])] += [0.0, 2.5]  # 5 m/s toward its post
