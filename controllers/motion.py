@@ -27,6 +27,7 @@ stretching task robots wait; all task robots wait; everyone brakes) is applied
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Sequence
 
 from dataclasses import dataclass, replace
@@ -60,7 +61,8 @@ class MotionConfig:
     # task robot slows only where relays at their speed limit cannot hold λ2. A robot behind its
     # timetable is nominally `1 + lag / catchup_s` times its route speed, at most `max_task_scale`
     # (1: no catching up, the default; why: docs/DESIGN.md "Catching up");
-    # past `max_lag_s` it no longer yields (a route the relays cannot follow must not stall the patrol).
+    # past `max_lag_s` it no longer yields (inf, the default: it waits as long as its relays need,
+    # since staying connected is the patrol's promise; a finite budget trades breaks for progress).
     # "Lag" here is the lag still *owed*: every second a robot drives at its route speed or faster
     # forgives `forgive_rate` s of it (`sim.world.routes.RouteProgress.owed`), so that one stretch
     # the relays could not follow does not use up the robot's waiting for the rest of its patrol.
@@ -68,9 +70,12 @@ class MotionConfig:
     task_weight: float = 4.0
     catchup_s: float = 20.0
     max_task_scale: float = 1.0
-    # 60 s, not 30: more connectivity on every scenario set for a few seconds more delay
-    # (docs/DESIGN.md "The yield budget")
-    max_lag_s: float = 60.0
+    # no limit: every scenario set held more of its rows, paid for in delay (docs/DESIGN.md "The yield budget")
+    max_lag_s: float = math.inf
+    # ...but where the team is broken and no placement of the working relays connects it (the MST
+    # count, `sim.patrol.can_connect`) at most this long: a wait that cannot pay off must not stand
+    # the patrol still for good (docs/DESIGN.md "The yield budget")
+    infeasible_max_lag_s: float = 60.0
     forgive_rate: float = 0.5  # s of lag forgiven per s driven on schedule (0: lag is owed for good)
     # Guard (a backup-set check, see the module docstring): braking paths are checked with every
     # distance `guard_margin_m` longer than it is (slack for wheel slip and turns a step cannot model).

@@ -188,8 +188,9 @@ def load_scenarios(path: Path) -> list[Scenario]:
             check_power(sc.power)
         except ValueError as exc:
             raise BatteryError(f"{where}: {exc}") from None
-        if not (0.0 <= sc.max_wait <= 3600.0 and 0.0 <= sc.forgive_rate <= 10.0):
-            raise BatteryError(f"{where}: max_wait must be within 0-3600 s and forgive_rate within 0-10 s per s")
+        if not (0.0 <= sc.max_wait and 0.0 <= sc.forgive_rate <= 10.0):
+            raise BatteryError(f"{where}: max_wait must be 0 s or more (inf: no limit) and forgive_rate within "
+                               f"0-10 s per s")
         if not 0.0 <= sc.reinforce_after <= 3600.0:
             raise BatteryError(f"{where}: reinforce_after must be within 0-3600 s, got {sc.reinforce_after}")
         try:

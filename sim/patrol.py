@@ -33,7 +33,7 @@ import sys
 import threading
 import time
 import warnings
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Protocol, Sequence
@@ -463,7 +463,7 @@ class _PatrolLoop:
     def control_step(self, t: float) -> None:
         """Drive commands for every robot, then physics until the next control tick."""
         tc = time.perf_counter()
-        wheel, scale = _drive(self.world, self.hl, self.progress, self.cfg, self.channel)
+        wheel, scale = _drive(self.world, self.hl, self.progress, self.cfg, self.channel, self.ctrl_ok[-1])
         self.world.set_wheel_speeds(wheel)
         self.progress.advance(self.cfg.ctrl_dt, scale)
         self.max_lag = max(self.max_lag, float(np.max(self.progress.lag(), initial=0.0)))
@@ -682,7 +682,7 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
 
 
 def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: PatrolConfig,
-           channel: ChannelModel) -> tuple[np.ndarray, np.ndarray]:
+           channel: ChannelModel, feasible: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Wheel commands `(N + M, 2)` and the task robots' speed scales `(N,)` for one control step.
 
     The working relays' velocities toward their waypoints go round other robots
@@ -691,8 +691,14 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     rules, `controllers.traffic`); task robots then chase carrots on their routes at the scaled
     speed, failed relays brake. The braking guard then picks the first
     safe command set (`controllers.motion.guard_commands`), the relays' slide among them.
+    On a broken team that no placement of the working relays connects (`feasible` False, the
+    MST count of `can_connect`) the task robots wait at most `infeasible_max_lag_s`: with no
+    budget on waiting they would stand for good for a reconnection that may never come.
     """
     n = world.n_task
+    motion = cfg.motion
+    if not feasible and progress.waiting and motion.infeasible_max_lag_s < motion.max_lag_s:
+        motion = replace(motion, max_lag_s=motion.infeasible_max_lag_s)
     xy, yaw, v = world.state()
     heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (N + M, 2)
     wheel = np.empty((world.n_robots, 2))
@@ -709,7 +715,7 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
         keep = np.concatenate([np.arange(n), n + np.flatnonzero(~working)])  # robots that keep their own motion
         u_nom = avoid(xy[relays], u_nom, vel[relays], xy[keep], vel[keep], cfg.motion.max_speed, cfg.motion.avoid)
     lag = progress.owed()
-    f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, cfg.motion,
+    f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, motion,
                           relay_vel=vel[relays], task_vel_meas=vel[:n],
                           task_lag=lag,
                           task_scale_max=cfg.motion.max_task_scale * headway_scale(xy[:n], heading[:n])
@@ -726,7 +732,7 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
             return track_velocity(yaw[relays], v[relays], u, cfg.drive, cfg.ctrl_dt)
 
         go, rel, scale = guard_commands(xy[team], yaw[team], v[:n], v[relays], go, rel, scale, f.task_effect, lag,
-                                        channel, cfg.motion, cfg.drive, cfg.ctrl_dt, slide)
+                                        channel, motion, cfg.drive, cfg.ctrl_dt, slide)
     wheel[:n] = go.wheel
     if len(relays):
         wheel[relays] = rel.wheel
@@ -829,8 +835,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "for where they are)")
     p.add_argument("--max-wait", type=float, default=MotionConfig.max_lag_s, metavar="S",
                    help="the most a task robot waits for its relays, in seconds of delay it still owes (behind its "
-                        "timetable, less what --forgive-rate forgave), before it drives on regardless "
-                        f"(default {MotionConfig.max_lag_s:g}; 0: never waits)")
+                        "timetable, less what --forgive-rate forgave), before it drives on regardless, so that the "
+                        "patrol goes on where the relays cannot follow (default: no limit, connectivity first; "
+                        "0: never waits)")
     p.add_argument("--forgive-rate", type=float, default=MotionConfig.forgive_rate, metavar="R",
                    help="seconds of a task robot's delay forgiven per second it drives on schedule, so that it may "
                         f"wait again after one long wait (default {MotionConfig.forgive_rate:g}; 0: --max-wait is "
@@ -893,8 +900,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(str(exc)) from None
     if not math.isfinite(a.plan_lead) or not 0.0 <= a.plan_lead <= 30.0:
         raise InputError(f"--plan-lead must be between 0 and 30 s, got {a.plan_lead:g}")
-    if not math.isfinite(a.max_wait) or not 0.0 <= a.max_wait <= 3600.0:
-        raise InputError(f"--max-wait must be between 0 and 3600 s, got {a.max_wait:g}")
+    if math.isnan(a.max_wait) or a.max_wait < 0.0:
+        raise InputError(f"--max-wait must be 0 s or more (inf: no limit), got {a.max_wait:g}")
     if not math.isfinite(a.forgive_rate) or not 0.0 <= a.forgive_rate <= 10.0:
         raise InputError(f"--forgive-rate must be between 0 and 10 s per s, got {a.forgive_rate:g}")
     if not math.isfinite(a.reinforce_after) or not 0.0 <= a.reinforce_after <= 3600.0:
@@ -1018,7 +1025,8 @@ def summary_record(res: PatrolResult) -> dict:
             ("n_task", cfg.n_task), ("n_relay", cfg.n_relay), ("power_dbm", cfg.power_dbm), ("duration_s", cfg.duration),
             ("seed", cfg.seed), ("planner", cfg.planner), ("raw", cfg.raw), ("weights", cfg.weights),
             ("failures", [list(f) for f in cfg.failures]), ("plan_margin_db", cfg.plan_margin_db),
-            ("plan_lead_s", cfg.plan_lead_s), ("max_wait_s", cfg.motion.max_lag_s),
+            ("plan_lead_s", cfg.plan_lead_s),
+            ("max_wait_s", cfg.motion.max_lag_s if math.isfinite(cfg.motion.max_lag_s) else None),  # None: no limit
             ("forgive_rate", cfg.motion.forgive_rate), ("filter", cfg.motion.enabled),
             ("reinforce_after_s", cfg.reinforce_after_s if cfg.reinforce else None),
             ("precision", cfg.precision), ("runtime", cfg.runtime), ("name", cfg.run_name()))},

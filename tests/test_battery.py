@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -70,7 +71,7 @@ def test_a_short_battery_holds_and_writes_its_tables(tmp_path: Path, capsys: pyt
     ("[[scenario]]\nname = 'a'\nseed = -1\n", "seed must be between"),
     ("[[scenario]]\nname = 'a'\npower = nan\n", "outside the supported range"),
     ("[[scenario]]\nname = 'a'\nplanner = 'foo'\n", "planner must be convae or expert"),
-    ("[[scenario]]\nname = 'a'\nmax_wait = nan\n", "max_wait must be within"),
+    ("[[scenario]]\nname = 'a'\nmax_wait = nan\n", "max_wait must be 0 s or more"),
     ("[[scenario]]\nname = 'a'\nreinforce_after = -1\n", "reinforce_after must be within"),
     ("[[scenario]]\nname = 'a'\nreinforce = 1\n", "reinforce must be true or false"),
 ])
@@ -186,3 +187,11 @@ def test_reinforce_settings_reach_the_patrol(monkeypatch: pytest.MonkeyPatch) ->
     row = battery.run_scenario(battery.Scenario(name="a", reinforce=False, reinforce_after=3.0))
     assert "captured" in row.extra["error"]
     assert seen[0].reinforce is False and seen[0].reinforce_after_s == 3.0
+
+
+def test_max_wait_inf_in_a_scenario_file_waits_without_limit(tmp_path: Path) -> None:
+    """TOML's `inf` is the patrol's default budget (none); a finite one reaches the motion layer."""
+    spec = tmp_path / "w.toml"
+    spec.write_text("[[scenario]]\nname = 'a'\nmax_wait = inf\n\n[[scenario]]\nname = 'b'\nmax_wait = 60\n")
+    a, b = battery.load_scenarios(spec)
+    assert math.isinf(a.max_wait) and b.max_wait == 60.0

@@ -499,8 +499,12 @@ def test_summary_json_is_written_for_scripts(tmp_path: Path) -> None:
 
     proc = run(*SHORT, "--out", str(tmp_path), "--summary-json", str(tmp_path / "s.json"))
     assert proc.returncode == 0, proc.stderr
-    rec = json.loads((tmp_path / "s.json").read_text())
+    def strict(token: str) -> None:
+        raise AssertionError(f"{token} is not JSON")
+
+    rec = json.loads((tmp_path / "s.json").read_text(), parse_constant=strict)
     assert rec["always_connected"] is True and rec["connected_share_feasible"] == 1.0
+    assert rec["config"]["max_wait_s"] is None  # the default: no limit on waiting
     assert rec["control_steps"] == 21 and rec["config"]["planner"] == "expert"
     assert rec["staged_ticks"] == 0  # nobody waited on a 2 s patrol
     assert set(rec["recordings"]) == {"rrd", "mcap"} and rec["real_time_factor"] > 0

@@ -10,6 +10,7 @@ exits 2 with one line on stderr.
 from __future__ import annotations
 
 import itertools
+import math
 import subprocess
 import sys
 from dataclasses import replace
@@ -586,6 +587,18 @@ def test_too_few_relays_are_reported_as_infeasible_not_failed(tmp_path: Path,
     assert not patrol.can_connect(np.array([[0.0, 0.0], [450.0, 0.0]]), 1, ChannelModel(21.0))
 
 
+def test_task_robots_wait_only_so_long_for_a_team_no_placement_connects(tmp_path: Path) -> None:
+    """With no limit on waiting (the default), a broken team the working relays cannot connect by any
+    placement must not stall the patrol for good: there the task robots wait `infeasible_max_lag_s`."""
+    assert math.isinf(MotionConfig().max_lag_s)
+    cfg = patrol.PatrolConfig(n_relay=1, duration=8.0, progress=False, out_dir=tmp_path,
+                              motion=MotionConfig(infeasible_max_lag_s=2.0))
+    res = patrol.run_patrol(cfg)
+    assert res.infeasible_share == 1.0
+    # waiting for good would be 8 s; past the budget they drive on, and wait again by what driving forgave
+    assert 2.0 <= res.max_task_lag <= 0.6 * cfg.duration, res.max_task_lag
+
+
 def test_parked_relays_keep_out_of_the_task_robots_way(tmp_path: Path) -> None:
     """Three task robots on seeded loops (seed 13) drive the avenues through the district's centre:
     relays wait and serve off the lanes and keep clear of passing task robots."""
@@ -742,6 +755,8 @@ def test_max_wait_sets_the_yield_budget(tmp_path: Path) -> None:
     assert cfg.motion.max_lag_s == 12.0 and cfg.motion.task_yield
     never = patrol.config_from_args(["--max-wait", "0", "--out", str(tmp_path)])
     assert not never.motion.task_yield  # task robots keep their timetable; relays still filtered
+    unlimited = patrol.config_from_args(["--max-wait", "inf", "--out", str(tmp_path)])
+    assert math.isinf(unlimited.motion.max_lag_s) and unlimited.motion.task_yield
 
 
 def test_command_line_defaults_are_the_configs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
