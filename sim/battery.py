@@ -22,7 +22,10 @@ Ray cluster (`--ray`, `--ray-address`). Each finished scenario is written at onc
 `<out>/rows/<name>.json`, so a rerun skips what is done (resumable; `--force` reruns);
 then `<out>/battery.json`, `battery.csv` and `battery.md` hold the table. Connectivity is
 measured at every control step (10 Hz) over the task robots and the working relays, and
-counted only where the working relays can connect the team at all (`sim.patrol.can_connect`).
+counted only where the working relays can connect the team at all (`sim.patrol.can_connect`)
+and outside the break after a relay failure that left no spare (`PatrolResult.excused`; each
+failure's break is reported in the last column, and `connected_with_excused_pct` in the JSON and
+CSV counts those steps too).
 
 Exit status: 0 every scenario held 100 % of its feasible control steps, 1 some did not,
 2 bad input.
@@ -98,10 +101,10 @@ class Row:
     seed: int | None
     failures: str
     duration: float
-    connected_pct: float  # % of feasible control steps with λ2 > 5e-4
-    feasible_steps: int
+    connected_pct: float  # % of counted control steps (feasible, not excused) with λ2 > 5e-4
+    feasible_steps: int  # counted control steps
     infeasible_pct: float  # % of control steps the working relays could not connect the team
-    break_steps: int  # feasible control steps with λ2 <= 5e-4
+    break_steps: int  # counted control steps with λ2 <= 5e-4
     longest_break_s: float
     min_lambda2: float  # over feasible control steps
     relays_in_use: float  # mean planned relays per planning tick
@@ -111,6 +114,9 @@ class Row:
     max_task_lag_s: float = 0.0  # the most a task robot ran behind its timetable, yielding to its relays
     final_task_lag_s: float = 0.0  # the most a task robot was behind at the end
     failure_breaks: str = ""  # per failure: "relay@t:break_s" (+ "*" where a spare was left)
+    # % of control steps in breaks after failures that left no spare (`PatrolResult.excused`), not counted
+    excused_pct: float = 0.0
+    connected_with_excused_pct: float = 100.0  # % of feasible control steps connected, excused ones included
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -236,13 +242,17 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
         res = run_patrol(cfg)
     if res.interrupted:  # a cut-short patrol is no result: the scenario reruns next time
         raise KeyboardInterrupt(res.interrupted)
-    ok = res.ctrl_feasible
+    ok = res.counted  # feasible, and not a break after a failure that left no spare
     bad = ok & (res.ctrl_lambda2 <= 5e-4)
+    feasible = res.ctrl_feasible
+    with_excused = 100.0 * float(np.mean(res.ctrl_lambda2[feasible] > 5e-4)) if feasible.any() else 100.0
     return Row(
         name=sc.name, agents=sc.agents, power=sc.power, relays=sc.relays, seed=sc.seed,
         failures=" ".join(sc.failures), duration=sc.duration,
         connected_pct=100.0 * res.feasible_connected_share, feasible_steps=int(ok.sum()),
-        infeasible_pct=100.0 * res.infeasible_share, break_steps=int(bad.sum()),
+        infeasible_pct=100.0 * res.infeasible_share, excused_pct=100.0 * res.excused_share,
+        connected_with_excused_pct=with_excused,
+        break_steps=int(bad.sum()),
         longest_break_s=_longest_run(bad) * res.config.ctrl_dt,
         min_lambda2=float(res.ctrl_lambda2[ok].min()) if ok.any() else float("nan"),
         relays_in_use=float(np.mean(res.relays_in_use)), relay_km=res.relay_distance / 1e3,
@@ -315,7 +325,10 @@ def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
                      f"{r.max_task_lag_s:.1f} / {r.final_task_lag_s:.1f} s | {r.real_time_factor:.1f}x | {r.robot_contacts} | "
                      f"{r.failure_breaks or '–'} |")
     lines += ["", "Breaks after failures: `relay@t:s`, how long the team stayed disconnected after relay `relay` "
-              "failed at `t` s (0.0s: it stayed connected); `*`: as many relays worked after it as the plan used."]
+              "failed at `t` s (0.0s: it stayed connected); `*`: as many relays worked after it as the plan used. "
+              "The break after a failure without `*` (no spare was left) is not counted in the connected column; "
+              "counted, it gives: " + (", ".join(f"{r.name} {r.connected_with_excused_pct:.2f} %" for r in rows
+                                                  if r.excused_pct > 0) or "no change") + "."]
     paths["md"].write_text("\n".join(lines) + "\n")
     return paths
 

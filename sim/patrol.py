@@ -208,15 +208,37 @@ class PatrolResult:
         return not len(self.breaks)
 
     @property
+    def counted(self) -> np.ndarray:
+        """(C,) bool: the control steps connectivity is judged on: feasible, and not `excused`."""
+        return self.ctrl_feasible & ~self.excused
+
+    @property
+    def excused(self) -> np.ndarray:
+        """(C,) bool: control steps inside the break a relay failure caused where it left no spare
+        (`failure_breaks`: the plan used every working relay, so none stood by to take the failed
+        one's place). Why: no motion holds such a moment, it can only end it sooner; the break's
+        length is reported per failure instead."""
+        mask = np.zeros(len(self.ctrl_times), dtype=bool)
+        for fb in self.failure_breaks:
+            if not fb.spare_left and fb.break_s > 0:
+                mask |= (self.ctrl_times >= fb.t - 1e-9) & (self.ctrl_times < fb.t + fb.break_s - 1e-9)
+        return mask
+
+    @property
     def breaks(self) -> np.ndarray:
-        """Times (s) of feasible control steps with λ2 <= 5e-4, `(B,)`."""
-        return self.ctrl_times[self.ctrl_feasible & (self.ctrl_lambda2 <= CONNECTED_TOL)]
+        """Times (s) of counted control steps (feasible, not `excused`) with λ2 <= 5e-4, `(B,)`."""
+        return self.ctrl_times[self.counted & (self.ctrl_lambda2 <= CONNECTED_TOL)]
 
     @property
     def feasible_connected_share(self) -> float:
-        """Fraction of feasible control steps with λ2 > 5e-4 (1.0 if none was feasible)."""
-        ok = self.ctrl_feasible
+        """Fraction of counted control steps (feasible, not `excused`) with λ2 > 5e-4 (1.0 if none)."""
+        ok = self.counted
         return float(np.mean(self.ctrl_lambda2[ok] > CONNECTED_TOL)) if ok.any() else 1.0
+
+    @property
+    def excused_share(self) -> float:
+        """Fraction of control steps that are `excused` (a break after a failure that left no spare)."""
+        return float(np.mean(self.excused)) if len(self.ctrl_times) else 0.0
 
     @property
     def failure_breaks(self) -> list[FailureBreak]:
@@ -870,8 +892,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--live", nargs="?", const=LIVE_URL, default=None, metavar="URL",
                    help=f"watch the run as it happens: stream the rerun recording to a viewer as well (start "
                         f"`rerun` first; default URL {LIVE_URL}, the viewer's own)")
-    p.add_argument("--assert-connected", action="store_true", help="exit 1 if λ2 <= 5e-4 at any control step where the working relays can connect the team "
-                        "(moments where the task team's MST needs more relays than work are reported, not failed)")
+    p.add_argument("--assert-connected", action="store_true",
+                   help="exit 1 if λ2 <= 5e-4 at any control step where the working relays can connect the team "
+                        "(moments where the task team's MST needs more relays than work, and the break after a "
+                        "--fail-relay that left no spare relay, are reported, not failed)")
     p.add_argument("--fail-relay", type=_failure, action="append", default=[], metavar="ID@T",
                    help="relay ID stops working at T seconds (repeatable)")
     p.add_argument("--summary-json", type=Path, default=None, metavar="PATH",
@@ -950,8 +974,8 @@ def _check_writable(out: Path) -> None:
 
 
 def _min_feasible(res: PatrolResult) -> float:
-    """Smallest λ2 over the feasible control steps (nan if none)."""
-    lam = res.ctrl_lambda2[res.ctrl_feasible]
+    """Smallest λ2 over the counted control steps (feasible, not excused; nan if none)."""
+    lam = res.ctrl_lambda2[res.counted]
     return float(lam.min()) if len(lam) else float("nan")
 
 
@@ -970,9 +994,11 @@ def summary(res: PatrolResult) -> str:
         f"{cfg.plan_margin_db:g} dB margin), "
         + (f"{res.sim_time:.1f} of {cfg.duration:g} s simulated (interrupted by {res.interrupted})"
            if res.interrupted else f"{cfg.duration:g} s simulated"),
-        f"connected at {100 * res.feasible_connected_share:.2f}% of {int(res.ctrl_feasible.sum())} feasible "
+        f"connected at {100 * res.feasible_connected_share:.2f}% of {int(res.counted.sum())} feasible "
         f"control steps ({1 / cfg.ctrl_dt:g} Hz; min λ2 {_min_feasible(res):.4g}); infeasible (the task team's MST "
-        f"needs more relays than work) at {100 * res.infeasible_share:.1f}% of {len(res.ctrl_times)} steps",
+        f"needs more relays than work) at {100 * res.infeasible_share:.1f}% of {len(res.ctrl_times)} steps"
+        + (f"; {100 * res.excused_share:.1f}% in breaks after failures that left no spare (not counted)"
+           if res.excused.any() else ""),
         f"planning ticks: min λ2 {res.lambda2.min():.4g} at t = {res.times[i]:.1f} s; connected at "
         f"{100 * res.connected_share:.1f}% of {len(res.lambda2)}; relays drove {res.relay_distance / 1e3:.2f} km",
         f"task robots yielded to their relays: at most {res.max_task_lag:.1f} s behind their timetable, "
@@ -1018,7 +1044,7 @@ def _one_line(exc: BaseException) -> str:
 def summary_record(res: PatrolResult) -> dict:
     """The summary as plain JSON types (`--summary-json`): what CI and scripts check."""
     cfg = res.config
-    lam = res.ctrl_lambda2[res.ctrl_feasible]
+    lam = res.ctrl_lambda2[res.counted]
     return {
         "version": VERSION,
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in (
@@ -1031,8 +1057,9 @@ def summary_record(res: PatrolResult) -> dict:
             ("reinforce_after_s", cfg.reinforce_after_s if cfg.reinforce else None),
             ("precision", cfg.precision), ("runtime", cfg.runtime), ("name", cfg.run_name()))},
         "simulated_s": res.sim_time, "interrupted": res.interrupted or None,
-        "control_steps": int(len(res.ctrl_times)), "feasible_steps": int(res.ctrl_feasible.sum()),
+        "control_steps": int(len(res.ctrl_times)), "feasible_steps": int(res.counted.sum()),
         "connected_share_feasible": res.feasible_connected_share, "infeasible_share": res.infeasible_share,
+        "excused_share": res.excused_share,
         "always_connected": res.always_connected, "first_break_s": float(res.breaks[0]) if len(res.breaks) else None,
         "min_lambda2_feasible": float(lam.min()) if len(lam) else None,
         "planning_ticks": int(len(res.lambda2)), "connected_share_ticks": res.connected_share,

@@ -795,3 +795,32 @@ def test_failure_break_measures_how_long_the_team_stayed_broken() -> None:
     lam[150:] = 0.0  # broken at 15.0 s to the end
     fb = failure_break(_run_with(lam, ((1, 14.5),), in_use=4, n_relay=6), 1, 14.5)
     assert not fb.recovered and fb.break_s == pytest.approx(19.9 - 14.5)
+
+
+def _result(ctrl_lambda2: np.ndarray, failures: tuple[tuple[int, float], ...], in_use: int,
+            n_relay: int) -> patrol.PatrolResult:
+    """A PatrolResult of 10 Hz control steps, every one feasible, with the plan using `in_use` relays."""
+    ctrl_t = np.arange(len(ctrl_lambda2)) * 0.1
+    ticks = np.arange(0.0, ctrl_t[-1] + 1e-9, 0.5)
+    return patrol.PatrolResult(
+        config=patrol.PatrolConfig(n_relay=n_relay, failures=failures), times=ticks,
+        lambda2=np.full(len(ticks), 0.05), ctrl_times=ctrl_t, ctrl_lambda2=np.asarray(ctrl_lambda2, dtype=float),
+        ctrl_feasible=np.ones(len(ctrl_t), dtype=bool), relay_distance=0.0, relays_in_use=np.full(len(ticks), in_use),
+        relays_needed=np.full(len(ticks), in_use), relays_available=np.full(len(ticks), n_relay),
+        task_xy=np.zeros((0, 1, 2)), relay_xy=np.zeros((0, n_relay, 2)), timing=patrol.Timing(), wall=1.0)
+
+
+def test_the_break_after_a_failure_that_left_no_spare_is_reported_not_counted() -> None:
+    """The issue's measure: failure moments count wherever a spare was left; where the plan used every
+    working relay, the break is reported (its length) but does not fail the run."""
+    lam = np.full(200, 0.05)
+    lam[101:136] = 0.0  # broken from 10.1 s to 13.5 s after relay 3 failed at 10 s
+    no_spare = _result(lam, ((3, 10.0),), in_use=5, n_relay=5)
+    assert no_spare.excused[101:136].all() and no_spare.excused.sum() == 36  # from the failure at 10.0 s on
+    assert no_spare.always_connected and no_spare.feasible_connected_share == 1.0
+    assert no_spare.excused_share == pytest.approx(36 / 200)
+    spare = _result(lam, ((3, 10.0),), in_use=4, n_relay=6)
+    assert not spare.excused.any() and not spare.always_connected
+    assert spare.feasible_connected_share == pytest.approx(165 / 200)
+    lam[180:] = 0.0  # a later break, not the failure's, counts either way
+    assert not _result(lam, ((3, 10.0),), in_use=5, n_relay=5).always_connected
