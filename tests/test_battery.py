@@ -125,6 +125,18 @@ def test_the_held_out_scenarios_share_no_route_with_the_tuning_battery() -> None
     assert max(s.power for s in held) <= 15 and None not in {s.seed for s in held}
 
 
+def test_the_failure_scenarios_are_routes_of_their_own_and_each_has_a_failure() -> None:
+    """`failures.toml` judges fault tolerance on routes neither the battery, the tuning set nor
+    the held-out set uses; every scenario fails one or two relays inside its run."""
+    others = []
+    for name in ("battery.toml", "tuning.toml", "holdout.toml"):
+        others += battery.load_scenarios(battery.DEFAULT_SCENARIOS.with_name(name))
+    fails = battery.load_scenarios(battery.DEFAULT_SCENARIOS.with_name("failures.toml"))
+    assert len(fails) >= 10 and {s.seed for s in fails}.isdisjoint({s.seed for s in others})
+    assert all(1 <= len(s.failures) <= 2 for s in fails)
+    assert all(0 < float(f.split("@")[1]) < s.duration for s in fails for f in s.failures)
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_ctrl_c_stops_the_battery_keeps_finished_rows_and_records_no_cut_short_one(tmp_path: Path, workers: int,
                                                                                    ctrl_c_twice) -> None:  # noqa: ANN001
