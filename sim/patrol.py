@@ -451,7 +451,9 @@ class _PatrolLoop:
         working = self.hl.available
         team = np.vstack([xy[:n], xy[n:][working]])
         lam = float(np.linalg.eigvalsh(laplacian(adjacency(team, self.channel)))[1]) if len(team) > 1 else 1.0
-        ok = can_connect(xy[:n], int(working.sum()), self.channel)
+        # a connected team is its own proof that the relays can connect it (the MST count, a Steiner
+        # bound's stand-in, can call such a moment infeasible), and needs no spanning tree
+        ok = bool(lam > CONNECTED_TOL) or can_connect(xy[:n], int(working.sum()), self.channel)
         self.progress.waiting = bool(lam <= CONNECTED_TOL) and self.cfg.motion.enabled and self.cfg.motion.task_yield
         self.ctrl_t.append(t)
         self.ctrl_lam.append(lam)

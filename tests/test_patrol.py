@@ -824,3 +824,11 @@ def test_the_break_after_a_failure_that_left_no_spare_is_reported_not_counted() 
     assert spare.feasible_connected_share == pytest.approx(165 / 200)
     lam[180:] = 0.0  # a later break, not the failure's, counts either way
     assert not _result(lam, ((3, 10.0),), in_use=5, n_relay=5).always_connected
+
+
+def test_a_connected_team_is_never_called_infeasible(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A connected team proves its relays can connect it, whatever the MST count says (a Steiner
+    placement may need fewer relays than the MST's): only broken steps may be infeasible."""
+    monkeypatch.setattr(patrol, "can_connect", lambda *a: False)
+    res = patrol.run_patrol(patrol.PatrolConfig(duration=2.0, planner="expert", progress=False, out_dir=tmp_path))
+    assert (res.ctrl_lambda2 > 5e-4).all() and res.ctrl_feasible.all() and res.infeasible_share == 0.0
