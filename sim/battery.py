@@ -106,7 +106,7 @@ class Row:
     infeasible_pct: float  # % of control steps the working relays could not connect the team
     break_steps: int  # counted control steps with λ2 <= 5e-4
     longest_break_s: float
-    min_lambda2: float  # over feasible control steps
+    min_lambda2: float  # over counted control steps
     relays_in_use: float  # mean planned relays per planning tick
     relay_km: float  # distance all relays drove together
     real_time_factor: float

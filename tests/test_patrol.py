@@ -770,33 +770,6 @@ def test_command_line_defaults_are_the_configs(tmp_path: Path, monkeypatch: pyte
     assert parsed.channel.power_dbm == default.power_dbm
 
 
-def _run_with(ctrl_lambda2: np.ndarray, failures: tuple[tuple[int, float], ...], in_use: int,
-              n_relay: int) -> SimpleNamespace:
-    """A stand-in for PatrolResult with 10 Hz control steps and 2 Hz ticks (what failure_break reads)."""
-    ctrl_t = np.arange(len(ctrl_lambda2)) * 0.1
-    ticks = np.arange(0.0, ctrl_t[-1] + 1e-9, 0.5)
-    return SimpleNamespace(ctrl_times=ctrl_t, ctrl_lambda2=np.asarray(ctrl_lambda2, dtype=float), times=ticks,
-                           relays_in_use=np.full(len(ticks), in_use),
-                           config=SimpleNamespace(n_relay=n_relay, failures=failures))
-
-
-def test_failure_break_measures_how_long_the_team_stayed_broken() -> None:
-    from sim.patrol import failure_break
-
-    lam = np.full(200, 0.05)
-    lam[101:136] = 0.0  # broken from 10.1 s to 13.5 s, connected again at 13.6 s
-    fb = failure_break(_run_with(lam, ((3, 10.0),), in_use=4, n_relay=6), 3, 10.0)
-    assert fb.recovered and fb.spare_left  # 5 work after it, the plan used 4
-    assert fb.break_s == pytest.approx(3.6)
-    fb = failure_break(_run_with(lam, ((3, 10.0),), in_use=5, n_relay=5), 3, 10.0)
-    assert not fb.spare_left
-    # a break that starts long after the failure is not the failure's
-    assert failure_break(_run_with(lam, ((3, 5.0),), in_use=4, n_relay=6), 3, 5.0).break_s == 0.0
-    lam[150:] = 0.0  # broken at 15.0 s to the end
-    fb = failure_break(_run_with(lam, ((1, 14.5),), in_use=4, n_relay=6), 1, 14.5)
-    assert not fb.recovered and fb.break_s == pytest.approx(19.9 - 14.5)
-
-
 def _result(ctrl_lambda2: np.ndarray, failures: tuple[tuple[int, float], ...], in_use: int,
             n_relay: int) -> patrol.PatrolResult:
     """A PatrolResult of 10 Hz control steps, every one feasible, with the plan using `in_use` relays."""
@@ -808,6 +781,23 @@ def _result(ctrl_lambda2: np.ndarray, failures: tuple[tuple[int, float], ...], i
         ctrl_feasible=np.ones(len(ctrl_t), dtype=bool), relay_distance=0.0, relays_in_use=np.full(len(ticks), in_use),
         relays_needed=np.full(len(ticks), in_use), relays_available=np.full(len(ticks), n_relay),
         task_xy=np.zeros((0, 1, 2)), relay_xy=np.zeros((0, n_relay, 2)), timing=patrol.Timing(), wall=1.0)
+
+
+def test_failure_break_measures_how_long_the_team_stayed_broken() -> None:
+    from sim.patrol import failure_break
+
+    lam = np.full(200, 0.05)
+    lam[101:136] = 0.0  # broken from 10.1 s to 13.5 s, connected again at 13.6 s
+    fb = failure_break(_result(lam, ((3, 10.0),), in_use=4, n_relay=6), 3, 10.0)
+    assert fb.recovered and fb.spare_left  # 5 work after it, the plan used 4
+    assert fb.break_s == pytest.approx(3.6)
+    fb = failure_break(_result(lam, ((3, 10.0),), in_use=5, n_relay=5), 3, 10.0)
+    assert not fb.spare_left
+    # a break that starts long after the failure is not the failure's
+    assert failure_break(_result(lam, ((3, 5.0),), in_use=4, n_relay=6), 3, 5.0).break_s == 0.0
+    lam[150:] = 0.0  # broken at 15.0 s to the end
+    fb = failure_break(_result(lam, ((1, 14.5),), in_use=4, n_relay=6), 1, 14.5)
+    assert not fb.recovered and fb.break_s == pytest.approx(19.9 - 14.5)
 
 
 def test_the_break_after_a_failure_that_left_no_spare_is_reported_not_counted() -> None:
