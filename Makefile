@@ -11,7 +11,7 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q "$(TORCH)"
 	$(BIN)/pip install -q -e ".[dev]"
-	$(BIN)/python -c "from controllers.convae.lloyd import precompile; precompile()"  # numba compiles the Lloyd loop once, here
+	$(BIN)/python -m controllers.precompile  # numba compiles the hot loops once, here
 	touch $@
 
 .PHONY: setup run test test-slow bench

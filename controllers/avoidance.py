@@ -12,9 +12,12 @@ corrects the chosen velocities like any nominal command.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from sim.jit import ENABLED, jit
 
 
 @dataclass(frozen=True)
@@ -32,6 +35,11 @@ class AvoidConfig:
     turns_deg: tuple[float, ...] = (30.0, 60.0, 90.0, 120.0, 150.0, 180.0)  # candidate turns, both ways
 
 
+def _turns(cfg: AvoidConfig) -> list[float]:
+    """The candidate turns in degrees, each both ways (180° once)."""
+    return [x for a in cfg.turns_deg for x in ((a,) if a % 360.0 == 180.0 else (a, -a))]
+
+
 def candidate_velocities(u: np.ndarray, cfg: AvoidConfig, max_speed: float) -> np.ndarray:
     """Candidates `(M, C, 2)` per relay around its wanted velocity `u` `(M, 2)`: u itself, then u's
     direction (east for a relay at rest) turned by 0 and ±`turns_deg` at full and half speed
@@ -39,8 +47,7 @@ def candidate_velocities(u: np.ndarray, cfg: AvoidConfig, max_speed: float) -> n
     m = len(u)
     speed = np.hypot(u[:, 0], u[:, 1])  # (M,)
     ref = np.where(speed[:, None] > 1e-6, u / np.maximum(speed, 1e-9)[:, None], np.array([1.0, 0.0]))
-    turns = [x for a in cfg.turns_deg for x in ((a,) if a % 360.0 == 180.0 else (a, -a))]
-    ang = np.radians(np.array([0.0, *turns]))
+    ang = np.radians(np.array([0.0, *_turns(cfg)]))
     c, s = np.cos(ang), np.sin(ang)  # (A,)
     dirs = np.stack([ref[:, None, 0] * c - ref[:, None, 1] * s, ref[:, None, 0] * s + ref[:, None, 1] * c], axis=-1)
     mags = np.array([1.0, 0.5])[None, :] * np.maximum(speed, cfg.min_speed)[:, None]  # (M, 2)
@@ -63,6 +70,20 @@ def avoid(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, other_xy: 
     m = len(relay_xy)
     if m == 0 or not cfg.enabled:
         return u
+    if ENABLED:  # the same choice in one compiled call (`avoid_numpy` is the reference)
+        ang = np.radians(np.array([0.0, *_turns(cfg)]))
+        f = np.ascontiguousarray
+        return _avoid_loops(f(relay_xy, float), f(u, float), f(relay_vel, float), f(other_xy, float).reshape(-1, 2),
+                            f(other_vel, float).reshape(-1, 2), float(max_speed), np.cos(ang), np.sin(ang),
+                            float(cfg.radius_m), float(cfg.horizon_s), float(cfg.weight), float(cfg.wide_weight),
+                            float(cfg.min_speed))
+    return avoid_numpy(relay_xy, u, relay_vel, other_xy, other_vel, max_speed, cfg)
+
+
+def avoid_numpy(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, other_xy: np.ndarray,
+                other_vel: np.ndarray, max_speed: float, cfg: AvoidConfig = AvoidConfig()) -> np.ndarray:
+    """`avoid` in NumPy (M >= 1, `cfg.enabled`)."""
+    m = len(relay_xy)
     xy = np.vstack([other_xy, relay_xy])  # (O + M, 2)
     vel = np.vstack([other_vel, relay_vel])
     d = xy[None, :, :] - relay_xy[:, None, :]  # (M, O + M, 2)
@@ -115,3 +136,73 @@ def _penalty(gap: np.ndarray, tau: np.ndarray, share: np.ndarray, cfg: AvoidConf
     short = share[:, None] * np.maximum(cfg.radius_m - gap, 0.0)  # a relay pair's: half each
     wide = share[:, None] * np.where(tau > 0, np.maximum(2.0 * cfg.radius_m - gap, 0.0), 0.0)
     return cfg.weight * short * short + cfg.wide_weight * wide * wide
+
+
+@jit
+def _avoid_loops(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, other_xy: np.ndarray,
+                 other_vel: np.ndarray, max_speed: float, cos_a: np.ndarray, sin_a: np.ndarray, radius: float,
+                 horizon: float, weight: float, wide_weight: float, min_speed: float) -> np.ndarray:
+    """`avoid_numpy` as loops over relays, other robots and candidates (`cos_a`, `sin_a` `(A,)`: the
+    turns, 0 first); candidates in `candidate_velocities`' order, the first least cost wins."""
+    m, o = relay_xy.shape[0], other_xy.shape[0]
+    xy = np.vstack((other_xy, relay_xy))
+    vel = np.vstack((other_vel, relay_vel))
+    n_ang = cos_a.shape[0]
+    n_cand = 2 + 2 * n_ang
+    out = u.copy()
+    near = np.zeros(o + m, dtype=np.bool_)
+    cand = np.zeros((n_cand, 2))
+    for r in range(m):
+        for k in range(o + m):
+            dx, dy = xy[k, 0] - relay_xy[r, 0], xy[k, 1] - relay_xy[r, 1]
+            speed = math.sqrt(vel[k, 0] * vel[k, 0] + vel[k, 1] * vel[k, 1])
+            near[k] = k != o + r and math.sqrt(dx * dx + dy * dy) < 2.0 * radius + horizon * (max_speed + speed)
+        if _pass_cost(relay_xy[r], u[r, 0], u[r, 1], xy, vel, near, o, radius, horizon, weight, wide_weight) <= 0.0:
+            continue
+        sp = math.sqrt(u[r, 0] * u[r, 0] + u[r, 1] * u[r, 1])
+        rx, ry = (u[r, 0] / max(sp, 1e-9), u[r, 1] / max(sp, 1e-9)) if sp > 1e-6 else (1.0, 0.0)
+        full = max(sp, min_speed)
+        cand[0, 0], cand[0, 1] = u[r, 0], u[r, 1]
+        for a in range(n_ang):
+            dx, dy = rx * cos_a[a] - ry * sin_a[a], rx * sin_a[a] + ry * cos_a[a]
+            cand[1 + 2 * a, 0], cand[1 + 2 * a, 1] = dx * full, dy * full
+            cand[2 + 2 * a, 0], cand[2 + 2 * a, 1] = dx * 0.5 * full, dy * 0.5 * full
+        cand[n_cand - 1, 0], cand[n_cand - 1, 1] = 0.0, 0.0
+        best, best_cost = 0, np.inf
+        for c in range(n_cand):
+            norm = math.sqrt(cand[c, 0] * cand[c, 0] + cand[c, 1] * cand[c, 1])
+            cap = min(1.0, max_speed / max(norm, 1e-9))
+            vx, vy = cand[c, 0] * cap, cand[c, 1] * cap
+            cost = _pass_cost(relay_xy[r], vx, vy, xy, vel, near, o, radius, horizon, weight, wide_weight)
+            cost += (vx - u[r, 0]) ** 2 + (vy - u[r, 1]) ** 2
+            if cost < best_cost:
+                best, best_cost = c, cost
+                out[r, 0], out[r, 1] = vx, vy
+    return out
+
+
+@jit
+def _pass_cost(p0: np.ndarray, vx: float, vy: float, xy: np.ndarray, vel: np.ndarray, near: np.ndarray, o: int,
+               radius: float, horizon: float, weight: float, wide_weight: float) -> float:
+    """Σ over the `near` robots of `_penalty` for a relay at `p0` `(2,)` moving at (vx, vy)."""
+    total = 0.0
+    for k in range(xy.shape[0]):
+        if not near[k]:
+            continue
+        px, py = xy[k, 0] - p0[0], xy[k, 1] - p0[1]
+        wx, wy = vx - vel[k, 0], vy - vel[k, 1]
+        tau = min(max((px * wx + py * wy) / max(wx * wx + wy * wy, 1e-12), 0.0), horizon)
+        mx, my = px - wx * tau, py - wy * tau
+        gap = math.sqrt(mx * mx + my * my)
+        share = 0.5 if k >= o else 1.0
+        short = share * max(radius - gap, 0.0)
+        wide = share * max(2.0 * radius - gap, 0.0) if tau > 0 else 0.0
+        total += weight * short * short + wide_weight * wide * wide
+    return total
+
+
+def precompile() -> bool:
+    """Compile the avoidance loops now (or load them from numba's cache): True, or False where NumPy runs."""
+    if ENABLED:
+        avoid(np.zeros((1, 2)), np.ones((1, 2)), np.zeros((1, 2)), np.array([[1.0, 0.0]]), np.zeros((1, 2)), 5.0)
+    return ENABLED

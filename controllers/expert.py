@@ -27,6 +27,8 @@ import numpy as np
 from scipy.linalg import null_space
 
 from controllers.limits import MAX_AGENTS, check_team_size
+from sim.jit import ENABLED, jit
+from sim.radio_kernels import lambda2_gradient as lambda2_gradient_kernel
 from sim.radio import (
     ChannelModel,
     algebraic_connectivity,
@@ -178,7 +180,32 @@ def _sdp_step(n_total: int, n_relay: int) -> SdpStep:
 
 
 def _lbfgs_direction(grad: np.ndarray, mem_s: list[np.ndarray], mem_y: list[np.ndarray]) -> np.ndarray:
-    """L-BFGS two-loop recursion for *ascent*: approximately -H⁻¹ g of -λ2, `(2M,)`."""
+    """L-BFGS two-loop recursion for *ascent*: approximately -H⁻¹ g of -λ2, `(2M,)`.
+
+    Compiled where numba runs (`_two_loop`): a dozen dot products of short vectors cost NumPy
+    more than the λ2 evaluation they serve."""
+    if ENABLED:
+        return _two_loop(grad, np.array(mem_s), np.array(mem_y))
+    return _lbfgs_direction_numpy(grad, mem_s, mem_y)
+
+
+@jit
+def _two_loop(grad: np.ndarray, mem_s: np.ndarray, mem_y: np.ndarray) -> np.ndarray:
+    """`_lbfgs_direction_numpy` on the memory as rows `(K, 2M)`, K >= 1, oldest first."""
+    k = mem_s.shape[0]
+    q = grad.copy()
+    alphas = np.zeros(k)
+    for i in range(k - 1, -1, -1):
+        alphas[i] = (mem_s[i] @ q) / (mem_y[i] @ mem_s[i])
+        q -= alphas[i] * mem_y[i]
+    q *= (mem_s[k - 1] @ mem_y[k - 1]) / (mem_y[k - 1] @ mem_y[k - 1])
+    for i in range(k):
+        q += (alphas[i] - (mem_y[i] @ q) / (mem_y[i] @ mem_s[i])) * mem_s[i]
+    return q
+
+
+def _lbfgs_direction_numpy(grad: np.ndarray, mem_s: list[np.ndarray], mem_y: list[np.ndarray]) -> np.ndarray:
+    """`_lbfgs_direction` in NumPy."""
     q = grad.copy()
     alphas = []
     for s, y in zip(reversed(mem_s), reversed(mem_y)):
@@ -201,7 +228,101 @@ def _quasi_newton(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelMod
     Steps are capped at `max_trust_region` metres per coordinate so that the linear
     model never leaps across a link's cutoff. (Written out rather than calling SciPy's
     L-BFGS-B, whose per-iteration overhead of milliseconds would dominate these tiny problems.)
+    Compiled where numba runs (`_quasi_newton_loops`, the same steps).
     """
+    if ENABLED:
+        z, its, lams = _quasi_newton_loops(np.ascontiguousarray(task_xy, dtype=float),
+                                           np.ascontiguousarray(relay_xy, dtype=float).ravel().copy(),
+                                           channel.kernel_constants(), float(cfg.trust_region),
+                                           float(cfg.max_trust_region), int(cfg.max_iters), int(cfg.stall_iters),
+                                           float(cfg.stall_rtol), int(memory))
+        history.extend(lams.tolist())
+        return z.reshape(-1, 2), int(its)
+    return _quasi_newton_numpy(task_xy, relay_xy, channel, cfg, history, memory)
+
+
+@jit
+def _quasi_newton_loops(task_xy: np.ndarray, z: np.ndarray, k: tuple, trust_region: float, max_trust_region: float,
+                        max_iters: int, stall_iters: int, stall_rtol: float, memory: int
+                        ) -> tuple[np.ndarray, int, np.ndarray]:
+    """`_quasi_newton_numpy` compiled: (relays `(2M,)`, iterations, λ2 after each kept step)."""
+    n_task = task_xy.shape[0]
+    dim = z.shape[0]
+    xy = np.empty((n_task + dim // 2, 2))
+    xy[:n_task] = task_xy
+
+    def evaluate(zz):  # noqa: ANN001, ANN202
+        xy[n_task:] = zz.reshape(-1, 2)
+        lam_, grad_ = lambda2_gradient_kernel(xy, k)
+        return lam_, grad_[n_task:].copy().ravel()
+
+    lam, g = evaluate(z)
+    mem_s = np.zeros((memory, dim))
+    mem_y = np.zeros((memory, dim))
+    n_mem = 0
+    hist = np.zeros(max_iters)
+    n_hist = 0
+    window = np.zeros(stall_iters + 2)
+    window[0] = lam
+    n_win = 1
+    it = 0
+    for it in range(1, max_iters + 1):
+        if n_mem:
+            d = _two_loop(g, mem_s[:n_mem], mem_y[:n_mem])
+        else:
+            d = g * (trust_region / max(np.abs(g).max(), 1e-300))
+        if g @ d <= 0:  # not an ascent direction: forget the curvature model
+            n_mem = 0
+            d = g * (trust_region / max(np.abs(g).max(), 1e-300))
+        d *= min(1.0, max_trust_region / max(np.abs(d).max(), 1e-300))
+        t, slope = 1.0, g @ d
+        accepted = False
+        lam_new, g_new = lam, g
+        while t > 1e-6:
+            lam_new, g_new = evaluate(z + t * d)
+            if lam_new >= lam + 1e-4 * t * slope:
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            if not n_mem:
+                break
+            n_mem = 0
+            continue
+        s, y = t * d, g - g_new  # y is the gradient change of the minimized function -λ2
+        if s @ y > 1e-12 * (s @ s):
+            if n_mem == memory:
+                mem_s[:-1] = mem_s[1:].copy()
+                mem_y[:-1] = mem_y[1:].copy()
+                n_mem -= 1
+            mem_s[n_mem] = s
+            mem_y[n_mem] = y
+            n_mem += 1
+        z, lam, g = z + s, lam_new, g_new
+        hist[n_hist] = lam
+        n_hist += 1
+        window[n_win] = lam
+        n_win += 1
+        if n_win > stall_iters:
+            old = window[0]
+            window[: n_win - 1] = window[1:n_win].copy()
+            n_win -= 1
+            if lam - old <= stall_rtol * max(lam, 1e-12):
+                break
+    return z, it, hist[:n_hist].copy()
+
+
+def precompile() -> bool:
+    """Compile the quasi-Newton loops now (or load them from numba's cache): True, or False where NumPy runs."""
+    if ENABLED:
+        _quasi_newton(np.array([[0.0, 0.0], [40.0, 0.0]]), np.array([[19.0, 1.0]]), ChannelModel(), ExpertConfig(max_iters=3),
+                      [])
+    return ENABLED
+
+
+def _quasi_newton_numpy(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel, cfg: ExpertConfig,
+                        history: list[float], memory: int = 8) -> tuple[np.ndarray, int]:
+    """`_quasi_newton` in NumPy."""
     n_task = len(task_xy)
 
     def evaluate(z: np.ndarray) -> tuple[float, np.ndarray]:

@@ -36,6 +36,7 @@ import numpy as np
 
 from controllers.avoidance import AvoidConfig
 from controllers.drive import DriveCommand, DriveConfig, brake
+from sim import radio_kernels
 from sim.radio import (CONNECTED_TOL, ChannelModel, batch_algebraic_connectivity, lambda2_of_adjacencies,
                        pairwise_distances)
 
@@ -116,8 +117,19 @@ def smooth_lambda2(xy: np.ndarray, channel: ChannelModel, beta: float, margin_m:
 
     h = λ2 - (1/β) log Σ_{j>=2} exp(-β (λ_j - λ2)) <= λ2, smooth in the positions. Its gradient
     is Σ_j w_j ∇λ_j with softmax weights w, and ∂λ_j/∂x_i = Σ_k (v_ji - v_jk)² ∂A_ik/∂x_i
-    (first-order perturbation of L = diag(A1) - A, Eq. 3's rates).
+    (first-order perturbation of L = diag(A1) - A, Eq. 3's rates). Compiled where numba runs
+    (`sim.radio_kernels.smooth_lambda2`; `smooth_lambda2_numpy` is the reference).
     """
+    if radio_kernels.ENABLED:
+        h, lam2, grad = radio_kernels.smooth_lambda2(np.ascontiguousarray(xy, dtype=float), channel.kernel_constants(),
+                                                     float(beta), float(margin_m))
+        return float(h), float(lam2), grad
+    return smooth_lambda2_numpy(xy, channel, beta, margin_m)
+
+
+def smooth_lambda2_numpy(xy: np.ndarray, channel: ChannelModel, beta: float, margin_m: float = 0.0
+                         ) -> tuple[float, float, np.ndarray]:
+    """`smooth_lambda2` in NumPy."""
     _, dist = pairwise_distances(xy)  # (N, N)
     a, slope = channel.rate_and_slope(dist + margin_m)
     np.fill_diagonal(a, 0.0)
@@ -240,10 +252,15 @@ def stopping_lambda2(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, channel: Ch
     # rates fall with distance and λ2 rises with every edge weight, so one eigvalsh at those
     # distances bounds λ2 along the whole braking path; the common case needs no more.
     reach = v * v / (2.0 * cfg.guard_decel)  # (R,) m
-    _, dist = pairwise_distances(xy)
-    a0 = channel.rate(dist + reach[:, None] + reach[None, :] + cfg.guard_margin_m)
-    np.fill_diagonal(a0, 0.0)  # (R, R)
-    bound = float(lambda2_of_adjacencies(a0[None])[0])
+    fast = radio_kernels.ENABLED
+    if fast:
+        xy = np.ascontiguousarray(xy, dtype=float)
+        bound = float(radio_kernels.stretched_lambda2(xy, channel.kernel_constants(), reach, cfg.guard_margin_m))
+    else:
+        _, dist = pairwise_distances(xy)
+        a0 = channel.rate(dist + reach[:, None] + reach[None, :] + cfg.guard_margin_m)
+        np.fill_diagonal(a0, 0.0)  # (R, R)
+        bound = float(lambda2_of_adjacencies(a0[None])[0])
     if bound >= 2 * CONNECTED_TOL or not np.any(reach > 0):
         return bound
     t_stop = np.abs(v) / cfg.guard_decel  # (R,)
@@ -251,6 +268,8 @@ def stopping_lambda2(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, channel: Ch
     tt = np.minimum(tau, t_stop[None, :])  # (S, R)
     along = v[None, :] * tt - np.sign(v)[None, :] * 0.5 * cfg.guard_decel * tt * tt  # (S, R) m
     path = xy[None] + along[:, :, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)[None]  # (S, R, 2)
+    if fast:
+        return float(radio_kernels.min_lambda2(path, channel.kernel_constants(), cfg.guard_margin_m))
     return float(batch_algebraic_connectivity(path, channel, cfg.guard_margin_m).min())
 
 

@@ -51,7 +51,7 @@ from controllers.transition import in_step_velocity
 from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import Recorders, open_recorders
-from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, check_power, laplacian, mst_relays
+from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power, laplacian, mst_relays
 from sim.world.routes import PATROL_SPEED, RouteProgress, RouteSet, due_positions, off_street, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, ROBOT_XML, SceneConfig, World, build_world
 from sim.version import VERSION, add_version_flag
@@ -450,7 +450,7 @@ class _PatrolLoop:
         n, xy = self.cfg.n_task, self.world.xy()
         working = self.hl.available
         team = np.vstack([xy[:n], xy[n:][working]])
-        lam = float(np.linalg.eigvalsh(laplacian(adjacency(team, self.channel)))[1]) if len(team) > 1 else 1.0
+        lam = algebraic_connectivity(team, self.channel) if len(team) > 1 else 1.0
         # a connected team is its own proof that the relays can connect it (the MST count, a Steiner
         # bound's stand-in, can call such a moment infeasible), and needs no spanning tree
         ok = bool(lam > CONNECTED_TOL) or can_connect(xy[:n], int(working.sum()), self.channel)

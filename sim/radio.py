@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import erf, erfinv
 
+from sim import radio_kernels
+
 CONNECTED_TOL = 5e-4
 """λ2 above this counts as connected (the paper's evaluation threshold)."""
 
@@ -129,6 +131,10 @@ class ChannelModel:
         slope = np.where(inside, near_slope, np.where(d < self._dc, self._slope, 0.0))
         return rate, slope
 
+    def kernel_constants(self) -> tuple[float, float, float, float, float, float]:
+        """(C, n / 2, d_t, slope at d_t, d_c, cutoff rate): the channel as `sim.radio_kernels` takes it."""
+        return (self._c, self.decay / 2.0, self._dt, self._slope, self._dc, float(self.cutoff_rate))
+
     def distance_scale(self, reference: "ChannelModel") -> float:
         """Factor s = d_c(reference) / d_c(self) with rate_self(d) == rate_reference(s d).
 
@@ -185,6 +191,9 @@ def fiedler(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.ndarray]:
 def algebraic_connectivity(xy: np.ndarray, channel: ChannelModel) -> float:
     """λ2, the second smallest eigenvalue of the team's Laplacian (0 if disconnected)."""
     xy = check_positions(xy, min_agents=2)
+    if radio_kernels.ENABLED:  # one compiled call: the motion layer and the planner ask this many times a step
+        check_channel(channel)
+        return float(radio_kernels.stretched_lambda2(xy, channel.kernel_constants(), np.zeros(len(xy)), 0.0))
     return float(np.linalg.eigvalsh(laplacian(adjacency(xy, channel)))[1])
 
 
@@ -241,8 +250,17 @@ def lambda2_gradient_unchecked(xy: np.ndarray, channel: ChannelModel) -> tuple[f
     """`lambda2_gradient` for a float `(N, 2)` array already known finite, N >= 2.
 
     One pass over the pair distances for λ2 and its gradient: this is the inner loop of the
-    expert and of the planner's refinement, called tens of times per solve (~0.1 ms at N = 10).
+    expert and of the planner's refinement, called tens of times per solve (compiled:
+    `sim.radio_kernels.lambda2_gradient`; `lambda2_gradient_numpy` is the reference).
     """
+    if radio_kernels.ENABLED:
+        lam, grad = radio_kernels.lambda2_gradient(np.ascontiguousarray(xy, dtype=float), channel.kernel_constants())
+        return float(lam), grad
+    return lambda2_gradient_numpy(xy, channel)
+
+
+def lambda2_gradient_numpy(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.ndarray]:
+    """`lambda2_gradient_unchecked` in NumPy."""
     _, dist = pairwise_distances(xy)  # (N, N)
     a, slope = channel.rate_and_slope(dist)
     np.fill_diagonal(a, 0.0)

@@ -1,0 +1,134 @@
+"""The compiled kernels agree with the NumPy code they replace, and with the physics it implements."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controllers import expert
+from controllers.avoidance import AvoidConfig, avoid, avoid_numpy
+from controllers.motion import MotionConfig, smooth_lambda2, smooth_lambda2_numpy, stopping_lambda2
+from sim import radio_kernels
+from sim.radio import (ChannelModel, adjacency, algebraic_connectivity, batch_algebraic_connectivity, laplacian,
+                       lambda2_gradient_numpy, lambda2_gradient_unchecked)
+
+pytestmark = pytest.mark.skipif(not radio_kernels.ENABLED, reason="numba is off (RELAYNET_NO_NUMBA) or missing")
+
+
+def _teams(seed: int, count: int = 40) -> list[tuple[np.ndarray, ChannelModel]]:
+    """Random teams of 2-20 robots at powers from -5 to 24 dBm, spread from tight to broken."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        ch = ChannelModel(float(rng.uniform(-5.0, 24.0)))
+        n = int(rng.integers(2, 21))
+        out.append((rng.uniform(0.0, rng.uniform(0.3, 1.5) * ch.cutoff_distance * np.sqrt(n), (n, 2)), ch))
+    return out
+
+
+def test_lambda2_and_its_gradient_match_numpy() -> None:
+    for xy, ch in _teams(1):
+        lam, grad = lambda2_gradient_unchecked(xy, ch)
+        lam_ref, grad_ref = lambda2_gradient_numpy(xy, ch)
+        assert lam == pytest.approx(lam_ref, abs=1e-12)
+        assert algebraic_connectivity(xy, ch) == pytest.approx(np.linalg.eigvalsh(laplacian(adjacency(xy, ch)))[1],
+                                                               abs=1e-12)
+        if len(xy) == 2 or lam > 1e-6 and np.diff(np.linalg.eigvalsh(laplacian(adjacency(xy, ch))))[1] > 1e-6:  # simple λ2
+            np.testing.assert_allclose(grad, grad_ref, atol=1e-12 + 1e-9 * np.abs(grad_ref).max())
+
+
+def test_smooth_bound_matches_numpy_and_is_invariant_to_order_and_translation() -> None:
+    rng = np.random.default_rng(2)
+    for xy, ch in _teams(3):
+        for beta, margin in ((3000.0, 0.0), (1e5, 1.5), (50.0, 4.0)):
+            h, lam, g = smooth_lambda2(xy, ch, beta, margin)
+            h_ref, lam_ref, g_ref = smooth_lambda2_numpy(xy, ch, beta, margin)
+            assert (h, lam) == pytest.approx((h_ref, lam_ref), abs=1e-12)
+            np.testing.assert_allclose(g, g_ref, atol=1e-12 + 1e-8 * np.abs(g_ref).max())
+        perm = rng.permutation(len(xy))
+        h2, lam2, g2 = smooth_lambda2(xy[perm] + rng.normal(0, 500, 2), ch, 3000.0)
+        h, lam, g = smooth_lambda2(xy, ch, 3000.0)
+        assert (h2, lam2) == pytest.approx((h, lam), abs=1e-10)
+        np.testing.assert_allclose(g2, g[perm], atol=1e-10 + 1e-6 * np.abs(g).max())
+
+
+def test_smooth_bound_gradient_matches_finite_differences_on_a_symmetric_team() -> None:
+    """A square of four robots has a repeated λ2: the bound's gradient is still the derivative of h."""
+    ch = ChannelModel(0.0)
+    xy = np.array([[0.0, 0.0], [20.0, 0.0], [20.0, 20.0], [0.0, 20.0]]) + [[0.3, -0.2], [0, 0], [0, 0], [0, 0]]
+    h, _, g = smooth_lambda2(xy, ch, 3000.0)
+    eps = 1e-6
+    for i in range(4):
+        for k in range(2):
+            d = np.zeros_like(xy)
+            d[i, k] = eps
+            fd = (smooth_lambda2(xy + d, ch, 3000.0)[0] - smooth_lambda2(xy - d, ch, 3000.0)[0]) / (2 * eps)
+            assert g[i, k] == pytest.approx(fd, rel=1e-4, abs=1e-9)
+
+
+def test_guard_bound_and_braking_paths_match_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(4)
+    cfg = MotionConfig()
+    cases = []
+    for xy, ch in _teams(5, 30):
+        yaw = rng.uniform(-np.pi, np.pi, len(xy))
+        v = rng.uniform(-2.0, 6.0, len(xy))
+        cases.append((xy, yaw, v, ch, stopping_lambda2(xy, yaw, v, ch, cfg)))
+        paths = xy[None] + rng.normal(0, 3, (9, *xy.shape))
+        assert radio_kernels.min_lambda2(paths, ch.kernel_constants(), 1.5) == pytest.approx(
+            batch_algebraic_connectivity(paths, ch, 1.5).min(), abs=1e-12)
+    monkeypatch.setattr(radio_kernels, "ENABLED", False)
+    for xy, yaw, v, ch, fast in cases:
+        assert fast == pytest.approx(stopping_lambda2(xy, yaw, v, ch, cfg), abs=1e-12)
+
+
+def test_avoidance_choice_matches_numpy() -> None:
+    rng = np.random.default_rng(6)
+    cfg = AvoidConfig()
+    for _ in range(500):
+        m, o = int(rng.integers(1, 12)), int(rng.integers(0, 12))
+        relay_xy, other_xy = rng.uniform(0, 30, (m, 2)), rng.uniform(0, 30, (o, 2))
+        u = rng.normal(0, 3, (m, 2)) * (rng.random((m, 1)) > 0.2)  # some relays parked
+        relay_vel, other_vel = rng.normal(0, 2, (m, 2)), rng.normal(0, 3, (o, 2))
+        np.testing.assert_allclose(avoid(relay_xy, u, relay_vel, other_xy, other_vel, 5.0, cfg),
+                                   avoid_numpy(relay_xy, u, relay_vel, other_xy, other_vel, 5.0, cfg), atol=1e-12)
+
+
+def test_quasi_newton_takes_the_same_steps_compiled_and_in_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same steps up to the order of a few sums: the paths agree to rounding over ten steps; over
+    a hundred, rounding can tip a line search the other way, so only the optimum reached must agree."""
+    rng = np.random.default_rng(7)
+    problems = []
+    for _ in range(20):
+        ch = ChannelModel(float(rng.uniform(0.0, 20.0)))
+        n = int(rng.integers(3, 9))
+        task = rng.uniform(0.0, 2.5 * ch.comm_range * np.sqrt(n), (n, 2))
+        seed = expert.mst_seed(task, ch)
+        if len(seed):
+            problems.append((task, seed, ch))
+    assert len(problems) >= 10
+    short, long = expert.ExpertConfig(max_iters=10), expert.ExpertConfig(max_iters=120)
+    fast = [(expert._quasi_newton(t, s, c, short, []), expert._quasi_newton(t, s, c, long, [])) for t, s, c in problems]
+    monkeypatch.setattr(expert, "ENABLED", False)
+    monkeypatch.setattr(radio_kernels, "ENABLED", False)
+    for (task, seed, ch), ((z10, its10), (z, _)) in zip(problems, fast):
+        z10_ref, its10_ref = expert._quasi_newton(task, seed, ch, short, [])
+        assert its10 == its10_ref
+        np.testing.assert_allclose(z10, z10_ref, atol=1e-6)
+        z_ref, _ = expert._quasi_newton(task, seed, ch, long, [])
+        lam, lam_ref = (algebraic_connectivity(np.vstack([task, r]), ch) for r in (z, z_ref))
+        assert lam == pytest.approx(lam_ref, rel=1e-3)
+        assert lam >= algebraic_connectivity(np.vstack([task, seed]), ch)
+
+
+def test_numba_can_be_switched_off() -> None:
+    code = "import sim.jit, sim.radio as r, numpy as np; assert not sim.jit.ENABLED; " \
+           "print(r.algebraic_connectivity(np.array([[0.0, 0.0], [10.0, 0.0]]), r.ChannelModel()))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "RELAYNET_NO_NUMBA": "1"}, cwd=Path(__file__).parents[1])
+    assert float(out.stdout) > 0.0
