@@ -17,9 +17,13 @@ Pure functions on arrays: every input is `(R, ...)` for R robots, nothing is sto
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+import math
+from dataclasses import astuple, dataclass
 
 import numpy as np
+
+from sim.jit import ENABLED, jit
 
 
 @dataclass(frozen=True)
@@ -90,8 +94,15 @@ def track(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal_xy: np.ndarr
     - a moving carrot (task robots on a route): the goal runs `standoff` metres ahead of the
       robot's timed reference point at `speed_ref`; speed = speed_ref + k_along · (distance -
       standoff), so the robot settles on its reference point (also at speed_ref 0).
-    Written with few, whole-array NumPy calls: it runs for every robot 20 times per simulated second.
+    Written with few, whole-array NumPy calls: it runs for every robot 20 times per simulated second
+    (compiled where numba runs: `_track_loops`, the same arithmetic per robot).
     """
+    if ENABLED:
+        f = np.ascontiguousarray
+        ref = np.zeros(0) if speed_ref is None else f(speed_ref, float)
+        off = np.zeros(len(ref)) if standoff is None else f(standoff, float)
+        return DriveCommand(*_track_loops(f(xy, float), f(yaw, float), f(v_meas, float), f(goal_xy, float), ref, off,
+                                          _constants(cfg), float(dt)))
     delta = goal_xy - xy  # (R, 2)
     dist = np.sqrt(np.einsum("rd,rd->r", delta, delta))  # (R,)
     heading_err = np.arctan2(delta[:, 1], delta[:, 0]) - yaw
@@ -147,6 +158,10 @@ def track_velocity(yaw: np.ndarray, v_meas: np.ndarray, vel_xy: np.ndarray, cfg:
     is driven in reverse instead of turning around, so a correction of the motion layer
     (`controllers.motion`) takes effect at once. Same acceleration and lateral limits as `track`.
     """
+    if ENABLED:
+        f = np.ascontiguousarray
+        return DriveCommand(*_track_velocity_loops(f(yaw, float), f(v_meas, float), f(vel_xy, float).reshape(-1, 2),
+                                                   _constants(cfg), float(dt), float(max_reverse)))
     speed = np.hypot(vel_xy[:, 0], vel_xy[:, 1])  # (R,)
     err = wrap_angle(np.arctan2(vel_xy[:, 1], vel_xy[:, 0]) - yaw)  # (R,)
     reverse = (np.abs(err) > 0.5 * np.pi) & (speed <= max_reverse)
@@ -159,3 +174,79 @@ def track_velocity(yaw: np.ndarray, v_meas: np.ndarray, vel_xy: np.ndarray, cfg:
     omega = np.clip(cfg.k_heading * err, -cfg.max_yaw_rate, cfg.max_yaw_rate)
     omega[still] = 0.0
     return _limited(v_des, omega, v_meas, cfg, dt)
+
+
+# The compiled twins: one loop over robots, the NumPy functions' arithmetic element by element.
+# `k` is `_constants(DriveConfig)`: (wheel_radius, track_width, max_speed, max_yaw_rate, max_lat_accel,
+# max_accel, k_heading, k_dist, k_along, arrive_tol, turn_in_place).
+
+@functools.lru_cache(maxsize=16)
+def _constants(cfg: DriveConfig) -> tuple[float, ...]:
+    return tuple(float(x) for x in astuple(cfg))
+
+
+@jit
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@jit
+def _limited_into(i: int, v_des: float, omega: float, v_meas: float, k: tuple, dt: float, v: np.ndarray,
+                  w: np.ndarray, wheel: np.ndarray) -> None:
+    """`_limited` for robot i, written into v, w `(R,)` and wheel `(R, 2)`."""
+    radius, track_width, _, _, a_lat, max_accel = k[0], k[1], k[2], k[3], k[4], k[5]
+    step = max_accel * dt
+    v_cmd = min(max(v_des, v_meas - step), v_meas + step)
+    w_cap = a_lat / max(abs(v_meas), 1e-6)
+    omega = min(max(omega, -w_cap), w_cap)
+    v_cap = a_lat / max(abs(omega), 1e-6)
+    v_cmd = min(max(v_cmd, -v_cap), v_cap)
+    half = 0.5 * track_width * omega
+    v[i], w[i] = v_cmd, omega
+    wheel[i, 0], wheel[i, 1] = (v_cmd - half) / radius, (v_cmd + half) / radius
+
+
+@jit
+def _track_loops(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal: np.ndarray, speed_ref: np.ndarray,
+                 standoff: np.ndarray, k: tuple, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`track` (speed_ref empty: fixed goals)."""
+    max_speed, max_yaw, k_heading, k_dist, k_along, arrive_tol, turn = k[2], k[3], k[6], k[7], k[8], k[9], k[10]
+    r = xy.shape[0]
+    v, w, wheel = np.empty(r), np.empty(r), np.empty((r, 2))
+    for i in range(r):
+        dx, dy = goal[i, 0] - xy[i, 0], goal[i, 1] - xy[i, 1]
+        dist = math.sqrt(dx * dx + dy * dy)
+        err = _wrap(math.atan2(dy, dx) - yaw[i])
+        if speed_ref.shape[0] == 0:
+            v_des, arrived = k_dist * dist, dist < arrive_tol
+        else:
+            moving = speed_ref[i] > 0 or standoff[i] > 0
+            v_des = speed_ref[i] + k_along * (dist - standoff[i]) if moving else k_dist * dist
+            arrived = not moving and dist < arrive_tol
+        align = math.cos(min(abs(err) * (0.5 * math.pi / turn), 0.5 * math.pi))
+        v_des = 0.0 if arrived else min(max(v_des, 0.0), max_speed) * align
+        omega = 0.0 if arrived else min(max(k_heading * err, -max_yaw), max_yaw)
+        _limited_into(i, v_des, omega, v_meas[i], k, dt, v, w, wheel)
+    return v, w, wheel
+
+
+@jit
+def _track_velocity_loops(yaw: np.ndarray, v_meas: np.ndarray, vel: np.ndarray, k: tuple, dt: float,
+                          max_reverse: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`track_velocity`."""
+    max_speed, max_yaw, k_heading = k[2], k[3], k[6]
+    r = yaw.shape[0]
+    v, w, wheel = np.empty(r), np.empty(r), np.empty((r, 2))
+    for i in range(r):
+        speed = math.hypot(vel[i, 0], vel[i, 1])
+        err = _wrap(math.atan2(vel[i, 1], vel[i, 0]) - yaw[i])
+        reverse = abs(err) > 0.5 * math.pi and speed <= max_reverse
+        if reverse:
+            err = _wrap(err + math.pi)
+        proj = speed * math.cos(err)
+        v_des = -proj if reverse else max(proj, 0.0)
+        v_des = min(max(v_des, -max_reverse), max_speed)
+        still = speed < 1e-6
+        omega = 0.0 if still else min(max(k_heading * err, -max_yaw), max_yaw)
+        _limited_into(i, 0.0 if still else v_des, omega, v_meas[i], k, dt, v, w, wheel)
+    return v, w, wheel

@@ -37,6 +37,7 @@ import numpy as np
 from controllers.avoidance import AvoidConfig
 from controllers.drive import DriveCommand, DriveConfig, brake
 from sim import radio_kernels
+from sim.jit import jit
 from sim.radio import (CONNECTED_TOL, ChannelModel, batch_algebraic_connectivity, lambda2_of_adjacencies,
                        pairwise_distances)
 
@@ -202,6 +203,96 @@ def project_halfspace_balls(u_nom: np.ndarray, a: np.ndarray, b: float, r: float
     s_nom = np.ones_like(c) if s_nom is None else np.asarray(s_nom, dtype=float)
     s_lo = np.zeros_like(c) if s_lo is None else np.asarray(s_lo, dtype=float)
     s_hi = np.maximum(s_nom, 1.0) if s_hi is None else np.asarray(s_hi, dtype=float)
+    if radio_kernels.ENABLED:  # the same steps compiled: the bisection is 60 small-array rounds in NumPy
+        f = np.ascontiguousarray
+        u, sc, ok = _project_loops(f(u_nom, float).reshape(-1, 2), f(a, float).reshape(-1, 2), float(b), float(r),
+                                   f(c), f(w), f(s_nom), f(s_lo), f(s_hi), int(iters))
+        return Projection(u, sc, bool(ok))
+    return _project_numpy(u_nom, a, b, r, c, w, s_nom, s_lo, s_hi, iters)
+
+
+@jit
+def _project_loops(u_nom: np.ndarray, a: np.ndarray, b: float, r: float, c: np.ndarray, w: np.ndarray,
+                   s_nom: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray, iters: int
+                   ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """`_project_numpy` compiled: (u `(M, 2)`, s `(N,)`, feasible)."""
+    m, n = u_nom.shape[0], c.shape[0]
+    u = np.empty((m, 2))
+    sc = np.empty(n)
+
+    def at(mu: float) -> float:  # fills u, sc; returns the constraint's left side
+        g = 0.0
+        for i in range(m):
+            x, y = u_nom[i, 0] + mu * a[i, 0], u_nom[i, 1] + mu * a[i, 1]
+            k = min(1.0, r / max(math.hypot(x, y), 1e-12))
+            u[i, 0], u[i, 1] = x * k, y * k
+            g += a[i, 0] * u[i, 0] + a[i, 1] * u[i, 1]
+        for j in range(n):
+            sc[j] = min(max(s_nom[j] + mu * c[j] / w[j], s_lo[j]), s_hi[j])
+            g += c[j] * sc[j]
+        return g
+
+    if at(0.0) >= b:
+        return u, sc, True
+    an2, a_nom, an_sum, cc, c_nom = 0.0, 0.0, 0.0, 0.0, 0.0
+    for i in range(m):
+        an2 += a[i, 0] * a[i, 0] + a[i, 1] * a[i, 1]
+        a_nom += a[i, 0] * u_nom[i, 0] + a[i, 1] * u_nom[i, 1]
+        an_sum += math.hypot(a[i, 0], a[i, 1])
+    for j in range(n):
+        cc += c[j] * c[j] / w[j]
+        c_nom += c[j] * s_nom[j]
+    mu = (b - a_nom - c_nom) / max(an2 + cc, 1e-300)
+    inside = mu >= 0
+    for i in range(m):  # no bound active?
+        x, y = u_nom[i, 0] + mu * a[i, 0], u_nom[i, 1] + mu * a[i, 1]
+        inside = inside and x * x + y * y <= r * r
+    for j in range(n):
+        sj = s_nom[j] + mu * c[j] / w[j]
+        inside = inside and s_lo[j] <= sj <= s_hi[j]
+    if inside:
+        for i in range(m):
+            u[i, 0], u[i, 1] = u_nom[i, 0] + mu * a[i, 0], u_nom[i, 1] + mu * a[i, 1]
+        for j in range(n):
+            sc[j] = s_nom[j] + mu * c[j] / w[j]
+        return u, sc, True
+    top = r * an_sum
+    for j in range(n):
+        top += c[j] * (s_hi[j] if c[j] > 0 else (s_lo[j] if c[j] < 0 else s_nom[j]))
+    if top <= b:  # nothing meets b: the fastest ascent the bounds allow
+        for i in range(m):
+            an = math.hypot(a[i, 0], a[i, 1])
+            k = r / max(an, 1e-12) if an > 0 else 0.0
+            u[i, 0], u[i, 1] = a[i, 0] * k, a[i, 1] * k
+        for j in range(n):
+            sc[j] = s_hi[j] if c[j] > 0 else (s_lo[j] if c[j] < 0 else s_nom[j])
+        return u, sc, False
+    lo, hi = 0.0, 1.0
+    while at(hi) < b:
+        hi *= 4.0
+        if hi > 1e30:
+            for i in range(m):
+                an = math.hypot(a[i, 0], a[i, 1])
+                k = r / max(an, 1e-12) if an > 0 else 0.0
+                u[i, 0], u[i, 1] = a[i, 0] * k, a[i, 1] * k
+            for j in range(n):
+                sc[j] = s_hi[j] if c[j] > 0 else (s_lo[j] if c[j] < 0 else s_nom[j])
+            return u, sc, False
+    for _ in range(iters):
+        if hi - lo <= 1e-9 * hi:
+            break
+        mid = 0.5 * (lo + hi)
+        if at(mid) >= b:
+            hi = mid
+        else:
+            lo = mid
+    at(hi)
+    return u, sc, True
+
+
+def _project_numpy(u_nom: np.ndarray, a: np.ndarray, b: float, r: float, c: np.ndarray, w: np.ndarray,
+                   s_nom: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray, iters: int) -> Projection:
+    """`project_halfspace_balls` in NumPy, on its filled-in arguments."""
     an = np.hypot(a[:, 0], a[:, 1])  # (M,)
 
     def at(mu: float) -> tuple[np.ndarray, np.ndarray, float]:

@@ -9,13 +9,14 @@ from __future__ import annotations
 import time
 
 from controllers import avoidance, expert
-from controllers.convae import lloyd
+from controllers.convae import extract, lloyd
 from sim import radio_kernels
 
 
 def precompile() -> bool:
     """Compile all kernels; True where they run compiled, False where NumPy runs them."""
-    done = [radio_kernels.precompile(), avoidance.precompile(), expert.precompile(), lloyd.precompile()]
+    done = [radio_kernels.precompile(), avoidance.precompile(), expert.precompile(), lloyd.precompile(),
+            extract.precompile()]
     return all(done)
 
 

@@ -27,4 +27,7 @@ def jit(fn: F) -> F:
     """`fn` compiled (nopython, no GIL, cached, NumPy's float semantics) where `ENABLED`, else `fn`."""
     if not ENABLED:
         return fn
-    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    try:
+        return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    except Exception:  # no writable cache folder anywhere (a read-only install, no home): compile in memory
+        return numba.njit(nogil=True, error_model="numpy")(fn)

@@ -1,4 +1,4 @@
-"""The compiled kernels agree with the NumPy code they replace, and with the physics it implements."""
+"""The compiled kernels (numba) agree with the NumPy code they replace, and with the physics it implements."""
 
 from __future__ import annotations
 
@@ -10,9 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers import expert
+from controllers import drive, expert
 from controllers.avoidance import AvoidConfig, avoid, avoid_numpy
-from controllers.motion import MotionConfig, smooth_lambda2, smooth_lambda2_numpy, stopping_lambda2
+from controllers.convae import extract
+from controllers.drive import DriveConfig, track, track_velocity
+from controllers.motion import (MotionConfig, _project_numpy, project_halfspace_balls, smooth_lambda2,
+                                smooth_lambda2_numpy, stopping_lambda2)
 from sim import radio_kernels
 from sim.radio import (ChannelModel, adjacency, algebraic_connectivity, batch_algebraic_connectivity, laplacian,
                        lambda2_gradient_numpy, lambda2_gradient_unchecked)
@@ -132,3 +135,63 @@ def test_numba_can_be_switched_off() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "RELAYNET_NO_NUMBA": "1"}, cwd=Path(__file__).parents[1])
     assert float(out.stdout) > 0.0
+
+
+def test_projection_matches_numpy() -> None:
+    """Closed form, bisection and infeasible cases alike (`controllers.motion.project_halfspace_balls`)."""
+    rng = np.random.default_rng(8)
+    kinds = set()
+    for _ in range(400):
+        m, n = int(rng.integers(0, 8)), int(rng.integers(0, 8))
+        u_nom, a = rng.normal(0, 3, (m, 2)), rng.normal(0, 1, (m, 2)) * (rng.random((m, 1)) > 0.1)
+        c, w = rng.normal(0, 1, n), rng.uniform(0.1, 10, n)
+        s_nom = rng.uniform(0, 1.5, n)
+        s_lo, s_hi = np.minimum(s_nom, rng.uniform(0, 1, n)), np.maximum(s_nom, rng.uniform(1, 2, n))
+        b, r = float(rng.normal(0, 10)), float(rng.uniform(0.5, 6))
+        fast = project_halfspace_balls(u_nom, a, b, r, c, w, s_nom, s_lo, s_hi)
+        ref = _project_numpy(u_nom, a, b, r, c, w, s_nom, s_lo, s_hi, 60)
+        assert fast.feasible == ref.feasible
+        np.testing.assert_allclose(fast.u, ref.u, atol=1e-7)
+        np.testing.assert_allclose(fast.s, ref.s, atol=1e-7)
+        kinds.add(ref.feasible)
+    assert kinds == {True, False}
+
+
+def test_pruning_keeps_the_same_relays_compiled_and_in_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(9)
+    cases = []
+    for _ in range(60):
+        ch = ChannelModel(float(rng.uniform(0.0, 20.0)))
+        n = int(rng.integers(2, 8))
+        task = rng.uniform(0.0, 2.0 * ch.comm_range * np.sqrt(n), (n, 2))
+        relays = np.vstack([expert.mst_seed(task, ch), rng.uniform(task.min(0), task.max(0), (int(rng.integers(0, 6)), 2))])
+        order = rng.permutation(len(relays)) if rng.random() < 0.5 else None
+        cases.append((task, relays, ch, order, extract.prune_mask(task, relays, ch, order)))
+    monkeypatch.setattr(extract, "ENABLED", False)
+    pruned = 0
+    for task, relays, ch, order, keep in cases:
+        np.testing.assert_array_equal(keep, extract.prune_mask(task, relays, ch, order))
+        pruned += int((~keep).sum())
+    assert pruned > 0
+
+
+def test_drive_laws_match_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(10)
+    cfg = DriveConfig()
+    cases = []
+    for _ in range(300):
+        r = int(rng.integers(1, 12))
+        xy, goal = rng.uniform(-20, 20, (r, 2)), rng.uniform(-20, 20, (r, 2))
+        near = rng.random(r) < 0.2
+        goal[near] = xy[near] + rng.normal(0, 0.3, (int(near.sum()), 2))  # some within arrive_tol
+        yaw, v = rng.uniform(-4, 4, r), rng.uniform(-3, 7, r)
+        ref = None if rng.random() < 0.4 else rng.uniform(0, 5, r) * (rng.random(r) < 0.7)
+        off = None if ref is None else rng.uniform(0, 6, r) * (rng.random(r) < 0.7)
+        vel = rng.normal(0, 3, (r, 2)) * (rng.random((r, 1)) < 0.8)
+        cases.append((xy, yaw, v, goal, ref, off, vel, track(xy, yaw, v, goal, cfg, 0.1, ref, off),
+                      track_velocity(yaw, v, vel, cfg, 0.1)))
+    monkeypatch.setattr(drive, "ENABLED", False)
+    for xy, yaw, v, goal, ref, off, vel, fast, fast_vel in cases:
+        for a, b in ((fast, track(xy, yaw, v, goal, cfg, 0.1, ref, off)), (fast_vel, track_velocity(yaw, v, vel, cfg, 0.1))):
+            for x, y in ((a.v, b.v), (a.omega, b.omega), (a.wheel, b.wheel)):
+                np.testing.assert_allclose(x, y, atol=1e-12)

@@ -41,6 +41,7 @@ from scipy.sparse.csgraph import connected_components
 
 from controllers.convae.images import pixel_to_world
 from controllers.convae.lloyd import first_min_row, lloyd_steps
+from sim.jit import ENABLED, jit
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, connected, laplacian, pairwise_distances
 
 
@@ -208,10 +209,35 @@ def prune_mask(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel,
         return keep
     a = adjacency(np.vstack([task_xy, relay_xy]), channel)  # (N + M, N + M), once: subsets index into it
     n = len(task_xy)
-    for k in (order if order is not None else np.arange(len(relay_xy))[::-1]):
+    order = np.arange(len(relay_xy))[::-1] if order is None else np.asarray(order, dtype=np.int64)
+    if ENABLED:  # the same greedy pass compiled: NumPy's overhead on each small subset is most of its time
+        return _prune_loops(np.ascontiguousarray(a), n, np.ascontiguousarray(order, dtype=np.int64), CONNECTED_TOL)
+    for k in order:
         keep[k] = False
         idx = np.concatenate([np.arange(n), n + np.flatnonzero(keep)])
         if len(idx) < 2 or _subset_lambda2(a, idx) <= CONNECTED_TOL:
+            keep[k] = True
+    return keep
+
+
+@jit
+def _prune_loops(a: np.ndarray, n: int, order: np.ndarray, tol: float) -> np.ndarray:
+    """`prune_mask`'s greedy pass on the team's adjacency `a` `(N + M, N + M)` (N task agents first)."""
+    m = a.shape[0] - n
+    keep = np.ones(m, dtype=np.bool_)
+    for k in order:
+        keep[k] = False
+        idx = np.concatenate((np.arange(n), n + np.flatnonzero(keep)))
+        if len(idx) < 2:
+            keep[k] = True
+            continue
+        sub = np.empty((len(idx), len(idx)))
+        for i in range(len(idx)):
+            for j in range(len(idx)):
+                sub[i, j] = -a[idx[i], idx[j]]
+        for i in range(len(idx)):
+            sub[i, i] = -sub[i].sum()  # the diagonal of a is 0: -Σ_j (-a_ij)
+        if np.linalg.eigvalsh(sub)[1] <= tol:
             keep[k] = True
     return keep
 
@@ -397,3 +423,10 @@ def extract_relays(img: np.ndarray, task_xy: np.ndarray, channel: ChannelModel =
         # peaks come brightest first, added centres last: try removing the least confident first
         relays = prune(task_xy, relays, channel, order=np.arange(len(relays))[::-1])
     return relays
+
+
+def precompile() -> bool:
+    """Compile the pruning loop now (or load it from numba's cache): True, or False where NumPy runs it."""
+    if ENABLED:
+        prune_mask(np.array([[0.0, 0.0], [30.0, 0.0]]), np.array([[15.0, 0.0], [15.0, 1.0]]), ChannelModel())
+    return ENABLED
