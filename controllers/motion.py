@@ -260,23 +260,13 @@ def _project_loops(u_nom: np.ndarray, a: np.ndarray, b: float, r: float, c: np.n
     for j in range(n):
         top += c[j] * (s_hi[j] if c[j] > 0 else (s_lo[j] if c[j] < 0 else s_nom[j]))
     if top <= b:  # nothing meets b: the fastest ascent the bounds allow
-        for i in range(m):
-            an = math.hypot(a[i, 0], a[i, 1])
-            k = r / max(an, 1e-12) if an > 0 else 0.0
-            u[i, 0], u[i, 1] = a[i, 0] * k, a[i, 1] * k
-        for j in range(n):
-            sc[j] = s_hi[j] if c[j] > 0 else (s_lo[j] if c[j] < 0 else s_nom[j])
+        _steepest_into(a, r, c, s_nom, s_lo, s_hi, u, sc)
         return u, sc, False
     lo, hi = 0.0, 1.0
     while at(hi) < b:
         hi *= 4.0
         if hi > 1e30:
-            for i in range(m):
-                an = math.hypot(a[i, 0], a[i, 1])
-                k = r / max(an, 1e-12) if an > 0 else 0.0
-                u[i, 0], u[i, 1] = a[i, 0] * k, a[i, 1] * k
-            for j in range(n):
-                sc[j] = s_hi[j] if c[j] > 0 else (s_lo[j] if c[j] < 0 else s_nom[j])
+            _steepest_into(a, r, c, s_nom, s_lo, s_hi, u, sc)
             return u, sc, False
     for _ in range(iters):
         if hi - lo <= 1e-9 * hi:
@@ -288,6 +278,18 @@ def _project_loops(u_nom: np.ndarray, a: np.ndarray, b: float, r: float, c: np.n
             lo = mid
     at(hi)
     return u, sc, True
+
+
+@jit
+def _steepest_into(a: np.ndarray, r: float, c: np.ndarray, s_nom: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray,
+                   u: np.ndarray, sc: np.ndarray) -> None:
+    """The fastest ascent the bounds allow (the limit μ -> ∞ of `_project_loops`), into u and sc."""
+    for i in range(a.shape[0]):
+        an = math.hypot(a[i, 0], a[i, 1])
+        k = r / max(an, 1e-12) if an > 0 else 0.0
+        u[i, 0], u[i, 1] = a[i, 0] * k, a[i, 1] * k
+    for j in range(c.shape[0]):
+        sc[j] = s_hi[j] if c[j] > 0 else (s_lo[j] if c[j] < 0 else s_nom[j])
 
 
 def _project_numpy(u_nom: np.ndarray, a: np.ndarray, b: float, r: float, c: np.ndarray, w: np.ndarray,

@@ -34,6 +34,20 @@ def _teams(seed: int, count: int = 40) -> list[tuple[np.ndarray, ChannelModel]]:
     return out
 
 
+def _seeded_teams(seed: int, count: int, min_task: int, spread: float
+                  ) -> list[tuple[np.ndarray, np.ndarray, ChannelModel]]:
+    """(task team `(N, 2)`, its MST seed `(K, 2)`, channel): N from `min_task` to 8 at 0-20 dBm,
+    spread over `spread` times the range per sqrt(N)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        ch = ChannelModel(float(rng.uniform(0.0, 20.0)))
+        n = int(rng.integers(min_task, 9))
+        task = rng.uniform(0.0, spread * ch.comm_range * np.sqrt(n), (n, 2))
+        out.append((task, expert.mst_seed(task, ch), ch))
+    return out
+
+
 def test_lambda2_and_its_gradient_match_numpy() -> None:
     for xy, ch in _teams(1):
         lam, grad = lambda2_gradient_unchecked(xy, ch)
@@ -105,15 +119,7 @@ def test_avoidance_choice_matches_numpy() -> None:
 def test_quasi_newton_takes_the_same_steps_compiled_and_in_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
     """The same steps up to the order of a few sums: the paths agree to rounding over ten steps; over
     a hundred, rounding can tip a line search the other way, so only the optimum reached must agree."""
-    rng = np.random.default_rng(7)
-    problems = []
-    for _ in range(20):
-        ch = ChannelModel(float(rng.uniform(0.0, 20.0)))
-        n = int(rng.integers(3, 9))
-        task = rng.uniform(0.0, 2.5 * ch.comm_range * np.sqrt(n), (n, 2))
-        seed = expert.mst_seed(task, ch)
-        if len(seed):
-            problems.append((task, seed, ch))
+    problems = [(task, seed, ch) for task, seed, ch in _seeded_teams(7, 20, 3, 2.5) if len(seed)]
     assert len(problems) >= 10
     short, long = expert.ExpertConfig(max_iters=10), expert.ExpertConfig(max_iters=120)
     fast = [(expert._quasi_newton(t, s, c, short, []), expert._quasi_newton(t, s, c, long, [])) for t, s, c in problems]
@@ -160,11 +166,8 @@ def test_projection_matches_numpy() -> None:
 def test_pruning_keeps_the_same_relays_compiled_and_in_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
     rng = np.random.default_rng(9)
     cases = []
-    for _ in range(60):
-        ch = ChannelModel(float(rng.uniform(0.0, 20.0)))
-        n = int(rng.integers(2, 8))
-        task = rng.uniform(0.0, 2.0 * ch.comm_range * np.sqrt(n), (n, 2))
-        relays = np.vstack([expert.mst_seed(task, ch), rng.uniform(task.min(0), task.max(0), (int(rng.integers(0, 6)), 2))])
+    for task, seed, ch in _seeded_teams(9, 60, 2, 2.0):
+        relays = np.vstack([seed, rng.uniform(task.min(0), task.max(0), (int(rng.integers(0, 6)), 2))])  # some spare
         order = rng.permutation(len(relays)) if rng.random() < 0.5 else None
         cases.append((task, relays, ch, order, extract.prune_mask(task, relays, ch, order)))
     monkeypatch.setattr(extract, "ENABLED", False)
