@@ -250,3 +250,13 @@ def _track_velocity_loops(yaw: np.ndarray, v_meas: np.ndarray, vel: np.ndarray, 
         omega = 0.0 if still else min(max(k_heading * err, -max_yaw), max_yaw)
         _limited_into(i, 0.0 if still else v_des, omega, v_meas[i], k, dt, v, w, wheel)
     return v, w, wheel
+
+
+def precompile() -> bool:
+    """Compile the drive laws now (or load them from numba's cache): True, or False where NumPy runs them."""
+    if ENABLED:
+        one = np.zeros(1)
+        track(np.zeros((1, 2)), one, one, np.ones((1, 2)), DriveConfig(), 0.1)
+        track(np.zeros((1, 2)), one, one, np.ones((1, 2)), DriveConfig(), 0.1, speed_ref=one, standoff=one)
+        track_velocity(one, one, np.ones((1, 2)), DriveConfig(), 0.1)
+    return ENABLED

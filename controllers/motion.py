@@ -535,3 +535,10 @@ def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.nd
     changed = bool(np.max(np.abs(p.u - _ball(u_nom, cfg.max_speed)), initial=0.0) > 1e-9
                    or np.max(np.abs(p.s - s_nom), initial=0.0) > 1e-9)
     return FilterResult(p.u, p.s, effect, h, lam2, changed, p.feasible)
+
+
+def precompile() -> bool:
+    """Compile the projection now (or load it from numba's cache): True, or False where NumPy runs it."""
+    if radio_kernels.ENABLED:
+        project_halfspace_balls(np.ones((1, 2)), np.ones((1, 2)), 1.0, 5.0, np.ones(1))
+    return radio_kernels.ENABLED

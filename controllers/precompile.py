@@ -8,15 +8,15 @@ from __future__ import annotations
 
 import time
 
-from controllers import avoidance, expert
+from controllers import avoidance, drive, expert, motion
 from controllers.convae import extract, lloyd
 from sim import radio_kernels
 
 
 def precompile() -> bool:
     """Compile all kernels; True where they run compiled, False where NumPy runs them."""
-    done = [radio_kernels.precompile(), avoidance.precompile(), expert.precompile(), lloyd.precompile(),
-            extract.precompile()]
+    done = [radio_kernels.precompile(), motion.precompile(), avoidance.precompile(), drive.precompile(),
+            expert.precompile(), extract.precompile(), lloyd.precompile()]
     return all(done)
 
 

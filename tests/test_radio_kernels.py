@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers import drive, expert
+from controllers import avoidance, drive, expert, motion
 from controllers.avoidance import AvoidConfig, avoid, avoid_numpy
 from controllers.convae import extract
 from controllers.drive import DriveConfig, track, track_velocity
@@ -198,3 +198,13 @@ def test_drive_laws_match_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
         for a, b in ((fast, track(xy, yaw, v, goal, cfg, 0.1, ref, off)), (fast_vel, track_velocity(yaw, v, vel, cfg, 0.1))):
             for x, y in ((a.v, b.v), (a.omega, b.omega), (a.wheel, b.wheel)):
                 np.testing.assert_allclose(x, y, atol=1e-12)
+
+
+def test_precompile_compiles_every_kernel_the_loop_calls() -> None:
+    from controllers.precompile import precompile
+
+    assert precompile()
+    kernels = [radio_kernels.lambda2_gradient, radio_kernels.smooth_lambda2, radio_kernels.stretched_lambda2,
+               radio_kernels.min_lambda2, motion._project_loops, avoidance._avoid_loops, drive._track_loops,
+               drive._track_velocity_loops, expert._quasi_newton_loops, expert._two_loop, extract._prune_loops]
+    assert all(k.signatures for k in kernels)
