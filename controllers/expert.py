@@ -180,32 +180,8 @@ def _sdp_step(n_total: int, n_relay: int) -> SdpStep:
 
 
 def _lbfgs_direction(grad: np.ndarray, mem_s: list[np.ndarray], mem_y: list[np.ndarray]) -> np.ndarray:
-    """L-BFGS two-loop recursion for *ascent*: approximately -H⁻¹ g of -λ2, `(2M,)`.
-
-    Compiled where numba runs (`_two_loop`): a dozen dot products of short vectors cost NumPy
-    more than the λ2 evaluation they serve."""
-    if ENABLED:
-        return _two_loop(grad, np.array(mem_s), np.array(mem_y))
-    return _lbfgs_direction_numpy(grad, mem_s, mem_y)
-
-
-@jit
-def _two_loop(grad: np.ndarray, mem_s: np.ndarray, mem_y: np.ndarray) -> np.ndarray:
-    """`_lbfgs_direction_numpy` on the memory as rows `(K, 2M)`, K >= 1, oldest first."""
-    k = mem_s.shape[0]
-    q = grad.copy()
-    alphas = np.zeros(k)
-    for i in range(k - 1, -1, -1):
-        alphas[i] = (mem_s[i] @ q) / (mem_y[i] @ mem_s[i])
-        q -= alphas[i] * mem_y[i]
-    q *= (mem_s[k - 1] @ mem_y[k - 1]) / (mem_y[k - 1] @ mem_y[k - 1])
-    for i in range(k):
-        q += (alphas[i] - (mem_y[i] @ q) / (mem_y[i] @ mem_s[i])) * mem_s[i]
-    return q
-
-
-def _lbfgs_direction_numpy(grad: np.ndarray, mem_s: list[np.ndarray], mem_y: list[np.ndarray]) -> np.ndarray:
-    """`_lbfgs_direction` in NumPy."""
+    """L-BFGS two-loop recursion for *ascent*: approximately -H⁻¹ g of -λ2, `(2M,)` (NumPy;
+    `_two_loop` is the compiled ascent's)."""
     q = grad.copy()
     alphas = []
     for s, y in zip(reversed(mem_s), reversed(mem_y)):
@@ -216,6 +192,21 @@ def _lbfgs_direction_numpy(grad: np.ndarray, mem_s: list[np.ndarray], mem_y: lis
         q *= (mem_s[-1] @ mem_y[-1]) / (mem_y[-1] @ mem_y[-1])
     for (s, y), a in zip(zip(mem_s, mem_y), reversed(alphas)):
         q += (a - (y @ q) / (y @ s)) * s
+    return q
+
+
+@jit
+def _two_loop(grad: np.ndarray, mem_s: np.ndarray, mem_y: np.ndarray) -> np.ndarray:
+    """`_lbfgs_direction` on the memory as rows `(K, 2M)`, K >= 1, oldest first."""
+    k = mem_s.shape[0]
+    q = grad.copy()
+    alphas = np.zeros(k)
+    for i in range(k - 1, -1, -1):
+        alphas[i] = (mem_s[i] @ q) / (mem_y[i] @ mem_s[i])
+        q -= alphas[i] * mem_y[i]
+    q *= (mem_s[k - 1] @ mem_y[k - 1]) / (mem_y[k - 1] @ mem_y[k - 1])
+    for i in range(k):
+        q += (alphas[i] - (mem_y[i] @ q) / (mem_y[i] @ mem_s[i])) * mem_s[i]
     return q
 
 

@@ -206,5 +206,5 @@ def test_precompile_compiles_every_kernel_the_loop_calls() -> None:
     assert precompile()
     kernels = [radio_kernels.lambda2_gradient, radio_kernels.smooth_lambda2, radio_kernels.stretched_lambda2,
                radio_kernels.min_lambda2, motion._project_loops, avoidance._avoid_loops, drive._track_loops,
-               drive._track_velocity_loops, expert._quasi_newton_loops, expert._two_loop, extract._prune_loops]
+               drive._track_velocity_loops, expert._quasi_newton_loops, extract._prune_loops]
     assert all(k.signatures for k in kernels)
