@@ -9,7 +9,7 @@ with wrappers around the controllers (the patrol itself is unchanged) and prints
   hops first) would, and whether the team as it stands is connected. A plan that connects
   while the team does not points at the motion layer, not the planner.
 - `guard T0 T1`: between T0 and T1 s, every 0.5 s, the braking guard's candidates (filtered
-  command; stretching task robots wait; all task robots wait; the relays slide; everyone brakes),
+  command; stretching task robots wait; all task robots wait; the relays slide; they climb; everyone brakes),
   the λ2 each would keep while braking (with the guard's margin) and the one chosen.
 
     .venv/bin/python benchmarks/diag_motion.py seed107-9task-9dBm-14relay            # ~1 min
@@ -86,7 +86,7 @@ def guard(cfg: patrol.PatrolConfig, t0: float, t1: float) -> None:
     """The guard's candidates and choice every 0.5 s between t0 and t1."""
     now = {"t": 0.0}
     choose, step = motion.guarded_choice, patrol._PatrolLoop.control_step
-    names = ("filtered", "stretching wait", "all tasks wait", "slide", "brake")
+    names = ("filtered", "stretching wait", "all tasks wait", "slide", "climb", "brake")
 
     def traced(xy, yaw, candidates, channel, cfg_m, dt, broken):
         k = choose(xy, yaw, candidates, channel, cfg_m, dt, broken)
@@ -96,8 +96,8 @@ def guard(cfg: patrol.PatrolConfig, t0: float, t1: float) -> None:
                 v, om = c() if callable(c) else c
                 nxt, nyaw = motion.after_step(xy, yaw, v, om, dt)
                 lam.append(motion.stopping_lambda2(nxt, nyaw, v, channel, cfg_m))
-            cells = " ".join(f"{names[i] if len(candidates) == 5 else i}={1e3 * x:.4f}" for i, x in enumerate(lam))
-            print(f"t={now['t']:6.1f}  chose {names[k] if len(candidates) == 5 else k:>15}  λ2 while braking (1e-3): {cells}")
+            cells = " ".join(f"{names[i] if len(candidates) == len(names) else i}={1e3 * x:.4f}" for i, x in enumerate(lam))
+            print(f"t={now['t']:6.1f}  chose {names[k] if len(candidates) == len(names) else k:>15}  λ2 while braking (1e-3): {cells}")
         return k
 
     def stepped(self, t):

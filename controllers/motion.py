@@ -378,30 +378,50 @@ def after_step(xy: np.ndarray, yaw: np.ndarray, v_cmd: np.ndarray, omega: np.nda
 
 
 SLIDE_BETA = 1e5  # soft-min sharpness of the slide's λ2: within log(N)/β of the exact λ2 the guard checks
+# the level the climbing slide keeps the guard's λ2 at, relative to the guard's floor: a little above it
+# (docs/DESIGN.md, "The slide climbs where it cannot go on")
+SLIDE_AIM = 1.05
 
 
 def slide_velocity(team_xy: np.ndarray, n_task: int, relay_yaw: np.ndarray, relay_v: np.ndarray, u: np.ndarray,
-                   channel: ChannelModel, cfg: MotionConfig, drive: DriveConfig, dt: float) -> np.ndarray:
-    """Relay velocities `(M, 2)` as near to `u` `(M, 2)` as keeps the guard's λ2 (every distance
-    `guard_margin_m` longer) from falling, for the team `(N + M, 2)` with the N task robots at rest.
+                   channel: ChannelModel, cfg: MotionConfig, drive: DriveConfig, dt: float,
+                   climb: bool | None = False) -> np.ndarray:
+    """Relay velocities `(M, 2)` near to `u` `(M, 2)` that keep the guard's λ2 (every distance
+    `guard_margin_m` longer) from falling below the guard's floor (with `climb`: below
+    `SLIDE_AIM` times the floor, climbing toward it), for the team `(N + M, 2)` with the N task
+    robots at rest.
 
     A unicycle moves only along its heading (`relay_yaw` `(M,)`), its forward speed within one
-    step's acceleration of `relay_v` `(M,)`: the constraint is on those speeds (one linear
+    step's acceleration of `relay_v` `(M,)`: the barrier is met by those speeds (one linear
     constraint with box bounds, `project_halfspace_balls`), and each velocity keeps `u`'s part
     across the heading, which only turns the robot. Why: at the guard's floor every step toward
     far waypoints lowers that λ2 a little, so the guard would keep everyone braking and the team
-    would stand still for good; sliding along the level set (climbing back where the team sits
-    below it) lets the relays go on.
+    would stand still for good; sliding along the level set lets the relays go on. With `climb`
+    the relays turn toward the planar velocities nearest to `u` that climb (not toward `u`): a
+    relay whose λ2 gradient lies across its heading must turn before any forward speed helps, and
+    where no relay can go on without lowering λ2, climbing first makes the slack to go on with.
+    `climb=None`: the level slide, or the climbing one where the level slide moves no relay forward.
     """
+    if climb is None:
+        level = slide_velocity(team_xy, n_task, relay_yaw, relay_v, u, channel, cfg, drive, dt, climb=False)
+        e = np.stack([np.cos(relay_yaw), np.sin(relay_yaw)], axis=1)
+        if np.any(np.abs(np.einsum("mk,mk->m", level, e)) > 1e-3):
+            return level
+        climb = True
     floor = 2 * CONNECTED_TOL
     g, _, grad = smooth_lambda2(team_xy, channel, SLIDE_BETA, cfg.guard_margin_m)
     e = np.stack([np.cos(relay_yaw), np.sin(relay_yaw)], axis=1)  # (M, 2) headings
     c = np.einsum("mk,mk->m", grad[n_task:], e)  # (M,) dg/dt per m/s of forward speed
+    # a heading square to the gradient: rounding's sign must not choose a direction to drive
+    c = np.where(np.abs(c) > 1e-9 * np.abs(grad[n_task:]).max(initial=0.0), c, 0.0)
+    # a barrier on g: it may fall toward its aim, and climbs back below it
+    want = cfg.alpha * ((SLIDE_AIM if climb else 1.0) * floor - g)
+    if climb and np.any(grad[n_task:]):
+        u = project_halfspace_balls(u, grad[n_task:], want, cfg.max_speed).u  # where to turn
     along = np.einsum("mk,mk->m", u, e)  # (M,) forward speeds u asks for
     dv = drive.max_accel * dt
     lo = np.maximum(relay_v - dv, -drive.max_speed)
     hi = np.minimum(relay_v + dv, cfg.max_speed)
-    want = cfg.alpha * (floor - g)  # a barrier on g: it may fall toward the floor, and climbs back below it
     p = project_halfspace_balls(np.zeros((0, 2)), np.zeros((0, 2)), want, cfg.max_speed, c=c,
                                 s_nom=np.clip(along, lo, hi), s_lo=lo, s_hi=hi)
     return u + (p.s - along)[:, None] * e
@@ -441,11 +461,11 @@ def guarded_choice(xy: np.ndarray, yaw: np.ndarray,
 def guard_commands(team_xy: np.ndarray, team_yaw: np.ndarray, v_task: np.ndarray, v_relay: np.ndarray,
                    go: DriveCommand, rel: DriveCommand, scale: np.ndarray, effect: np.ndarray, lag: np.ndarray,
                    channel: ChannelModel, cfg: MotionConfig, drive: DriveConfig, dt: float,
-                   slide: Callable[[], DriveCommand] | None = None) -> tuple[DriveCommand, DriveCommand, np.ndarray]:
+                   slides: Sequence[Callable[[], DriveCommand]] = ()) -> tuple[DriveCommand, DriveCommand, np.ndarray]:
     """The first of: the filtered commands (`go` for the N task robots, `rel` for the M working
     relays); the task robots that stretch the team (`effect` `(N,)` < 0) braking; every task
-    robot braking; that with the relays sliding instead (`slide()`, made only when needed: the
-    relays' command along `slide_velocity`); everyone braking, after which braking keeps the team connected
+    robot braking; that with the relays' command from each of `slides` in turn instead (each made
+    only when needed: e.g. along `slide_velocity`); everyone braking, after which braking keeps the team connected
     (`guarded_choice`). team_xy / team_yaw `(N + M, ...)` are the task robots then the relays,
     v_task / v_relay their measured forward speeds. Returns (task command, relay command, task
     speed scales `(N,)`, 0 where a robot waits). Task robots more than `max_lag_s` behind their
@@ -461,7 +481,7 @@ def guard_commands(team_xy: np.ndarray, team_yaw: np.ndarray, v_task: np.ndarray
 
     some, every = task_cmd(waits[0]), task_cmd(waits[1])
     options: list[tuple[DriveCommand, DriveCommand | Callable[[], DriveCommand]]] = [(go, rel), (some, rel), (every, rel)]
-    if slide is not None:  # at the guard's floor: relays slide along it while every task robot waits
+    for slide in slides:  # at the guard's floor: relays slide along it while every task robot waits
         options.append((every, functools.cache(slide)))  # made only if the guard gets this far
     options.append((every, stop_r))
 

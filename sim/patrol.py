@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -751,12 +752,14 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     if cfg.motion.enabled and cfg.motion.guard:
         team = np.concatenate([np.arange(n), relays])
 
-        def slide() -> DriveCommand:  # made only when the guard's first three candidates fail
-            u = slide_velocity(xy[team], n, yaw[relays], v[relays], f.u, channel, cfg.motion, cfg.drive, cfg.ctrl_dt)
+        def slide(climb: bool | None) -> DriveCommand:  # made only when the guard's first candidates fail
+            u = slide_velocity(xy[team], n, yaw[relays], v[relays], f.u, channel, cfg.motion, cfg.drive, cfg.ctrl_dt,
+                               climb)
             return track_velocity(yaw[relays], v[relays], u, cfg.drive, cfg.ctrl_dt)
 
         go, rel, scale = guard_commands(xy[team], yaw[team], v[:n], v[relays], go, rel, scale, f.task_effect, lag,
-                                        channel, motion, cfg.drive, cfg.ctrl_dt, slide)
+                                        channel, motion, cfg.drive, cfg.ctrl_dt,
+                                        (functools.partial(slide, None), functools.partial(slide, True)))
     wheel[:n] = go.wheel
     if len(relays):
         wheel[relays] = rel.wheel

@@ -274,7 +274,7 @@ def test_at_the_guards_floor_a_free_relay_slides_on_where_the_guard_alone_would_
                 return track_velocity(h[2:], v[2:], s, drive, dt)
 
             go, r, _ = guard_commands(p, h, v[:2], v[2:], stay, rel, np.ones(2), -np.ones(2), zeros, CH0, cfg,
-                                      drive, dt, slide if use_slide else None)
+                                      drive, dt, [slide] if use_slide else ())
             v_cmd, om = np.concatenate([go.v, r.v]), np.concatenate([go.omega, r.omega])
             p, h = after_step(p, h, v_cmd, om, dt)
             v = v_cmd
@@ -284,6 +284,35 @@ def test_at_the_guards_floor_a_free_relay_slides_on_where_the_guard_alone_would_
             assert moved[3] > 3.0 and moved[2] < 0.5  # the free relay went on, the stuck one held
         else:
             assert moved.max() < 0.5 and np.all(v == 0.0)  # a few creeping steps, then frozen for good
+
+
+def test_at_the_guards_floor_a_cut_relay_facing_across_its_gradient_turns_to_climb() -> None:
+    """One relay bridges two task robots from 6 m off their line, facing along it, and wants to
+    leave north, away from it; the team sits at the guard's floor. The level slide can only turn
+    it north (forward, it would lower λ2, and its gradient lies across its heading): it moves no
+    relay forward, so the automatic choice climbs instead, turning the relay toward the line, and
+    the climbing velocity's first-order rise of the guard's λ2 meets the barrier."""
+    from controllers.drive import DriveConfig, track_velocity
+    from controllers.motion import SLIDE_AIM, SLIDE_BETA, slide_velocity
+
+    cfg, drive, dt, floor = MotionConfig(), DriveConfig(), 0.1, 2 * CONNECTED_TOL
+    lo, hi = 10.0, 2 * CH0.cutoff_distance
+
+    def team(d: float) -> np.ndarray:
+        return np.array([[0.0, 0.0], [d, 0.0], [d / 2, 6.0]])
+
+    for _ in range(60):  # the separation at which the guard's λ2 at rest is 1.005 floor
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if stopping_lambda2(team(mid), np.zeros(3), np.zeros(3), CH0, cfg) > 1.005 * floor else (lo, mid)
+    xy, u = team(lo), np.array([[0.0, 5.0]])
+    yaw, v = np.array([0.0]), np.array([0.0])  # facing east, at rest
+    level = slide_velocity(xy, 2, yaw, v, u, CH0, cfg, drive, dt, climb=False)
+    assert abs(level[0, 0]) < 1e-9 and track_velocity(yaw, v, level, drive, dt).omega[0] > 0  # turns north, no more
+    auto = slide_velocity(xy, 2, yaw, v, u, CH0, cfg, drive, dt, climb=None)
+    np.testing.assert_allclose(auto, slide_velocity(xy, 2, yaw, v, u, CH0, cfg, drive, dt, climb=True))
+    assert auto[0, 1] < 0.0  # toward the line
+    g, _, grad = smooth_lambda2(xy, CH0, SLIDE_BETA, cfg.guard_margin_m)
+    assert grad[2] @ auto[0] >= cfg.alpha * (SLIDE_AIM * floor - g) - 1e-12  # the planar velocity climbs
 
 
 def test_slide_stays_within_the_drive_limits_and_never_lowers_the_guards_lambda2_past_its_barrier() -> None:
