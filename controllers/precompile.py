@@ -6,7 +6,10 @@ compiler (a few seconds per kernel on a fresh install).
 
 from __future__ import annotations
 
+import sys
+import threading
 import time
+from typing import TextIO
 
 from controllers import avoidance, drive, expert, motion
 from controllers.convae import extract, lloyd
@@ -18,6 +21,20 @@ def precompile() -> bool:
     done = [radio_kernels.precompile(), motion.precompile(), avoidance.precompile(), drive.precompile(),
             expert.precompile(), extract.precompile(), lloyd.precompile()]
     return all(done)
+
+
+def precompile_with_notice(prog: str, after_s: float = 1.0, stream: TextIO | None = None) -> bool:
+    """`precompile`, saying on `stream` (stderr) what the wait is for if it lasts over `after_s`:
+    on a fresh install without `make setup` the first run compiles for ~30 s before any output."""
+    out = stream if stream is not None else sys.stderr
+    notice = threading.Timer(after_s, lambda: print(f"{prog}: compiling the numba kernels, once (~30 s; "
+                                                    f"`make setup` does it ahead of time)...", file=out, flush=True))
+    notice.daemon = True
+    notice.start()
+    try:
+        return precompile()
+    finally:
+        notice.cancel()
 
 
 def main() -> None:

@@ -47,6 +47,7 @@ from controllers.expert import DisconnectedPlanWarning
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
 from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands,
                                 nominal_velocity, slide_velocity)
+from controllers.precompile import precompile_with_notice
 from controllers.traffic import crossing_scale, headway_scale
 from controllers.transition import in_step_velocity
 from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
@@ -1097,6 +1098,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     old = signal.signal(signal.SIGTERM, sigterm_as_interrupt)
     try:
         cfg = config_from_args(argv)
+        precompile_with_notice("sim.patrol")
         res = run_patrol(cfg)
     except InputError as exc:
         print(f"sim.patrol: error: {exc}", file=sys.stderr)

@@ -208,3 +208,20 @@ def test_precompile_compiles_every_kernel_the_loop_calls() -> None:
                radio_kernels.min_lambda2, motion._project_loops, avoidance._avoid_loops, drive._track_loops,
                drive._track_velocity_loops, expert._quasi_newton_loops, extract._prune_loops]
     assert all(k.signatures for k in kernels)
+
+
+def test_a_long_first_compile_says_what_the_wait_is_for(monkeypatch: pytest.MonkeyPatch) -> None:
+    import io
+    import time
+
+    from controllers import precompile as pc
+
+    out = io.StringIO()
+    monkeypatch.setattr(pc, "precompile", lambda: time.sleep(0.3) or True)
+    assert pc.precompile_with_notice("sim.patrol", after_s=0.05, stream=out)
+    assert out.getvalue().startswith("sim.patrol: compiling the numba kernels")
+    quiet = io.StringIO()
+    monkeypatch.setattr(pc, "precompile", lambda: True)
+    assert pc.precompile_with_notice("sim.patrol", after_s=0.2, stream=quiet)
+    time.sleep(0.3)
+    assert quiet.getvalue() == ""  # cached: nothing to say
