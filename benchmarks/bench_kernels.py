@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 from bench_patrol import cpu_features, cpu_times, steal_share  # noqa: E402
 from controllers import avoidance, drive, expert, motion  # noqa: E402
 from controllers.convae import extract  # noqa: E402
-from sim import radio, radio_kernels  # noqa: E402
+from sim import jit, radio  # noqa: E402
 
 STAGES = ("physics", "control", "planning", "recording")
 
@@ -93,16 +93,12 @@ def kernel_rows(calls: int) -> list[str]:
 
 
 def _with_kernels_off(fn: Callable[[], float]) -> float:
-    """`fn()` with every module's compiled path switched off (its NumPy reference runs)."""
-    mods = (radio_kernels, motion.radio_kernels, avoidance, drive, expert, extract)
-    saved = [m.ENABLED for m in mods]
+    """`fn()` with every compiled path switched off (`sim.jit.ENABLED`: the NumPy references run)."""
+    jit.ENABLED = False
     try:
-        for m in mods:
-            m.ENABLED = False
         return fn()
     finally:
-        for m, s in zip(mods, saved):
-            m.ENABLED = s
+        jit.ENABLED = True
 
 
 def patrol_once(tree: Path, numpy_paths: bool, duration: float, out: Path) -> dict:
@@ -151,7 +147,7 @@ def main() -> int:
     p.add_argument("--calls", type=int, default=300, help="calls per kernel timing")
     p.add_argument("--ref", default=None, help="an earlier commit whose patrol runs alternated with this code's")
     args = p.parse_args()
-    if not radio_kernels.ENABLED:
+    if not jit.ENABLED:
         print("numba is off (RELAYNET_NO_NUMBA) or missing: nothing to compare")
         return 1
     import torch

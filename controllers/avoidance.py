@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.jit import ENABLED, jit
+from sim import jit
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ def avoid(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, other_xy: 
     m = len(relay_xy)
     if m == 0 or not cfg.enabled:
         return u
-    if ENABLED:  # the same choice in one compiled call (`avoid_numpy` is the reference)
+    if jit.ENABLED:  # the same choice in one compiled call (`avoid_numpy` is the reference)
         ang = np.radians(np.array([0.0, *_turns(cfg)]))
         f = np.ascontiguousarray
         return _avoid_loops(f(relay_xy, float), f(u, float), f(relay_vel, float), f(other_xy, float).reshape(-1, 2),
@@ -138,7 +138,7 @@ def _penalty(gap: np.ndarray, tau: np.ndarray, share: np.ndarray, cfg: AvoidConf
     return cfg.weight * short * short + cfg.wide_weight * wide * wide
 
 
-@jit
+@jit.compiled
 def _avoid_loops(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, other_xy: np.ndarray,
                  other_vel: np.ndarray, max_speed: float, cos_a: np.ndarray, sin_a: np.ndarray, radius: float,
                  horizon: float, weight: float, wide_weight: float, min_speed: float) -> np.ndarray:
@@ -181,7 +181,7 @@ def _avoid_loops(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, oth
     return out
 
 
-@jit
+@jit.compiled
 def _pass_cost(p0: np.ndarray, vx: float, vy: float, xy: np.ndarray, vel: np.ndarray, near: np.ndarray, o: int,
                radius: float, horizon: float, weight: float, wide_weight: float) -> float:
     """Σ over the `near` robots of `_penalty` for a relay at `p0` `(2,)` moving at (vx, vy)."""
@@ -203,6 +203,6 @@ def _pass_cost(p0: np.ndarray, vx: float, vy: float, xy: np.ndarray, vel: np.nda
 
 def precompile() -> bool:
     """Compile the avoidance loops now (or load them from numba's cache): True, or False where NumPy runs."""
-    if ENABLED:
+    if jit.ENABLED:
         avoid(np.zeros((1, 2)), np.ones((1, 2)), np.zeros((1, 2)), np.array([[1.0, 0.0]]), np.zeros((1, 2)), 5.0)
-    return ENABLED
+    return jit.ENABLED

@@ -23,7 +23,7 @@ from dataclasses import astuple, dataclass
 
 import numpy as np
 
-from sim.jit import ENABLED, jit
+from sim import jit
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ def track(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal_xy: np.ndarr
     Written with few, whole-array NumPy calls: it runs for every robot 20 times per simulated second
     (compiled where numba runs: `_track_loops`, the same arithmetic per robot).
     """
-    if ENABLED:
+    if jit.ENABLED:
         f = np.ascontiguousarray
         ref = np.zeros(0) if speed_ref is None else f(speed_ref, float)
         off = np.zeros(len(ref)) if standoff is None else f(standoff, float)
@@ -158,7 +158,7 @@ def track_velocity(yaw: np.ndarray, v_meas: np.ndarray, vel_xy: np.ndarray, cfg:
     is driven in reverse instead of turning around, so a correction of the motion layer
     (`controllers.motion`) takes effect at once. Same acceleration and lateral limits as `track`.
     """
-    if ENABLED:
+    if jit.ENABLED:
         f = np.ascontiguousarray
         return DriveCommand(*_track_velocity_loops(f(yaw, float), f(v_meas, float), f(vel_xy, float).reshape(-1, 2),
                                                    _constants(cfg), float(dt), float(max_reverse)))
@@ -185,12 +185,12 @@ def _constants(cfg: DriveConfig) -> tuple[float, ...]:
     return tuple(float(x) for x in astuple(cfg))
 
 
-@jit
+@jit.compiled
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@jit
+@jit.compiled
 def _limited_into(i: int, v_des: float, omega: float, v_meas: float, k: tuple, dt: float, v: np.ndarray,
                   w: np.ndarray, wheel: np.ndarray) -> None:
     """`_limited` for robot i, written into v, w `(R,)` and wheel `(R, 2)`."""
@@ -206,7 +206,7 @@ def _limited_into(i: int, v_des: float, omega: float, v_meas: float, k: tuple, d
     wheel[i, 0], wheel[i, 1] = (v_cmd - half) / radius, (v_cmd + half) / radius
 
 
-@jit
+@jit.compiled
 def _track_loops(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal: np.ndarray, speed_ref: np.ndarray,
                  standoff: np.ndarray, k: tuple, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`track` (speed_ref empty: fixed goals)."""
@@ -230,7 +230,7 @@ def _track_loops(xy: np.ndarray, yaw: np.ndarray, v_meas: np.ndarray, goal: np.n
     return v, w, wheel
 
 
-@jit
+@jit.compiled
 def _track_velocity_loops(yaw: np.ndarray, v_meas: np.ndarray, vel: np.ndarray, k: tuple, dt: float,
                           max_reverse: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`track_velocity`."""
@@ -254,9 +254,9 @@ def _track_velocity_loops(yaw: np.ndarray, v_meas: np.ndarray, vel: np.ndarray, 
 
 def precompile() -> bool:
     """Compile the drive laws now (or load them from numba's cache): True, or False where NumPy runs them."""
-    if ENABLED:
+    if jit.ENABLED:
         one = np.zeros(1)
         track(np.zeros((1, 2)), one, one, np.ones((1, 2)), DriveConfig(), 0.1)
         track(np.zeros((1, 2)), one, one, np.ones((1, 2)), DriveConfig(), 0.1, speed_ref=one, standoff=one)
         track_velocity(one, one, np.ones((1, 2)), DriveConfig(), 0.1)
-    return ENABLED
+    return jit.ENABLED

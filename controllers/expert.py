@@ -27,7 +27,7 @@ import numpy as np
 from scipy.linalg import null_space
 
 from controllers.limits import MAX_AGENTS, check_team_size
-from sim.jit import ENABLED, jit
+from sim import jit
 from sim.radio_kernels import lambda2_gradient as lambda2_gradient_kernel
 from sim.radio import (
     ChannelModel,
@@ -195,7 +195,7 @@ def _lbfgs_direction(grad: np.ndarray, mem_s: list[np.ndarray], mem_y: list[np.n
     return q
 
 
-@jit
+@jit.compiled
 def _two_loop(grad: np.ndarray, mem_s: np.ndarray, mem_y: np.ndarray) -> np.ndarray:
     """`_lbfgs_direction` on the memory as rows `(K, 2M)`, K >= 1, oldest first."""
     k = mem_s.shape[0]
@@ -221,7 +221,7 @@ def _quasi_newton(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelMod
     L-BFGS-B, whose per-iteration overhead of milliseconds would dominate these tiny problems.)
     Compiled where numba runs (`_quasi_newton_loops`, the same steps).
     """
-    if ENABLED:
+    if jit.ENABLED:
         z, its, lams = _quasi_newton_loops(np.ascontiguousarray(task_xy, dtype=float),
                                            np.ascontiguousarray(relay_xy, dtype=float).ravel().copy(),
                                            channel.kernel_constants(), float(cfg.trust_region),
@@ -232,7 +232,7 @@ def _quasi_newton(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelMod
     return _quasi_newton_numpy(task_xy, relay_xy, channel, cfg, history, memory)
 
 
-@jit
+@jit.compiled
 def _quasi_newton_loops(task_xy: np.ndarray, z: np.ndarray, k: tuple, trust_region: float, max_trust_region: float,
                         max_iters: int, stall_iters: int, stall_rtol: float, memory: int
                         ) -> tuple[np.ndarray, int, np.ndarray]:
@@ -305,10 +305,10 @@ def _quasi_newton_loops(task_xy: np.ndarray, z: np.ndarray, k: tuple, trust_regi
 
 def precompile() -> bool:
     """Compile the quasi-Newton loops now (or load them from numba's cache): True, or False where NumPy runs."""
-    if ENABLED:
+    if jit.ENABLED:
         _quasi_newton(np.array([[0.0, 0.0], [40.0, 0.0]]), np.array([[19.0, 1.0]]), ChannelModel(), ExpertConfig(max_iters=3),
                       [])
-    return ENABLED
+    return jit.ENABLED
 
 
 def _quasi_newton_numpy(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel, cfg: ExpertConfig,

@@ -36,8 +36,7 @@ import numpy as np
 
 from controllers.avoidance import AvoidConfig
 from controllers.drive import DriveCommand, DriveConfig, brake
-from sim import radio_kernels
-from sim.jit import jit
+from sim import jit, radio_kernels
 from sim.radio import (CONNECTED_TOL, ChannelModel, batch_algebraic_connectivity, lambda2_of_adjacencies,
                        pairwise_distances)
 
@@ -121,7 +120,7 @@ def smooth_lambda2(xy: np.ndarray, channel: ChannelModel, beta: float, margin_m:
     (first-order perturbation of L = diag(A1) - A, Eq. 3's rates). Compiled where numba runs
     (`sim.radio_kernels.smooth_lambda2`; `smooth_lambda2_numpy` is the reference).
     """
-    if radio_kernels.ENABLED:
+    if jit.ENABLED:
         h, lam2, grad = radio_kernels.smooth_lambda2(np.ascontiguousarray(xy, dtype=float), channel.kernel_constants(),
                                                      float(beta), float(margin_m))
         return float(h), float(lam2), grad
@@ -203,7 +202,7 @@ def project_halfspace_balls(u_nom: np.ndarray, a: np.ndarray, b: float, r: float
     s_nom = np.ones_like(c) if s_nom is None else np.asarray(s_nom, dtype=float)
     s_lo = np.zeros_like(c) if s_lo is None else np.asarray(s_lo, dtype=float)
     s_hi = np.maximum(s_nom, 1.0) if s_hi is None else np.asarray(s_hi, dtype=float)
-    if radio_kernels.ENABLED:  # the same steps compiled: the bisection is 60 small-array rounds in NumPy
+    if jit.ENABLED:  # the same steps compiled: the bisection is 60 small-array rounds in NumPy
         f = np.ascontiguousarray
         u, sc, ok = _project_loops(f(u_nom, float).reshape(-1, 2), f(a, float).reshape(-1, 2), float(b), float(r),
                                    f(c), f(w), f(s_nom), f(s_lo), f(s_hi), int(iters))
@@ -211,7 +210,7 @@ def project_halfspace_balls(u_nom: np.ndarray, a: np.ndarray, b: float, r: float
     return _project_numpy(u_nom, a, b, r, c, w, s_nom, s_lo, s_hi, iters)
 
 
-@jit
+@jit.compiled
 def _project_loops(u_nom: np.ndarray, a: np.ndarray, b: float, r: float, c: np.ndarray, w: np.ndarray,
                    s_nom: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray, iters: int
                    ) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -280,7 +279,7 @@ def _project_loops(u_nom: np.ndarray, a: np.ndarray, b: float, r: float, c: np.n
     return u, sc, True
 
 
-@jit
+@jit.compiled
 def _steepest_into(a: np.ndarray, r: float, c: np.ndarray, s_nom: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray,
                    u: np.ndarray, sc: np.ndarray) -> None:
     """The fastest ascent the bounds allow (the limit μ -> ∞ of `_project_loops`), into u and sc."""
@@ -345,7 +344,7 @@ def stopping_lambda2(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, channel: Ch
     # rates fall with distance and λ2 rises with every edge weight, so one eigvalsh at those
     # distances bounds λ2 along the whole braking path; the common case needs no more.
     reach = v * v / (2.0 * cfg.guard_decel)  # (R,) m
-    fast = radio_kernels.ENABLED
+    fast = jit.ENABLED
     if fast:
         xy = np.ascontiguousarray(xy, dtype=float)
         bound = float(radio_kernels.stretched_lambda2(xy, channel.kernel_constants(), reach, cfg.guard_margin_m))
@@ -385,7 +384,7 @@ SLIDE_AIM = 1.05
 
 def slide_velocity(team_xy: np.ndarray, n_task: int, relay_yaw: np.ndarray, relay_v: np.ndarray, u: np.ndarray,
                    channel: ChannelModel, cfg: MotionConfig, drive: DriveConfig, dt: float,
-                   climb: bool | None = False) -> np.ndarray:
+                   climb: bool = False) -> np.ndarray:
     """Relay velocities `(M, 2)` near to `u` `(M, 2)` that keep the guard's λ2 (every distance
     `guard_margin_m` longer) from falling below the guard's floor (with `climb`: below
     `SLIDE_AIM` times the floor, climbing toward it), for the team `(N + M, 2)` with the N task
@@ -399,15 +398,9 @@ def slide_velocity(team_xy: np.ndarray, n_task: int, relay_yaw: np.ndarray, rela
     would stand still for good; sliding along the level set lets the relays go on. With `climb`
     the relays turn toward the planar velocities nearest to `u` that climb (not toward `u`): a
     relay whose λ2 gradient lies across its heading must turn before any forward speed helps, and
-    where no relay can go on without lowering λ2, climbing first makes the slack to go on with.
-    `climb=None`: the level slide, or the climbing one where the level slide moves no relay forward.
+    where no relay can go on without lowering λ2, climbing first makes the slack to go on with
+    (`slides_on` tells the two cases apart).
     """
-    if climb is None:
-        level = slide_velocity(team_xy, n_task, relay_yaw, relay_v, u, channel, cfg, drive, dt, climb=False)
-        e = np.stack([np.cos(relay_yaw), np.sin(relay_yaw)], axis=1)
-        if np.any(np.abs(np.einsum("mk,mk->m", level, e)) > 1e-3):
-            return level
-        climb = True
     floor = 2 * CONNECTED_TOL
     g, _, grad = smooth_lambda2(team_xy, channel, SLIDE_BETA, cfg.guard_margin_m)
     e = np.stack([np.cos(relay_yaw), np.sin(relay_yaw)], axis=1)  # (M, 2) headings
@@ -427,6 +420,13 @@ def slide_velocity(team_xy: np.ndarray, n_task: int, relay_yaw: np.ndarray, rela
     return u + (p.s - along)[:, None] * e
 
 
+def slides_on(u: np.ndarray, relay_yaw: np.ndarray) -> bool:
+    """Whether relay velocities `u` `(M, 2)` move any relay along its heading `(M,)` (over 1 mm/s):
+    a level slide that only turns the relays leaves the team where it is, and the guard then
+    tries the climbing one in its place."""
+    return bool(np.any(np.abs(u[:, 0] * np.cos(relay_yaw) + u[:, 1] * np.sin(relay_yaw)) > 1e-3))
+
+
 def guarded_choice(xy: np.ndarray, yaw: np.ndarray,
                    candidates: Sequence[tuple[np.ndarray, np.ndarray] | Callable[[], tuple[np.ndarray, np.ndarray]]],
                    channel: ChannelModel, cfg: MotionConfig, dt: float, broken: int) -> int:
@@ -441,11 +441,15 @@ def guarded_choice(xy: np.ndarray, yaw: np.ndarray,
     """
     floor = 2 * CONNECTED_TOL
     steps, lam = [], []
+    tried: list[tuple[np.ndarray, np.ndarray]] = []
     for k, cand in enumerate(candidates):
         v_cmd, omega = cand() if callable(cand) else cand
+        same = next((j for j, (v, w) in enumerate(tried) if np.array_equal(v, v_cmd) and np.array_equal(w, omega)), None)
+        tried.append((v_cmd, omega))
         nxt, nyaw = after_step(xy, yaw, v_cmd, omega, dt)
         steps.append((nxt, nyaw, v_cmd))
-        lam.append(stopping_lambda2(nxt, nyaw, v_cmd, channel, cfg))
+        # a command already rejected (e.g. the climbing slide standing in for the level one) is not checked again
+        lam.append(lam[same] if same is not None else stopping_lambda2(nxt, nyaw, v_cmd, channel, cfg))
         if lam[-1] >= floor:
             return k
     bare = replace(cfg, guard_margin_m=0.0)
@@ -559,6 +563,6 @@ def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.nd
 
 def precompile() -> bool:
     """Compile the projection now (or load it from numba's cache): True, or False where NumPy runs it."""
-    if radio_kernels.ENABLED:
+    if jit.ENABLED:
         project_halfspace_balls(np.ones((1, 2)), np.ones((1, 2)), 1.0, 5.0, np.ones(1))
-    return radio_kernels.ENABLED
+    return jit.ENABLED

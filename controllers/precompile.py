@@ -13,14 +13,23 @@ from typing import TextIO
 
 from controllers import avoidance, drive, expert, motion
 from controllers.convae import extract, lloyd
-from sim import radio_kernels
+from sim import jit, radio_kernels
 
 
 def precompile() -> bool:
-    """Compile all kernels; True where they run compiled, False where NumPy runs them."""
-    done = [radio_kernels.precompile(), motion.precompile(), avoidance.precompile(), drive.precompile(),
-            expert.precompile(), extract.precompile(), lloyd.precompile()]
-    return all(done)
+    """Compile all kernels; True where they run compiled, False where NumPy runs them.
+
+    Where numba is installed but cannot compile here (a broken LLVM, an unsupported platform),
+    every kernel is switched off (`sim.jit.ENABLED`) instead of failing at the first control step."""
+    steps = (radio_kernels.precompile, motion.precompile, avoidance.precompile, drive.precompile,
+             expert.precompile, extract.precompile)
+    try:
+        done = [step() for step in steps]
+    except Exception as exc:  # noqa: BLE001 (any compiler failure: the NumPy paths give the same results)
+        jit.ENABLED = False
+        print(f"numba cannot compile here ({type(exc).__name__}): the NumPy paths run (slower)", file=sys.stderr)
+        done = [False]
+    return all(done) and lloyd.precompile()
 
 
 def precompile_with_notice(prog: str, after_s: float = 1.0, stream: TextIO | None = None) -> bool:

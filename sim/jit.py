@@ -1,8 +1,9 @@
 """Optional compilation of hot loops with numba, shared by the kernels that use it.
 
-`jit` compiles a function on its first call (cached on disk after that) where numba runs, and
-leaves it a plain Python function otherwise; callers check `ENABLED` and take their NumPy path
-when it is False, since the loops are far too slow as Python.
+`compiled` compiles a function on its first call (cached on disk after that) where numba runs,
+and leaves it a plain Python function otherwise; callers check `sim.jit.ENABLED` at call time
+(one switch for every kernel) and take their NumPy path when it is False, since the loops are
+far too slow as Python. `controllers.precompile` turns it off where numba cannot compile.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ ENABLED = numba is not None and os.environ.get(NO_NUMBA_ENV, "") in ("", "0")
 F = TypeVar("F", bound=Callable)
 
 
-def jit(fn: F) -> F:
+def compiled(fn: F) -> F:
     """`fn` compiled (nopython, no GIL, cached, NumPy's float semantics) where `ENABLED`, else `fn`."""
     if not ENABLED:
         return fn

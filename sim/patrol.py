@@ -46,7 +46,7 @@ from controllers.drive import DriveCommand, DriveConfig, brake, track, track_vel
 from controllers.expert import DisconnectedPlanWarning
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
 from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands,
-                                nominal_velocity, slide_velocity)
+                                nominal_velocity, slide_velocity, slides_on)
 from controllers.precompile import precompile_with_notice
 from controllers.traffic import crossing_scale, headway_scale
 from controllers.transition import in_step_velocity
@@ -753,14 +753,20 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     if cfg.motion.enabled and cfg.motion.guard:
         team = np.concatenate([np.arange(n), relays])
 
-        def slide(climb: bool | None) -> DriveCommand:  # made only when the guard's first candidates fail
-            u = slide_velocity(xy[team], n, yaw[relays], v[relays], f.u, channel, cfg.motion, cfg.drive, cfg.ctrl_dt,
-                               climb)
+        @functools.cache
+        def slide_u(climb: bool) -> np.ndarray:  # made only when the guard's first candidates fail
+            return slide_velocity(xy[team], n, yaw[relays], v[relays], f.u, channel, cfg.motion, cfg.drive,
+                                  cfg.ctrl_dt, climb)
+
+        def slide(climb: bool) -> DriveCommand:  # the level slide, or the climbing one where it only turns
+            u = slide_u(climb)
+            if not climb and not slides_on(u, yaw[relays]):
+                u = slide_u(True)
             return track_velocity(yaw[relays], v[relays], u, cfg.drive, cfg.ctrl_dt)
 
         go, rel, scale = guard_commands(xy[team], yaw[team], v[:n], v[relays], go, rel, scale, f.task_effect, lag,
                                         channel, motion, cfg.drive, cfg.ctrl_dt,
-                                        (functools.partial(slide, None), functools.partial(slide, True)))
+                                        (functools.partial(slide, False), functools.partial(slide, True)))
     wheel[:n] = go.wheel
     if len(relays):
         wheel[relays] = rel.wheel

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import erf, erfinv
 
-from sim import radio_kernels
+from sim import jit, radio_kernels
 
 CONNECTED_TOL = 5e-4
 """λ2 above this counts as connected (the paper's evaluation threshold)."""
@@ -191,7 +191,7 @@ def fiedler(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.ndarray]:
 def algebraic_connectivity(xy: np.ndarray, channel: ChannelModel) -> float:
     """λ2, the second smallest eigenvalue of the team's Laplacian (0 if disconnected)."""
     xy = check_positions(xy, min_agents=2)
-    if radio_kernels.ENABLED:  # one compiled call: the motion layer and the planner ask this many times a step
+    if jit.ENABLED:  # one compiled call: the motion layer and the planner ask this many times a step
         check_channel(channel)
         return float(radio_kernels.stretched_lambda2(xy, channel.kernel_constants(), np.zeros(len(xy)), 0.0))
     return float(np.linalg.eigvalsh(laplacian(adjacency(xy, channel)))[1])
@@ -253,7 +253,7 @@ def lambda2_gradient_unchecked(xy: np.ndarray, channel: ChannelModel) -> tuple[f
     expert and of the planner's refinement, called tens of times per solve (compiled:
     `sim.radio_kernels.lambda2_gradient`; `lambda2_gradient_numpy` is the reference).
     """
-    if radio_kernels.ENABLED:
+    if jit.ENABLED:
         lam, grad = radio_kernels.lambda2_gradient(np.ascontiguousarray(xy, dtype=float), channel.kernel_constants())
         return float(lam), grad
     return lambda2_gradient_numpy(xy, channel)

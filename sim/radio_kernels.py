@@ -6,7 +6,7 @@ call on dispatching a dozen small-array operations, not on the eigensolve. These
 same arithmetic (Eqs. 1-3, then one LAPACK `eigh` / `eigvalsh`) in one compiled call; the
 callers in `sim.radio` and `controllers.motion` keep their NumPy code as the reference that
 tests hold these to (tests/test_radio_kernels.py), and as the path that runs without numba or
-with RELAYNET_NO_NUMBA=1 (`sim.jit`).
+with RELAYNET_NO_NUMBA=1 (`sim.jit.ENABLED`).
 
 Every kernel takes the channel as `ChannelModel.kernel_constants()`:
 (C, n / 2, d_t, slope at d_t, d_c, cutoff rate).
@@ -18,13 +18,12 @@ import math
 
 import numpy as np
 
-from sim.jit import ENABLED, NO_NUMBA_ENV
-from sim.jit import jit as _jit
+from sim import jit
 
 _TWO_OVER_SQRT_PI = 2.0 / math.sqrt(math.pi)
 
 
-@_jit
+@jit.compiled
 def _rate(e: float, c: float, half_n: float, dt: float, slope: float, cutoff: float) -> float:
     """Eq. 3 at one distance `e` m (`ChannelModel.rate`)."""
     if e <= dt:
@@ -32,7 +31,7 @@ def _rate(e: float, c: float, half_n: float, dt: float, slope: float, cutoff: fl
     return max(cutoff + slope * (e - dt), 0.0)
 
 
-@_jit
+@jit.compiled
 def _rate_slope(e: float, c: float, half_n: float, dt: float, slope: float, dc: float, cutoff: float
                 ) -> tuple[float, float]:
     """(rate, d rate / d distance) at one distance `e` m (`ChannelModel.rate_and_slope`)."""
@@ -43,7 +42,7 @@ def _rate_slope(e: float, c: float, half_n: float, dt: float, slope: float, dc: 
     return max(cutoff + slope * (e - dt), 0.0), (slope if e < dc else 0.0)
 
 
-@_jit
+@jit.compiled
 def _laplacian(a: np.ndarray) -> np.ndarray:
     """L = diag(A 1) - A of a symmetric adjacency `(N, N)`."""
     lap = -a
@@ -52,7 +51,7 @@ def _laplacian(a: np.ndarray) -> np.ndarray:
     return lap
 
 
-@_jit
+@jit.compiled
 def _rates_slopes_dists(xy: np.ndarray, k: tuple, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(A, R'(d + margin), d) `(N, N)` each for a team `(N, 2)`; zero diagonals."""
     c, half_n, dt, slope, dc, cutoff = k
@@ -71,7 +70,7 @@ def _rates_slopes_dists(xy: np.ndarray, k: tuple, margin: float) -> tuple[np.nda
     return a, s, d
 
 
-@_jit
+@jit.compiled
 def _gradient(xy: np.ndarray, coef: np.ndarray) -> np.ndarray:
     """Σ_j coef_ij (x_i - x_j) `(N, 2)` for a symmetric `coef` `(N, N)`."""
     n = xy.shape[0]
@@ -83,7 +82,7 @@ def _gradient(xy: np.ndarray, coef: np.ndarray) -> np.ndarray:
     return g
 
 
-@_jit
+@jit.compiled
 def lambda2_gradient(xy: np.ndarray, k: tuple) -> tuple[float, np.ndarray]:
     """λ2 and ∂λ2/∂x `(N, 2)` of a team `(N, 2)`, N >= 2 (`sim.radio.lambda2_gradient_unchecked`)."""
     n = xy.shape[0]
@@ -98,7 +97,7 @@ def lambda2_gradient(xy: np.ndarray, k: tuple) -> tuple[float, np.ndarray]:
     return w[1], _gradient(xy, coef)
 
 
-@_jit
+@jit.compiled
 def smooth_lambda2(xy: np.ndarray, k: tuple, beta: float, margin: float) -> tuple[float, float, np.ndarray]:
     """(h, λ2, ∇h `(N, 2)`) of a team `(N, 2)`, N >= 2, every distance `margin` m longer
     (`controllers.motion.smooth_lambda2`: h = λ2 - log Σ_{j>=2} exp(-β (λ_j - λ2)) / β)."""
@@ -129,7 +128,7 @@ def smooth_lambda2(xy: np.ndarray, k: tuple, beta: float, margin: float) -> tupl
     return lam2 - math.log(total) / beta, lam2, _gradient(xy, coef)
 
 
-@_jit
+@jit.compiled
 def stretched_lambda2(xy: np.ndarray, k: tuple, stretch: np.ndarray, margin: float) -> float:
     """λ2 of a team `(N, 2)`, N >= 2, with each pair's distance d_ij + stretch_i + stretch_j +
     margin (`stretch` `(N,)` m; zeros: the team as it is, `margin` longer)."""
@@ -144,7 +143,7 @@ def stretched_lambda2(xy: np.ndarray, k: tuple, stretch: np.ndarray, margin: flo
     return np.linalg.eigvalsh(_laplacian(a))[1]
 
 
-@_jit
+@jit.compiled
 def min_lambda2(teams: np.ndarray, k: tuple, margin: float) -> float:
     """Least λ2 over a batch of teams `(S, N, 2)`, N >= 2, every distance `margin` m longer."""
     zero = np.zeros(teams.shape[1])
@@ -157,7 +156,7 @@ def min_lambda2(teams: np.ndarray, k: tuple, margin: float) -> float:
 def precompile() -> bool:
     """Compile the kernels now (or load them from numba's cache): True, or False where NumPy runs.
     `make setup` calls it, so that a patrol's first control step does not wait for the compiler."""
-    if not ENABLED:
+    if not jit.ENABLED:
         return False
     k = (1.0, 1.26, 10.0, -0.01, 30.0, 0.23)
     xy = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]])
@@ -168,5 +167,5 @@ def precompile() -> bool:
     return True
 
 
-__all__ = ["ENABLED", "NO_NUMBA_ENV", "lambda2_gradient", "smooth_lambda2", "stretched_lambda2", "min_lambda2",
+__all__ = ["lambda2_gradient", "smooth_lambda2", "stretched_lambda2", "min_lambda2",
            "precompile"]

@@ -290,10 +290,10 @@ def test_at_the_guards_floor_a_cut_relay_facing_across_its_gradient_turns_to_cli
     """One relay bridges two task robots from 6 m off their line, facing along it, and wants to
     leave north, away from it; the team sits at the guard's floor. The level slide can only turn
     it north (forward, it would lower λ2, and its gradient lies across its heading): it moves no
-    relay forward, so the automatic choice climbs instead, turning the relay toward the line, and
-    the climbing velocity's first-order rise of the guard's λ2 meets the barrier."""
+    relay forward, so the guard tries the climbing one in its place, which turns the relay toward
+    the line, and the climbing velocity's first-order rise of the guard's λ2 meets the barrier."""
     from controllers.drive import DriveConfig, track_velocity
-    from controllers.motion import SLIDE_AIM, SLIDE_BETA, slide_velocity
+    from controllers.motion import SLIDE_AIM, SLIDE_BETA, slide_velocity, slides_on
 
     cfg, drive, dt, floor = MotionConfig(), DriveConfig(), 0.1, 2 * CONNECTED_TOL
     lo, hi = 10.0, 2 * CH0.cutoff_distance
@@ -308,8 +308,8 @@ def test_at_the_guards_floor_a_cut_relay_facing_across_its_gradient_turns_to_cli
     yaw, v = np.array([0.0]), np.array([0.0])  # facing east, at rest
     level = slide_velocity(xy, 2, yaw, v, u, CH0, cfg, drive, dt, climb=False)
     assert abs(level[0, 0]) < 1e-9 and track_velocity(yaw, v, level, drive, dt).omega[0] > 0  # turns north, no more
-    auto = slide_velocity(xy, 2, yaw, v, u, CH0, cfg, drive, dt, climb=None)
-    np.testing.assert_allclose(auto, slide_velocity(xy, 2, yaw, v, u, CH0, cfg, drive, dt, climb=True))
+    assert not slides_on(level, yaw)  # so the guard tries the climbing slide in its place
+    auto = slide_velocity(xy, 2, yaw, v, u, CH0, cfg, drive, dt, climb=True)
     assert auto[0, 1] < 0.0  # toward the line
     g, _, grad = smooth_lambda2(xy, CH0, SLIDE_BETA, cfg.guard_margin_m)
     assert grad[2] @ auto[0] >= cfg.alpha * (SLIDE_AIM * floor - g) - 1e-12  # the planar velocity climbs

@@ -16,11 +16,11 @@ from controllers.convae import extract
 from controllers.drive import DriveConfig, track, track_velocity
 from controllers.motion import (MotionConfig, _project_numpy, project_halfspace_balls, smooth_lambda2,
                                 smooth_lambda2_numpy, stopping_lambda2)
-from sim import radio_kernels
+from sim import jit, radio_kernels
 from sim.radio import (ChannelModel, adjacency, algebraic_connectivity, batch_algebraic_connectivity, laplacian,
                        lambda2_gradient_numpy, lambda2_gradient_unchecked)
 
-pytestmark = pytest.mark.skipif(not radio_kernels.ENABLED, reason="numba is off (RELAYNET_NO_NUMBA) or missing")
+pytestmark = pytest.mark.skipif(not jit.ENABLED, reason="numba is off (RELAYNET_NO_NUMBA) or missing")
 
 
 def _teams(seed: int, count: int = 40) -> list[tuple[np.ndarray, ChannelModel]]:
@@ -99,7 +99,7 @@ def test_guard_bound_and_braking_paths_match_numpy(monkeypatch: pytest.MonkeyPat
         paths = xy[None] + rng.normal(0, 3, (9, *xy.shape))
         assert radio_kernels.min_lambda2(paths, ch.kernel_constants(), 1.5) == pytest.approx(
             batch_algebraic_connectivity(paths, ch, 1.5).min(), abs=1e-12)
-    monkeypatch.setattr(radio_kernels, "ENABLED", False)
+    monkeypatch.setattr(jit, "ENABLED", False)
     for xy, yaw, v, ch, fast in cases:
         assert fast == pytest.approx(stopping_lambda2(xy, yaw, v, ch, cfg), abs=1e-12)
 
@@ -123,8 +123,7 @@ def test_quasi_newton_takes_the_same_steps_compiled_and_in_numpy(monkeypatch: py
     assert len(problems) >= 10
     short, long = expert.ExpertConfig(max_iters=10), expert.ExpertConfig(max_iters=120)
     fast = [(expert._quasi_newton(t, s, c, short, []), expert._quasi_newton(t, s, c, long, [])) for t, s, c in problems]
-    monkeypatch.setattr(expert, "ENABLED", False)
-    monkeypatch.setattr(radio_kernels, "ENABLED", False)
+    monkeypatch.setattr(jit, "ENABLED", False)
     for (task, seed, ch), ((z10, its10), (z, _)) in zip(problems, fast):
         z10_ref, its10_ref = expert._quasi_newton(task, seed, ch, short, [])
         assert its10 == its10_ref
@@ -170,7 +169,7 @@ def test_pruning_keeps_the_same_relays_compiled_and_in_numpy(monkeypatch: pytest
         relays = np.vstack([seed, rng.uniform(task.min(0), task.max(0), (int(rng.integers(0, 6)), 2))])  # some spare
         order = rng.permutation(len(relays)) if rng.random() < 0.5 else None
         cases.append((task, relays, ch, order, extract.prune_mask(task, relays, ch, order)))
-    monkeypatch.setattr(extract, "ENABLED", False)
+    monkeypatch.setattr(jit, "ENABLED", False)
     pruned = 0
     for task, relays, ch, order, keep in cases:
         np.testing.assert_array_equal(keep, extract.prune_mask(task, relays, ch, order))
@@ -193,7 +192,7 @@ def test_drive_laws_match_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
         vel = rng.normal(0, 3, (r, 2)) * (rng.random((r, 1)) < 0.8)
         cases.append((xy, yaw, v, goal, ref, off, vel, track(xy, yaw, v, goal, cfg, 0.1, ref, off),
                       track_velocity(yaw, v, vel, cfg, 0.1)))
-    monkeypatch.setattr(drive, "ENABLED", False)
+    monkeypatch.setattr(jit, "ENABLED", False)
     for xy, yaw, v, goal, ref, off, vel, fast, fast_vel in cases:
         for a, b in ((fast, track(xy, yaw, v, goal, cfg, 0.1, ref, off)), (fast_vel, track_velocity(yaw, v, vel, cfg, 0.1))):
             for x, y in ((a.v, b.v), (a.omega, b.omega), (a.wheel, b.wheel)):
@@ -225,3 +224,18 @@ def test_a_long_first_compile_says_what_the_wait_is_for(monkeypatch: pytest.Monk
     assert pc.precompile_with_notice("sim.patrol", after_s=0.2, stream=quiet)
     time.sleep(0.3)
     assert quiet.getvalue() == ""  # cached: nothing to say
+
+
+def test_a_numba_that_cannot_compile_switches_every_kernel_off(monkeypatch: pytest.MonkeyPatch) -> None:
+    from controllers import precompile as pc
+
+    def broken() -> bool:
+        raise RuntimeError("no LLVM here")
+
+    monkeypatch.setattr(jit, "ENABLED", True)  # restored after the test
+    monkeypatch.setattr(pc.motion, "precompile", broken)
+    assert not pc.precompile()
+    assert not jit.ENABLED
+    xy = np.array([[0.0, 0.0], [10.0, 0.0], [5.0, 4.0]])
+    lam, grad = lambda2_gradient_unchecked(xy, ChannelModel())  # the NumPy path now
+    assert lam == pytest.approx(lambda2_gradient_numpy(xy, ChannelModel())[0])

@@ -41,7 +41,7 @@ from scipy.sparse.csgraph import connected_components
 
 from controllers.convae.images import pixel_to_world
 from controllers.convae.lloyd import first_min_row, lloyd_steps
-from sim.jit import ENABLED, jit
+from sim import jit
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, connected, laplacian, pairwise_distances
 
 
@@ -210,7 +210,7 @@ def prune_mask(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel,
     a = adjacency(np.vstack([task_xy, relay_xy]), channel)  # (N + M, N + M), once: subsets index into it
     n = len(task_xy)
     order = np.arange(len(relay_xy))[::-1] if order is None else np.asarray(order, dtype=np.int64)
-    if ENABLED:  # the same greedy pass compiled: NumPy's overhead on each small subset is most of its time
+    if jit.ENABLED:  # the same greedy pass compiled: NumPy's overhead on each small subset is most of its time
         return _prune_loops(np.ascontiguousarray(a), n, np.ascontiguousarray(order, dtype=np.int64), CONNECTED_TOL)
     for k in order:
         keep[k] = False
@@ -220,7 +220,7 @@ def prune_mask(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel,
     return keep
 
 
-@jit
+@jit.compiled
 def _prune_loops(a: np.ndarray, n: int, order: np.ndarray, tol: float) -> np.ndarray:
     """`prune_mask`'s greedy pass on the team's adjacency `a` `(N + M, N + M)` (N task agents first)."""
     m = a.shape[0] - n
@@ -427,6 +427,6 @@ def extract_relays(img: np.ndarray, task_xy: np.ndarray, channel: ChannelModel =
 
 def precompile() -> bool:
     """Compile the pruning loop now (or load it from numba's cache): True, or False where NumPy runs it."""
-    if ENABLED:
+    if jit.ENABLED:
         prune_mask(np.array([[0.0, 0.0], [30.0, 0.0]]), np.array([[15.0, 0.0], [15.0, 1.0]]), ChannelModel())
-    return ENABLED
+    return jit.ENABLED

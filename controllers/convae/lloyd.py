@@ -10,13 +10,11 @@ give the same bits (tests/test_convae_pipeline.py holds them to it).
 from __future__ import annotations
 
 import functools
-import os
 from typing import Callable
 
 import numpy as np
 
-# set to 1 to run the NumPy implementation (no compilation, slower; docs/DESIGN.md has the figures)
-NO_NUMBA_ENV = "RELAYNET_NO_NUMBA"
+from sim import jit
 
 
 def first_min_row(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -126,8 +124,8 @@ _SIGNATURE = "f8[:, ::1](f8[:, ::1], f8[::1], f8[:, ::1], b1[::1], i8, f8)"
 
 @functools.cache
 def _compiled() -> Callable | None:
-    """The compiled loops, or None without numba (or with RELAYNET_NO_NUMBA=1)."""
-    if os.environ.get(NO_NUMBA_ENV, "") not in ("", "0"):
+    """The compiled loops, or None without numba (or with RELAYNET_NO_NUMBA=1: `sim.jit.ENABLED`)."""
+    if not jit.ENABLED:
         return None
     try:
         import numba
@@ -163,4 +161,4 @@ def lloyd_steps(rc_t: np.ndarray, w: np.ndarray, centres: np.ndarray, fixed: np.
                 int(iters), float(tol_px))
 
 
-__all__ = ["lloyd_steps", "lloyd_numpy", "first_min_row", "precompile", "NO_NUMBA_ENV"]
+__all__ = ["lloyd_steps", "lloyd_numpy", "first_min_row", "precompile"]
