@@ -54,8 +54,8 @@ from controllers.limits import check_robot_count
 from controllers.motion import MotionConfig
 from controllers.planner import PRECISIONS
 from sim.radio import check_power
-from sim.workers import (RayUnavailable, ignore_further_interrupts, quiet_worker, ray_map, sigterm_as_interrupt,
-                         stop_workers)
+from sim.workers import (RayUnavailable, ignore_further_interrupts, interrupt_in, quiet_worker, ray_map,
+                         sigterm_as_interrupt, stop_workers)
 from sim.version import add_version_flag
 
 DEFAULT_SCENARIOS = Path(__file__).resolve().parent / "scenarios" / "battery.toml"
@@ -434,7 +434,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BatteryError as exc:
         print(f"sim.battery: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as exc:
+    except (KeyboardInterrupt, SystemError) as exc:
+        stop = interrupt_in(exc)
+        if stop is None:
+            raise
+        exc = stop
         ignore_further_interrupts()
         kept = len(list((a.out / "rows").glob("*.json")))
         print(f"sim.battery: interrupted by {str(exc) or 'SIGINT'}; {kept} finished scenarios are kept in {a.out}/rows/ "

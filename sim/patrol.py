@@ -57,7 +57,7 @@ from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connecti
 from sim.world.routes import PATROL_SPEED, RouteProgress, RouteSet, due_positions, off_street, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, ROBOT_XML, SceneConfig, World, build_world
 from sim.version import VERSION, add_version_flag
-from sim.workers import sigterm_as_interrupt
+from sim.workers import interrupt_in, sigterm_as_interrupt
 
 
 MAX_EVENT_LINES = 12
@@ -611,10 +611,14 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
 
 
 class _OneInterrupt:
-    """While a patrol records, the first SIGINT / SIGTERM raises KeyboardInterrupt("SIGINT" /
-    "SIGTERM") and later ones are ignored, as is any once the loop is over (`finishing`): a
-    second Ctrl-C must not cut the recordings short. The handlers before it come back on exit.
+    """While a patrol records, the first SIGINT / SIGTERM is noted and `check` raises
+    KeyboardInterrupt("SIGINT" / "SIGTERM") at the loop's next control step; later ones are
+    ignored, as is any once the loop is over (`finishing`): a second Ctrl-C must not cut the
+    recordings short. The handlers before it come back on exit.
 
+    Why noted, not raised in the handler: a handler's exception lands wherever Python runs next,
+    and inside a compiled kernel's call back into Python numba turns it into a SystemError,
+    which no `except KeyboardInterrupt` catches (the recordings were then cut short).
     Main thread only (nowhere else can set handlers); a signal that was ignored stays ignored.
     """
 
@@ -622,6 +626,7 @@ class _OneInterrupt:
 
     def __init__(self) -> None:
         self.old: dict[int, object] = {}
+        self.fired = ""  # "SIGINT" / "SIGTERM" once one arrived
 
     def __enter__(self) -> "_OneInterrupt":
         if threading.current_thread() is threading.main_thread():
@@ -632,7 +637,12 @@ class _OneInterrupt:
 
     def _first(self, signum: int, frame: object) -> None:
         self.finishing()
-        raise KeyboardInterrupt("SIGTERM" if signum == signal.SIGTERM else "SIGINT")
+        self.fired = "SIGTERM" if signum == signal.SIGTERM else "SIGINT"
+
+    def check(self) -> None:
+        """KeyboardInterrupt("SIGINT" / "SIGTERM") if one of them arrived."""
+        if self.fired:
+            raise KeyboardInterrupt(self.fired)
 
     def finishing(self) -> None:
         """From now on, until `__exit__` restores the handlers before, the signals are ignored.
@@ -682,6 +692,7 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
         interrupted = ""
         try:
             for k in range(n_ctrl + 1):
+                signals.check()
                 t = k * cfg.ctrl_dt
                 while failures and failures[0][0] <= k:
                     loop.fail(t, failures.pop(0)[1], rec)
@@ -1109,9 +1120,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"sim.patrol: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as exc:  # before the loop began: nothing was recorded
-        print(f"sim.patrol: interrupted by {exc or 'SIGINT'} before the patrol started", file=sys.stderr)
-        return 143 if str(exc) == "SIGTERM" else 130
+    except (KeyboardInterrupt, SystemError) as exc:  # before the loop began: nothing was recorded
+        stop = interrupt_in(exc)
+        if stop is None:
+            raise
+        print(f"sim.patrol: interrupted by {stop or 'SIGINT'} before the patrol started", file=sys.stderr)
+        return 143 if str(stop) == "SIGTERM" else 130
     except OSError as exc:  # a recording could not be written (a full disk, a folder removed)
         print(f"sim.patrol: error: {_one_line(exc)}", file=sys.stderr)
         return 1

@@ -73,6 +73,17 @@ def sigterm_as_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt("SIGTERM")
 
 
+def interrupt_in(exc: BaseException | None) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt `exc` is or was caused by, else None. Why: where Ctrl-C (or
+    `sigterm_as_interrupt`) lands while a numba kernel calls back into Python, numba raises a
+    SystemError from it, which an `except KeyboardInterrupt` would let through as a traceback."""
+    while exc is not None:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def ignore_further_interrupts() -> None:
     """A command that is winding down after Ctrl-C ignores SIGINT and SIGTERM from here on (main
     thread only): a second Ctrl-C must not turn a clean stop into a traceback."""

@@ -561,3 +561,18 @@ def test_live_viewing_streams_the_run_as_well_as_writing_the_file(tmp_path: Path
     assert readback.verify_rrd(tmp_path / "r.rrd")
     assert "world/robots/task" in " ".join(readback.rrd_entity_paths(tmp_path / "live.rrd"))
     one_line_error(run(*SHORT, "--out", str(tmp_path), "--name", "q", "--live", "http://x"), 2, "--live")
+
+
+def test_an_interrupt_numba_wrapped_in_a_system_error_still_counts_as_one() -> None:
+    """Ctrl-C landing while a compiled kernel calls back into Python arrives as a SystemError
+    caused by the KeyboardInterrupt: the commands unwrap it (`sim.workers.interrupt_in`)."""
+    from sim.workers import interrupt_in
+
+    try:
+        try:
+            raise KeyboardInterrupt("SIGTERM")
+        except KeyboardInterrupt as ki:
+            raise SystemError("CPUDispatcher(...) returned a result with an exception set") from ki
+    except SystemError as exc:
+        assert str(interrupt_in(exc)) == "SIGTERM"
+    assert interrupt_in(SystemError("other")) is None and interrupt_in(ValueError()) is None
