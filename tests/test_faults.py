@@ -576,3 +576,31 @@ def test_an_interrupt_numba_wrapped_in_a_system_error_still_counts_as_one() -> N
     except SystemError as exc:
         assert str(interrupt_in(exc)) == "SIGTERM"
     assert interrupt_in(SystemError("other")) is None and interrupt_in(ValueError()) is None
+
+
+def _wrapped_interrupt(*_args: object, **_kwargs: object) -> None:
+    """What numba raises where Ctrl-C lands inside a compiled kernel's call back into Python."""
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt as ki:
+        raise SystemError("CPUDispatcher(...) returned a result with an exception set") from ki
+
+
+@pytest.mark.parametrize("module, target, argv", [
+    ("controllers.training.dataset", "generate", ["generate", "--out", "{tmp}/d", "--samples", "2"]),
+    ("controllers.training.train", "train", ["--data", "{tmp}/d", "--run", "{tmp}/r"]),
+    ("controllers.evaluation.cli", "run", ["line", "--quick", "--out", "{tmp}/e"]),
+    ("controllers.evaluation.study", "run_study", ["run", "--results", "{tmp}/s"]),
+])
+def test_every_long_command_stops_cleanly_on_an_interrupt_numba_wrapped(
+        module: str, target: str, argv: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """The data set, training, evaluation and study commands exit 130 with their one line on
+    what is kept, not a traceback, when the interrupt comes wrapped in a SystemError."""
+    import importlib
+
+    mod = importlib.import_module(module)
+    monkeypatch.setattr(mod, target, _wrapped_interrupt)
+    monkeypatch.setattr(signal, "signal", lambda *_a: None)  # leave pytest's own handlers alone
+    assert mod.main([a.format(tmp=tmp_path) for a in argv]) == 130
+    assert "interrupted" in capsys.readouterr().err

@@ -18,7 +18,7 @@ from controllers.evaluation.snapshots import run_snapshots
 from controllers.evaluation.teams import run_generalization, run_testset
 from controllers.evaluation.timing import run_timing
 from sim.version import add_version_flag
-from sim.workers import ignore_further_interrupts
+from sim.workers import ignore_further_interrupts, interrupt_in
 
 RUNNERS = {
     "line": lambda cfg, model: run_snapshots("line", cfg, model),
@@ -104,7 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     except EvalError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemError) as exc:
+        if interrupt_in(exc) is None:
+            raise
         ignore_further_interrupts()
         print("\ninterrupted: cached per-case results and finished data set shards are kept; "
               "rerun the same command to continue", file=sys.stderr)

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.version import add_version_flag
+from sim.workers import interrupt_in
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -431,7 +432,9 @@ def main(argv: list[str] | None = None) -> int:
     except StudyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemError) as exc:
+        if interrupt_in(exc) is None:
+            raise
         print("\ninterrupted: finished variants are kept, the running ones resume from their checkpoints",
               file=sys.stderr)
         return 130

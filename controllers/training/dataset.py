@@ -34,7 +34,7 @@ import numpy as np
 from controllers.convae.images import usable_half_extent
 from controllers.expert import FAST_METHOD, mst_seed, optimize
 from sim.radio import ChannelModel
-from sim.workers import RayUnavailable, ignore_further_interrupts, quiet_worker, ray_map, stop_workers
+from sim.workers import RayUnavailable, ignore_further_interrupts, interrupt_in, quiet_worker, ray_map, stop_workers
 from sim.version import add_version_flag
 
 FORMAT_VERSION = 1
@@ -391,7 +391,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemError) as exc:
+        if interrupt_in(exc) is None:
+            raise
         ignore_further_interrupts()
         print("\ninterrupted: finished shards are kept; rerun the same command to resume", file=sys.stderr)
         return 130

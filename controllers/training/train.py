@@ -39,7 +39,7 @@ from controllers.training.dataset import TeamDataset, load_many
 from controllers.convae.images import render, size_for_extent, usable_half_extent
 from controllers.convae.model import ConvAE, ConvAEConfig, cpu_has_bf16, load_model, save_model
 from sim.version import add_version_flag
-from sim.workers import ignore_further_interrupts, sigterm_as_interrupt, signals_ignored
+from sim.workers import ignore_further_interrupts, interrupt_in, sigterm_as_interrupt, signals_ignored
 
 # the 8 symmetries of the square as 2x2 matrices acting on row vectors (x, y)
 DIHEDRAL = np.array([[[c * a, -s * b], [s * a, c * b]] for a, b in ((1, 1), (1, -1))
@@ -575,7 +575,9 @@ def train(data: Path | Sequence[Path], run: Path, cfg: TrainConfig, resume: bool
                 t_ckpt = now
             if max_minutes is not None and now - clock.t_start > max_minutes * 60:
                 break
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemError) as exc:
+        if interrupt_in(exc) is None:
+            raise
         if is_main:  # keep every finished step: the run resumes exactly here (a second Ctrl-C waits for it)
             with signals_ignored():
                 checkpoint(run / "last.pt", state, clock)
@@ -679,7 +681,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemError) as exc:
+        if interrupt_in(exc) is None:
+            raise
         ignore_further_interrupts()
         print(f"\ninterrupted: the last checkpoint in {args.run} is kept; rerun with --resume", file=sys.stderr)
         return 130
