@@ -464,6 +464,25 @@ def test_mcap_frame_tree_places_every_robot(recorded: dict) -> None:
         np.testing.assert_allclose(2 * np.arctan2(q[:, 0], q[:, 1]), np.angle(np.exp(1j * yaw)), atol=1e-9)
 
 
+@pytest.mark.parametrize("n_task, n_relay, t", [(5, 5, 12.3), (3, 16, 0.0), (12, 0, 179.95), (1, 1, 1.0e5)])
+def test_mcap_frame_tree_bytes_parse_as_the_message_built_field_by_field(n_task: int, n_relay: int, t: float) -> None:
+    """The `/tf` encoder that writes bytes directly gives the message protobuf builds, timestamps
+    whose varints change length (t = 0 has no nanoseconds at all) included."""
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+
+    from sim.recorders.mcap_recorder import _TransformsEncoder, robot_transforms
+
+    rng = np.random.default_rng(n_task + n_relay)
+    f = PoseFrame(t=t, task_xy=rng.normal(size=(n_task, 2)) * 100, task_yaw=rng.normal(size=n_task),
+                  relay_xy=rng.normal(size=(n_relay, 2)) * 100, relay_yaw=rng.normal(size=n_relay),
+                  relay_active=np.ones(n_relay, dtype=bool))
+    xy = np.concatenate([f.task_xy, f.relay_xy])  # (R, 2)
+    quat = pal.yaw_quat_xyzw(np.concatenate([f.task_yaw, f.relay_yaw]))  # (R, 4)
+    fast = FrameTransforms.FromString(_TransformsEncoder(n_task, n_relay).encode(t, xy, quat))
+    assert fast == FrameTransforms.FromString(robot_transforms(f))
+    assert len(fast.transforms) == n_task + n_relay
+
+
 def test_mcap_planner_grid_sits_on_the_map(recorded: dict) -> None:
     """The planner images as a foxglove.Grid in the `planner` frame: every task robot lies on a
     bright `input` cell, far corners are dark, and `output` shows the targets."""

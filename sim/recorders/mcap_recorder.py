@@ -42,6 +42,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.Grid_pb2 import Grid
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
@@ -52,7 +53,7 @@ from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from google.protobuf import timestamp_pb2  # noqa: F401  (registers google/protobuf/timestamp.proto)
+from google.protobuf.timestamp_pb2 import Timestamp  # also registers google/protobuf/timestamp.proto
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
@@ -257,9 +258,75 @@ class _RobotsTemplate:
         return self.buf.tobytes()
 
 
+def _varint(n: int) -> bytes:
+    """Protobuf base-128 varint of a non-negative int."""
+    out = bytearray()
+    while True:
+        out.append((n & 0x7F) | (0x80 if n > 0x7F else 0))
+        n >>= 7
+        if not n:
+            return bytes(out)
+
+
+def _string_field(number: int, text: str) -> bytes:
+    raw = text.encode()
+    return _varint((number << 3) | 2) + _varint(len(raw)) + raw
+
+
+# One FrameTransform's translation (field 4: Vector3 x, y, z) and rotation (field 5: Quaternion x,
+# y, z, w), every double written explicitly: 2 + 27 + 2 + 36 bytes.
+_POSE_DTYPE = np.dtype([("t_key", "u1"), ("t_len", "u1")]
+                       + sum(([(f"tk{i}", "u1"), (f"tv{i}", "<f8")] for i in range(3)), [])
+                       + [("r_key", "u1"), ("r_len", "u1")]
+                       + sum(([(f"rk{i}", "u1"), (f"rv{i}", "<f8")] for i in range(4)), []))
+assert [f.number for f in FrameTransform.DESCRIPTOR.fields] == [1, 2, 3, 4, 5]  # what the packing assumes
+
+
+class _TransformsEncoder:
+    """The robots' foxglove.FrameTransforms assembled from bytes.
+
+    Why: protobuf has no batch setters, and filling ~10 fields of each transform one by one was
+    most of a pose frame's `/tf` cost (docs/DESIGN.md "Performance notes"). Here the names' bytes
+    are made once, the poses are one vectorized write of (R, 7) doubles, and only the timestamp (a
+    varint of varying length) is serialized per frame. Parses to the same message as
+    `robot_transforms` (explicit 0.0 doubles are valid protobuf)."""
+
+    def __init__(self, n_task: int, n_relay: int) -> None:
+        self.sizes, self.n = (n_task, n_relay), n_task + n_relay
+        names = [f"task_{i}" for i in range(n_task)] + [f"relay_{j}" for j in range(n_relay)]
+        self.names = [_string_field(2, FRAME) + _string_field(3, c) for c in names]
+        rec = np.zeros(self.n, dtype=_POSE_DTYPE)  # (R,)
+        rec["t_key"], rec["t_len"] = (4 << 3) | 2, 27
+        rec["r_key"], rec["r_len"] = (5 << 3) | 2, 36
+        for i in range(3):
+            rec[f"tk{i}"] = ((i + 1) << 3) | 1
+        for i in range(4):
+            rec[f"rk{i}"] = ((i + 1) << 3) | 1
+        self.rec = rec
+
+    def encode(self, t: float, xy: np.ndarray, quat: np.ndarray) -> bytes:
+        """Serialized FrameTransforms at time t (s) for positions `xy` `(R, 2)`, `quat` `(R, 4)` xyzw."""
+        ts = Timestamp()
+        ts.FromNanoseconds(_ns(t))
+        raw = ts.SerializeToString()
+        head = b"\x0a" + _varint(len(raw)) + raw  # field 1, timestamp
+        rec = self.rec
+        rec["tv0"], rec["tv1"] = xy[:, 0], xy[:, 1]
+        for i in range(4):
+            rec[f"rv{i}"] = quat[:, i]
+        size = _POSE_DTYPE.itemsize
+        poses = rec.tobytes()
+        out = []
+        for k in range(self.n):
+            body = head + self.names[k] + poses[k * size:(k + 1) * size]
+            out += (b"\x0a", _varint(len(body)), body)  # FrameTransforms.transforms, field 1
+        return b"".join(out)
+
+
 def robot_transforms(f: PoseFrame) -> bytes:
     """foxglove.FrameTransforms, parent `world`, child `task_<i>` / `relay_<j>` for every robot: the
-    frame tree a 3D panel needs to follow one robot or draw in its frame."""
+    frame tree a 3D panel needs to follow one robot or draw in its frame (the reference
+    `_TransformsEncoder` is held to)."""
     msg = FrameTransforms()
     xy = np.vstack([f.task_xy, f.relay_xy])  # (R, 2)
     quat = pal.yaw_quat_xyzw(np.concatenate([f.task_yaw, f.relay_yaw]))  # (R, 4)
@@ -305,6 +372,7 @@ class McapRecorder(FileRecorder):
         self._tick = 0
         self._logged_events: set[str] = set()  # texts sent through log_event since the last plan
         self._robots: _RobotsTemplate | None = None
+        self._transforms: _TransformsEncoder | None = None
         self._marker = pal.marker_size(pal.scene_extent(buildings)[1])
         f32, u8 = PackedElementField.FLOAT32, PackedElementField.UINT8
         self._points_msg = PointCloud(frame_id=FRAME, point_stride=16)  # reused: only data and stamp change
@@ -384,7 +452,12 @@ class McapRecorder(FileRecorder):
             r = self._robots = _RobotsTemplate(n, m, self._marker, frame.relay_active)
         self._write(T_ROBOTS, frame.t, r.fill(frame))
         self._write(T_ROBOT_POINTS, frame.t, self._robot_points(frame))
-        self._write(T_TF, frame.t, robot_transforms(frame))
+        tf = self._transforms
+        if tf is None or tf.sizes != (n, m):
+            tf = self._transforms = _TransformsEncoder(n, m)
+        xy = np.concatenate([frame.task_xy, frame.relay_xy]).astype(np.float64)  # (R, 2)
+        self._write(T_TF, frame.t, tf.encode(frame.t, xy, pal.yaw_quat_xyzw(np.concatenate([frame.task_yaw,
+                                                                                             frame.relay_yaw]))))
         if np.isfinite(frame.lambda2):
             self._write(T_POSES, frame.t, json.dumps(team_poses(frame), separators=(",", ":")).encode())
             self._write(T_PLOT_LAMBDA2, frame.t, ros2_msgs.float64_multi_array([frame.lambda2]))
