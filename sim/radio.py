@@ -200,12 +200,14 @@ def algebraic_connectivity(xy: np.ndarray, channel: ChannelModel) -> float:
 def connected(xy: np.ndarray, channel: ChannelModel, tol: float = CONNECTED_TOL) -> bool:
     """True when λ2 exceeds the paper's connectivity tolerance (5e-4).
 
-    A team whose links shorter than d_c do not join it has λ2 = 0: that answer costs a few
-    boolean matrix products instead of the rates and an eigensolve (relay extraction asks
-    this of many candidate sets, most of them split).
+    Relay extraction asks this of many candidate sets, most of them split: compiled, it is one
+    λ2 call; on the NumPy path a team whose links shorter than d_c do not join it is answered
+    by a few boolean matrix products instead of the rates and an eigensolve (λ2 = 0).
     """
     xy = check_positions(xy, min_agents=2)
     check_channel(channel)
+    if jit.ENABLED:
+        return float(radio_kernels.stretched_lambda2(xy, channel.kernel_constants(), np.zeros(len(xy)), 0.0)) > tol
     _, dist = pairwise_distances(xy)
     if tol > 0.0 and not _joined(dist < channel.cutoff_distance):
         return False

@@ -165,10 +165,17 @@ def test_mst_edges_match_scipy_and_keep_coincident_points() -> None:
     assert mst_relays(xy, 29.0) == 3
 
 
-def test_split_teams_are_not_connected_whatever_the_shortcut():
-    """connected() answers split teams from the d < d_c links alone: the same answer as λ2 > 5e-4
-    on random teams, chains at the range's edge and one robot off by a hair."""
+@pytest.mark.parametrize("compiled", [True, False])
+def test_split_teams_are_not_connected_whatever_the_shortcut(compiled: bool, monkeypatch: pytest.MonkeyPatch):
+    """connected() (compiled: one λ2 call; NumPy: split teams from the d < d_c links alone) gives
+    the same answer as λ2 > 5e-4 on random teams, chains at the range's edge and one robot off by
+    a hair."""
+    from sim import jit
     from sim.radio import algebraic_connectivity, links_join
+
+    if compiled and not jit.ENABLED:
+        pytest.skip("numba is off")
+    monkeypatch.setattr(jit, "ENABLED", compiled)
 
     ch, rng = ChannelModel(0.0), np.random.default_rng(5)
     teams = [rng.uniform(0, 30 * np.sqrt(n), (n, 2)) for n in range(2, 30) for _ in range(30)]
