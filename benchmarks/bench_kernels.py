@@ -94,11 +94,11 @@ def kernel_rows(calls: int) -> list[str]:
 
 def _with_kernels_off(fn: Callable[[], float]) -> float:
     """`fn()` with every compiled path switched off (`sim.jit.ENABLED`: the NumPy references run)."""
-    jit.ENABLED = False
+    saved, jit.ENABLED = jit.ENABLED, False
     try:
         return fn()
     finally:
-        jit.ENABLED = True
+        jit.ENABLED = saved
 
 
 def patrol_once(tree: Path, numpy_paths: bool, duration: float, out: Path) -> dict:

@@ -82,6 +82,7 @@ def tally(mcap: Path, pair_m: float) -> Tally:
 
 
 def share(a: int, b: int) -> str:
+    """a / b to three places, or a dash where b is 0."""
     return f"{a / b:.3f}" if b else "–"
 
 

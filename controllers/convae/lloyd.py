@@ -154,7 +154,7 @@ def lloyd_steps(rc_t: np.ndarray, w: np.ndarray, centres: np.ndarray, fixed: np.
     if len(c) == 0 or w.size == 0 or iters <= 0:
         return c.copy()
     fixed = np.zeros(len(c), bool) if fixed is None else np.ascontiguousarray(fixed, bool)
-    fast = _compiled()
+    fast = _compiled() if jit.ENABLED else None  # the switch is read at call time, as everywhere
     if fast is None:
         return lloyd_numpy(rc_t, w, c, fixed, iters, tol_px)
     return fast(np.ascontiguousarray(rc_t, np.float64), np.ascontiguousarray(w, np.float64), c, fixed,

@@ -249,10 +249,9 @@ class _RobotsTemplate:
             and np.array_equal(np.asarray(f.relay_active, dtype=bool), self.active)
         )
 
-    def fill(self, f: PoseFrame) -> bytes:
-        """Serialized SceneUpdate for frame f: one vectorized write of all pose doubles."""
-        xy = np.concatenate([f.task_xy, f.relay_xy]).astype(np.float64)  # (R, 2)
-        q = pal.yaw_quat_xyzw(np.concatenate([f.task_yaw, f.relay_yaw]))  # (R, 4)
+    def fill(self, xy: np.ndarray, q: np.ndarray) -> bytes:
+        """Serialized SceneUpdate for robots at `xy` `(R, 2)` facing `q` `(R, 4)` (xyzw): one
+        vectorized write of all pose doubles."""
         slots = np.column_stack([xy, q[:, 2:], xy, q[:, 2:], xy])  # (R, 10)
         self.buf[self.index] = slots.astype("<f8").reshape(-1, 1).view(np.uint8)  # (R*10, 8)
         return self.buf.tobytes()
@@ -269,6 +268,7 @@ def _varint(n: int) -> bytes:
 
 
 def _string_field(number: int, text: str) -> bytes:
+    """Wire bytes of string field `number` holding `text`."""
     raw = text.encode()
     return _varint((number << 3) | 2) + _varint(len(raw)) + raw
 
@@ -450,14 +450,14 @@ class McapRecorder(FileRecorder):
         r = self._robots
         if r is None or not r.fits(frame):
             r = self._robots = _RobotsTemplate(n, m, self._marker, frame.relay_active)
-        self._write(T_ROBOTS, frame.t, r.fill(frame))
+        xy = np.concatenate([frame.task_xy, frame.relay_xy]).astype(np.float64)  # (R, 2)
+        q = pal.yaw_quat_xyzw(np.concatenate([frame.task_yaw, frame.relay_yaw]))  # (R, 4)
+        self._write(T_ROBOTS, frame.t, r.fill(xy, q))
         self._write(T_ROBOT_POINTS, frame.t, self._robot_points(frame))
         tf = self._transforms
         if tf is None or tf.sizes != (n, m):
             tf = self._transforms = _TransformsEncoder(n, m)
-        xy = np.concatenate([frame.task_xy, frame.relay_xy]).astype(np.float64)  # (R, 2)
-        self._write(T_TF, frame.t, tf.encode(frame.t, xy, pal.yaw_quat_xyzw(np.concatenate([frame.task_yaw,
-                                                                                             frame.relay_yaw]))))
+        self._write(T_TF, frame.t, tf.encode(frame.t, xy, q))
         if np.isfinite(frame.lambda2):
             self._write(T_POSES, frame.t, json.dumps(team_poses(frame), separators=(",", ":")).encode())
             self._write(T_PLOT_LAMBDA2, frame.t, ros2_msgs.float64_multi_array([frame.lambda2]))
