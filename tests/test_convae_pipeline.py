@@ -217,7 +217,9 @@ def test_lloyd_without_a_cache_folder_compiles_in_memory_or_falls_back(monkeypat
 
 def test_best_first_pruning_equals_a_one_subset_at_a_time_scan():
     """prune_best_first solves every "all but one" subset of a step in one stacked call: the same
-    choices as solving them one by one (first of equal λ2 kept)."""
+    choices as solving them one by one, up to relays on one spot (exactly tied subsets, which a
+    stacked and a single eigensolve may order differently in the last bit on some CPUs): the
+    same relay positions kept."""
     from controllers.convae.extract import _subset_lambda2
     from sim.radio import CONNECTED_TOL, adjacency
 
@@ -234,7 +236,10 @@ def test_best_first_pruning_equals_a_one_subset_at_a_time_scan():
                 if lam <= CONNECTED_TOL:
                     break
                 keep[k] = False
-        assert np.array_equal(prune_best_first(task, relays, CH), keep)
+        got = prune_best_first(task, relays, CH)
+        assert got.sum() == keep.sum()
+        key = lambda xy: xy[np.lexsort(xy.T[::-1])]  # noqa: E731 (rows sorted: the kept positions as a set)
+        np.testing.assert_allclose(key(relays[got]), key(relays[keep]), atol=1e-12)
 
 
 def test_best_first_pruning_keeps_the_relay_that_carries_the_network():
