@@ -215,16 +215,24 @@ def run_scenario(sc: Scenario, record_dir: str | None = None) -> Row:
     """Run one scenario's patrol (recordings to `record_dir`, else a scratch folder) and measure it.
 
     A scenario that raises becomes a row with `extra["error"]` (and 0 % connected), so one bad
-    scenario never costs the others' results."""
+    scenario never costs the others' results. Every row carries the scenario it measured
+    (`extra["scenario"]`), so that a resumed battery reruns a scenario whose table changed."""
     try:
-        return _measure(sc, record_dir)
+        row = _measure(sc, record_dir)
     except Exception as exc:  # noqa: BLE001 (reported in the row and the table)
-        return Row(name=sc.name, agents=sc.agents, power=sc.power, relays=sc.relays, seed=sc.seed,
+        row = Row(name=sc.name, agents=sc.agents, power=sc.power, relays=sc.relays, seed=sc.seed,
                    failures=" ".join(sc.failures), duration=sc.duration, connected_pct=0.0, feasible_steps=0,
                    infeasible_pct=float("nan"), break_steps=0, longest_break_s=float("nan"),
                    min_lambda2=float("nan"), relays_in_use=float("nan"), relay_km=float("nan"),
                    real_time_factor=float("nan"), robot_contacts=0,
                    extra={"error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"})
+    row.extra["scenario"] = scenario_key(sc)
+    return row
+
+
+def scenario_key(sc: Scenario) -> dict[str, Any]:
+    """`sc`'s fields as they read back from a row's JSON (tuples as lists)."""
+    return json.loads(json.dumps(asdict(sc)))
 
 
 def _measure(sc: Scenario, record_dir: str | None) -> Row:
@@ -336,7 +344,10 @@ def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
 def run_battery(scenarios: list[Scenario], out: Path, workers: int = 0, force: bool = False,
                 use_ray: bool = False, ray_address: str | None = None, record: bool = False,
                 progress: bool = True) -> list[Row]:
-    """Run the scenarios not yet in `<out>/rows/` (all with `force`), then write the tables."""
+    """Run the scenarios not yet in `<out>/rows/` (all with `force`), then write the tables.
+
+    A row counts as done only for the scenario it measured, and never when it holds an error: a
+    scenario edited in its file, or one that failed (e.g. on a bug since fixed), runs again."""
     from sim.recorders import writable_dir
 
     rows_dir = out / "rows"
@@ -354,8 +365,10 @@ def run_battery(scenarios: list[Scenario], out: Path, workers: int = 0, force: b
             row = Row(**json.loads(p.read_text()))
         except (ValueError, TypeError):
             continue  # a torn row is rerun
-        if row.name in wanted and not force:
+        if row.name in wanted and not force and "error" not in row.extra:
             done[row.name] = row
+    keys = {sc.name: scenario_key(sc) for sc in scenarios}
+    done = {name: row for name, row in done.items() if row.extra.get("scenario") == keys[name]}
     todo = [sc for sc in scenarios if sc.name not in done]
     workers = workers or (os.cpu_count() or 1)
     bar = _bar(len(scenarios), len(done), progress)

@@ -52,6 +52,30 @@ def test_a_short_battery_holds_and_writes_its_tables(tmp_path: Path, capsys: pyt
     assert (out / "rows" / "fig8.json").stat().st_mtime_ns == mtime
 
 
+def test_a_resumed_battery_reruns_edited_and_failed_scenarios(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A finished row is reused only for the scenario it measured and only if it holds no error."""
+    ran: list[tuple[str, float]] = []
+
+    def measure(sc, record_dir):  # noqa: ANN001, ANN202
+        ran.append((sc.name, sc.power))
+        if sc.name == "bad" and len(ran) <= 2:
+            raise RuntimeError("a bug, fixed before the rerun")
+        return battery.Row(name=sc.name, agents=sc.agents, power=sc.power, relays=sc.relays, seed=sc.seed,
+                           failures="", duration=sc.duration, connected_pct=100.0, feasible_steps=1,
+                           infeasible_pct=0.0, break_steps=0, longest_break_s=0.0, min_lambda2=0.1,
+                           relays_in_use=1.0, relay_km=0.0, real_time_factor=1.0, robot_contacts=0)
+
+    monkeypatch.setattr(battery, "_measure", measure)
+    spec, out = tmp_path / "s.toml", tmp_path / "out"
+    spec.write_text("[[scenario]]\nname = 'a'\npower = 21.0\n[[scenario]]\nname = 'bad'\n")
+    args = ["--scenarios", str(spec), "--out", str(out), "--workers", "1", "--no-progress"]
+    assert battery.main(args) == 1  # 'bad' raised: its row holds the error
+    assert battery.main(args) == 0 and ran[2:] == [("bad", 21.0)]  # only the failed one again
+    spec.write_text("[[scenario]]\nname = 'a'\npower = 18.0\n[[scenario]]\nname = 'bad'\n")
+    assert battery.main(args) == 0 and ran[3:] == [("a", 18.0)]  # the edited one again
+    assert battery.main(args) == 0 and len(ran) == 4  # nothing left to run
+
+
 @pytest.mark.parametrize("text, message", [
     ("[[scenario]]\nagents = 3\n", "needs a name"),
     ("[[scenario]]\nname = 'a'\nrelays = 2\nfailures = ['5@3']\n", "failure '5@3'"),
