@@ -4,9 +4,10 @@ The online wrapper of the paper's §V-D (Mox, Kumar & Ribeiro, RA-L 2022): every
 tick (0.5 s of simulated time, 2 Hz) the measured task positions go to the planner (ConvAE
 or expert), the planned relay positions are assigned to working relays (Hungarian,
 `controllers.assignment`) and become their waypoints. Every working relay is part of the
-network: the ones the plan leaves over are *spares* that shadow the plan's most critical
-relays and back its weakest links (`spare_posts`), so that a failure or a task robot pulling
-away is not a break.
+network. Where the working relays allow, the plan's targets give way to 1-robust ones, which
+survive the loss of any one relay (`controllers.robust`: the plan's critical targets twinned,
+or a robust chain), so that a failure is not a break; the relays left over are *spares* that
+shadow the plan's most critical relays and back its weakest links (`spare_posts`).
 
 What keeps the moving team connected between plans is the motion layer
 (`controllers.motion`), not this module: waypoints here are where relays should go, the
@@ -32,9 +33,10 @@ import numpy as np
 
 from controllers.assignment import AssignRule, assign_relays, check_assign_rule
 from controllers.expert import ExpertConfig, mst_seed, optimize
+from controllers.robust import ROBUST_FLOOR, TWIN_M, removal_lambda2, robust_targets, worst_loss_lambda2
 from controllers.transition import staging_goals, transition_certificate
-from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, adjacency, algebraic_connectivity,
-                       batch_algebraic_connectivity, check_positions, lambda2_of_adjacencies, mst_edges)
+from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, algebraic_connectivity,
+                       batch_algebraic_connectivity, check_positions, mst_edges)
 
 
 class PlanLike(Protocol):
@@ -71,6 +73,9 @@ class HighLevelConfig:
     # `sim.world.routes.off_street`); None: as planned.
     keep_clear: Callable[[np.ndarray], np.ndarray] | None = None
     plan_margin_db: float = 2.0  # dB; plan for a weaker radio while that leaves a spare relay
+    # While the working relays allow, targets that survive the loss of any one relay
+    # (`controllers.robust.robust_targets`: the plan, its critical targets twinned, or a robust chain)
+    robust: bool = True
     shadow_m: float = 4.0  # m from its buddy where a spare relay waits
     min_sep_m: float = 3.0  # m; spare posts at least this far from each other, the targets and the task robots
     # Where the task robots will be at time t, `(N, 2)` (the patrol: from their routes); with
@@ -116,25 +121,11 @@ class TickResult:
     spare_relay: np.ndarray  # (S,) relay index of each spare
     relays_needed: int  # planner's count before capping
     planner_ms: float
+    relays_planned: int = 0  # relays the plan itself uses: the targets, less those 1-robust targets add
     input_image: np.ndarray | None = None
     output_image: np.ndarray | None = None
     image_extent: tuple[float, float, float, float] | None = None  # (xmin, xmax, ymin, ymax) m the images cover
     events: list[str] = field(default_factory=list)
-
-
-def removal_lambda2(xy: np.ndarray, candidates: np.ndarray, channel: ChannelModel) -> np.ndarray:
-    """λ2 of the team `xy` `(P, 2)` with each of `candidates` `(C,)` removed in turn, `(C,)`.
-
-    One adjacency, C principal submatrices, one batched eigvalsh.
-    """
-    c = np.asarray(candidates, dtype=int)
-    if len(xy) < 3 or len(c) == 0:
-        return np.zeros(len(c))
-    a = adjacency(xy, channel)  # (P, P)
-    keep = np.ones((len(c), len(xy)), dtype=bool)
-    keep[np.arange(len(c)), c] = False
-    idx = np.nonzero(keep)[1].reshape(len(c), len(xy) - 1)  # (C, P-1)
-    return lambda2_of_adjacencies(a[idx[:, :, None], idx[:, None, :]])  # (C, P-1, P-1) submatrices
 
 
 def spare_posts(task_xy: np.ndarray, target_xy: np.ndarray, n_spare: int, channel: ChannelModel,
@@ -259,19 +250,38 @@ class InlineExecutor:
         """Nothing runs in the background."""
 
 
-def _timed_plan(planner: Planner, task_xy: np.ndarray, power_dbm: float, own_dbm: float, n_avail: int
-                ) -> tuple[PlanLike, float, bool]:
-    """(plan capped at `n_avail` relays, the planner's wall time in ms, whether it leaves a spare).
+@dataclass(frozen=True)
+class RobustPlan:
+    """A plan whose relays gave way to 1-robust targets; the planner's count and images as they were."""
+
+    relay_xy: np.ndarray  # (R, 2)
+    relays_needed: int
+    input_image: np.ndarray | None
+    output_image: np.ndarray | None
+    image_extent: tuple[float, float, float, float] | None
+
+
+def _timed_plan(planner: Planner, task_xy: np.ndarray, power_dbm: float, own_dbm: float, n_avail: int,
+                robust: ChannelModel | None = None, settle: Callable[[np.ndarray], np.ndarray] | None = None
+                ) -> tuple[PlanLike, float, bool, bool]:
+    """(plan capped at `n_avail` relays, the planner's wall time in ms, whether it leaves a spare,
+    whether its relays are 1-robust targets).
 
     Planned at `power_dbm` (with the margin); if that plan needs more relays than there are,
-    planned again at the robots' own power `own_dbm`, where fewer may do.
+    planned again at the robots' own power `own_dbm`, where fewer may do. With `robust` (the
+    robots' radio), the plan's relays give way to 1-robust targets wherever the working relays
+    make some once moved by `settle` (`controllers.robust.robust_targets`).
     """
     t0 = time.perf_counter()
     plan = planner.plan_detailed(task_xy, power_dbm=power_dbm, max_relays=n_avail)
     need = plan.relays_needed
     if need > n_avail and power_dbm != own_dbm:
         plan = planner.plan_detailed(task_xy, power_dbm=own_dbm, max_relays=n_avail)
-    return plan, 1e3 * (time.perf_counter() - t0), need < n_avail
+    robust_xy = (None if robust is None else
+                 robust_targets(task_xy, plan.relay_xy[:n_avail], n_avail, robust, settle=settle))
+    if robust_xy is not None:
+        plan = RobustPlan(robust_xy, plan.relays_needed, plan.input_image, plan.output_image, plan.image_extent)
+    return plan, 1e3 * (time.perf_counter() - t0), need < n_avail, robust_xy is not None
 
 
 class HighLevelController:
@@ -306,6 +316,9 @@ class HighLevelController:
         self._stalled_s = 0.0  # s the task robots have waited in a row, at planning ticks
         self._reinforcing = False  # the spares reinforce the measured team (latched with _transit_stuck)
         self._last_relay_xy: np.ndarray | None = None  # (M, 2) measured at the last tick
+        self.robust = False  # this tick's targets survive the loss of any one relay (HighLevelConfig.robust)
+        self.robust_ticks = 0  # planning ticks whose targets were 1-robust
+        self._prev_robust = False  # the previous targets were
 
     @property
     def available(self) -> np.ndarray:
@@ -348,8 +361,8 @@ class HighLevelController:
         """Start planning for the team at `t` in the background; the next tick uses it."""
         self._check_next, self._check_pending = self._check_pending, False
         self._next_for = self._plan_input(t, task_xy)
-        self._next = self._pool.submit(_timed_plan, self.planner, self._next_for,
-                                       self.planning_power_dbm, self.cfg.power_dbm, int(self.available.sum()))
+        self._next = self._pool.submit(_timed_plan, self.planner, self._next_for, self.planning_power_dbm,
+                                       self.cfg.power_dbm, int(self.available.sum()), *self._robust_args())
 
     def _planned(self, t: float, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float, np.ndarray]:
         """This tick's (plan, targets, ms, task positions `(N, 2)` it was made for): computed now, or
@@ -357,7 +370,8 @@ class HighLevelController:
         failed since)."""
         if self._pool is None:
             return self._plan(t, task_xy)
-        plan, ms, spare = self._next.result()
+        plan, ms, spare, self.robust = self._next.result()
+        self.robust &= len(plan.relay_xy) <= int(self.available.sum())  # a relay failed since: capped, not robust
         if self._check_next:
             self._check_margin(spare)
         planned_for = self._next_for
@@ -372,10 +386,20 @@ class HighLevelController:
         n_avail = int(self.available.sum())
         check, self._check_pending = self._check_pending, False
         planned_for = self._plan_input(t, task_xy) if forecast else np.array(task_xy, dtype=float)
-        plan, ms, spare = _timed_plan(self.planner, planned_for, self.planning_power_dbm, self.cfg.power_dbm, n_avail)
+        plan, ms, spare, self.robust = _timed_plan(self.planner, planned_for, self.planning_power_dbm,
+                                                   self.cfg.power_dbm, n_avail, *self._robust_args())
         if check:
             self._check_margin(spare)
         return plan, self._targets(plan, n_avail, planned_for), ms, planned_for
+
+    def _robust_args(self) -> tuple[ChannelModel | None, Callable[[np.ndarray], np.ndarray]]:
+        """`_timed_plan`'s (radio for robust targets, None while they are off; how they settle)."""
+        return (self._channel if self.cfg.robust else None), self._settle
+
+    def _settle(self, xy: np.ndarray) -> np.ndarray:
+        """Robust targets `(R, 2)` moved clear and kept a twin pair's width apart (a pair pressed
+        together by the lanes would stand in one spot, and the relays' clearance would push them)."""
+        return separate(self._clear(xy), np.zeros((0, 2)), TWIN_M, project=self._clear)
 
     def _clear(self, xy: np.ndarray) -> np.ndarray:
         """Points `(K, 2)` clipped into the target box and moved clear (`keep_clear`)."""
@@ -442,6 +466,8 @@ class HighLevelController:
         self.goal_xy[target_relay] = targets
         self.goal_xy[spare_relay] = posts
         self._prev = (np.array(targets, dtype=float).reshape(-1, 2), np.array(target_relay))
+        self._prev_robust = self.robust
+        self.robust_ticks += int(self.robust)
         events, self._events = self._events, []
         needed = int(plan.relays_needed)
         short = max(0, needed - int(self.available.sum()))
@@ -449,8 +475,10 @@ class HighLevelController:
             events.append(f"planner needs {needed} relays, {int(self.available.sum())} available"
                           if short else f"plan fits the {int(self.available.sum())} available relays again")
             self._short = short
+        planned = min(needed, int(self.available.sum())) if self.robust else len(targets)
         return TickResult(target_xy=targets, target_relay=target_relay, relay_active=self.available.copy(),
                           spare_xy=posts, spare_relay=spare_relay, relays_needed=needed, planner_ms=ms,
+                          relays_planned=planned,
                           input_image=plan.input_image, output_image=plan.output_image,
                           image_extent=plan.image_extent, events=events)
 
@@ -476,9 +504,10 @@ class HighLevelController:
         task_xy = check_positions(task_xy, "task_xy")
         plan, targets, ms, planned_for = self._planned(t, task_xy)
         relay_xy = check_positions(relay_xy, "relay_xy")
-        kept = self._keep_previous(planned_for, targets)
+        kept = self._keep_previous(planned_for, targets, self.robust)
         if kept is not None:
             targets, target_relay = kept
+            self.robust = self._prev_robust
         else:
             rule = self.cfg.stalled_assignment if stalled else "distance"
             target_relay = assign_relays(relay_xy, self.available, targets, rule)
@@ -572,6 +601,7 @@ class HighLevelController:
         goal, target_relay, _ = staged
         self.goal_xy[w] = goal[w]
         self._prev = (goal[target_relay].copy(), target_relay.copy())
+        self.robust = self._prev_robust = False
         self.staging = True
         rest = np.flatnonzero(w & ~np.isin(np.arange(self.n_relay), target_relay))
         first = [] if self.staged_ticks else ["waypoints not certified connected: staging (counted in staged_ticks)"]
@@ -601,9 +631,12 @@ class HighLevelController:
         self._carry_next = (for_xy, prev_xy, self._pool.submit(self._carry, prev_xy, for_xy,
                                                                self.planning_power_dbm))
 
-    def _keep_previous(self, task_xy: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def _keep_previous(self, task_xy: np.ndarray, targets: np.ndarray, robust: bool = False
+                       ) -> tuple[np.ndarray, np.ndarray] | None:
         """The previous (targets, target_relay), carried along to the team `task_xy` `(N, 2)` by a short
-        λ2 ascent, if they are still nearly as good as the new plan, else None.
+        λ2 ascent, if they are still nearly as good as the new plan, else None. Against 1-robust new
+        targets (`robust`) both are judged by the λ2 they keep without their worst relay, so that
+        only previous targets that are as robust are kept.
 
         Why carried: consecutive plans of a moving team can differ by hundreds of metres (the
         ConvAE's posts jump between equally good configurations), and relays that chase them
@@ -621,8 +654,13 @@ class HighLevelController:
             prev_xy = pending[2].result()  # carried in the planning thread while the physics ran
         else:
             prev_xy = self._carry(prev_xy, task_xy, self.planning_power_dbm)
-        lam_old = algebraic_connectivity(np.vstack([task_xy, prev_xy]), self._channel)
-        lam_new = algebraic_connectivity(np.vstack([task_xy, targets]), self._channel)
-        if lam_old > CONNECTED_TOL and lam_old >= self.cfg.keep_ratio * lam_new:
+        if robust:
+            lam_old = worst_loss_lambda2(task_xy, prev_xy, self._channel)
+            lam_new = worst_loss_lambda2(task_xy, targets, self._channel)
+        else:
+            lam_old = algebraic_connectivity(np.vstack([task_xy, prev_xy]), self._channel)
+            lam_new = algebraic_connectivity(np.vstack([task_xy, targets]), self._channel)
+        floor = ROBUST_FLOOR if robust else CONNECTED_TOL
+        if lam_old > floor and lam_old >= self.cfg.keep_ratio * lam_new:
             return prev_xy, prev_relay
         return None

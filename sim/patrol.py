@@ -88,6 +88,8 @@ class PatrolConfig:
     # spares reinforce the measured team's weakest links once the task robots have waited this long
     # in a row while a relay the team cannot lose is stuck on its way (HighLevelConfig.reinforce)
     reinforce: bool = HighLevelConfig.reinforce
+    # while the working relays allow, targets that survive the loss of any one relay (HighLevelConfig.robust)
+    robust: bool = HighLevelConfig.robust
     reinforce_after_s: float = HighLevelConfig.reinforce_after_s
     motion: MotionConfig = MotionConfig()  # the connectivity filter between plan and wheels
     weights: Path | None = None  # ConvAE weights; None: by precision (patrol_weights)
@@ -191,6 +193,9 @@ class PatrolResult:
     max_task_lag: float = 0.0  # s, the most any task robot ran behind its timetable (it yields to its relays)
     staged_ticks: int = 0  # planning ticks whose waypoints were a certified staging configuration
     reinforced_ticks: int = 0  # planning ticks whose spares reinforced the weakest links of the team as it stood
+    robust_ticks: int = 0  # planning ticks whose targets survive the loss of any one relay (1-robust plans)
+    # (T,) relays the plan itself used at each tick, without the relays 1-robust targets add (empty: relays_in_use)
+    relays_planned: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     final_task_lag: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) s behind at the end
     interrupted: str = ""  # "SIGINT" / "SIGTERM" when a signal ended the run early (the files are complete)
 
@@ -265,7 +270,7 @@ class FailureBreak:
     relay: int
     t: float  # s, when it failed
     break_s: float  # s from the failure until the team was connected again (0: it never broke)
-    spare_left: bool  # as many relays worked after the failure as the plan before it used
+    spare_left: bool  # as many relays worked after the failure as the plan before it used (`relays_planned`)
     recovered: bool  # connected again before the run ended
 
 
@@ -278,7 +283,9 @@ def failure_break(res: PatrolResult, relay: int, t: float) -> FailureBreak:
     times, lam = res.ctrl_times[after], res.ctrl_lambda2[after]  # (C',)
     broken = lam <= CONNECTED_TOL
     before = np.flatnonzero(res.times < t)
-    in_use = int(res.relays_in_use[before[-1]]) if len(before) else 0  # the plan's relays before the failure
+    # the plan's own relays before the failure: the relays robust targets add are spares put to use
+    planned = res.relays_planned if len(res.relays_planned) == len(res.times) else res.relays_in_use
+    in_use = int(planned[before[-1]]) if len(before) else 0
     working = res.config.n_relay - sum(1 for _, tf in res.config.failures if tf <= t)  # after it
     spare = working >= in_use
     start = np.flatnonzero(broken & (times <= t + FAILURE_WINDOW_S))
@@ -374,6 +381,7 @@ class _PatrolLoop:
         self.lam: list[float] = []
         self.in_use: list[int] = []
         self.needed: list[int] = []
+        self.planned: list[int] = []
         self.available: list[int] = []
         self.task_rec: list[np.ndarray] = []  # (N, 2) per record tick
         self.relay_rec: list[np.ndarray] = []  # (M, 2) per record tick
@@ -431,6 +439,7 @@ class _PatrolLoop:
         self.lam.append(lam)
         self.in_use.append(len(result.target_xy))
         self.needed.append(result.relays_needed)
+        self.planned.append(result.relays_planned)
         self.available.append(int(self.hl.available.sum()))
         frame = PlanFrame(
             t=t, tick=len(self.ticks) - 1, power_dbm=self.cfg.power_dbm, task_xy=task_xy, relay_xy=relay_xy,
@@ -503,7 +512,8 @@ class _PatrolLoop:
         n, m = self.cfg.n_task, self.cfg.n_relay
         # A signal can land between two appends of one step: keep only the steps every series has.
         c = min(len(self.ctrl_t), len(self.ctrl_lam), len(self.ctrl_ok))
-        p = min(len(self.ticks), len(self.lam), len(self.in_use), len(self.needed), len(self.available))
+        p = min(len(self.ticks), len(self.lam), len(self.in_use), len(self.needed), len(self.planned),
+                len(self.available))
         r = min(len(self.task_rec), len(self.relay_rec))
         return PatrolResult(
             config=self.cfg, times=np.array(self.ticks[:p]), lambda2=np.array(self.lam[:p]),
@@ -516,7 +526,8 @@ class _PatrolLoop:
             timing=self.timing, wall=wall, paths=paths, events=self.events, warnings=self.world.warnings(),
             min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1],
             max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag(),
-            staged_ticks=self.hl.staged_ticks, reinforced_ticks=self.hl.reinforced_ticks)
+            staged_ticks=self.hl.staged_ticks, reinforced_ticks=self.hl.reinforced_ticks,
+            robust_ticks=self.hl.robust_ticks, relays_planned=np.array(self.planned[:p], dtype=int))
 
 
 def run_metadata(cfg: PatrolConfig) -> dict[str, str]:
@@ -603,7 +614,7 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
                                              plan_margin_db=cfg.plan_margin_db,
                                              keep_clear=off_street, plan_lead_s=cfg.plan_lead_s,
                                              task_forecast=progress.forecast, reinforce=cfg.reinforce,
-                                             reinforce_after_s=cfg.reinforce_after_s))
+                                             reinforce_after_s=cfg.reinforce_after_s, robust=cfg.robust))
     try:
         return _run(cfg, world, hl, progress, t_setup)
     finally:
@@ -891,6 +902,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="once the task robots have waited S seconds in a row while a relay the team cannot lose is "
                         "stuck on its way, spares leave their posts for the team's weakest links until it is "
                         f"through (default {PatrolConfig.reinforce_after_s:g})")
+    p.add_argument("--no-robust", action="store_true",
+                   help="plan only what the planner asks for, spares at shadow posts and weak links, even where "
+                        "the working relays could make every relay's loss harmless (for comparison)")
     p.add_argument("--no-reinforce", action="store_true",
                    help="spares always wait at their posts beside the plan's critical relays (for comparison)")
     p.add_argument("--no-filter", action="store_true",
@@ -974,7 +988,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
                         planner=a.planner, raw=a.raw, refine_iters=a.refine_iters,
                         refine_ascent=a.refine_ascent, pipelined=a.pipelined, plan_thread=a.plan_thread,
                         plan_margin_db=a.plan_margin,
-                        plan_lead_s=a.plan_lead, reinforce=not a.no_reinforce, reinforce_after_s=a.reinforce_after,
+                        plan_lead_s=a.plan_lead, reinforce=not a.no_reinforce, robust=not a.no_robust, reinforce_after_s=a.reinforce_after,
                         motion=MotionConfig(enabled=not a.no_filter, task_yield=a.max_wait > 0,
                                                                      max_lag_s=a.max_wait,
                                                                      forgive_rate=a.forgive_rate,
@@ -1029,6 +1043,8 @@ def summary(res: PatrolResult) -> str:
         f"through a certified configuration at {res.staged_ticks} planning ticks"
         + (f"; spares reinforced the team's weakest links at {res.reinforced_ticks} planning ticks"
            if res.reinforced_ticks else ""),
+        f"targets survived the loss of any one relay (1-robust) at {res.robust_ticks} of {len(res.lambda2)} "
+        f"planning ticks" + ("" if cfg.robust else " (--no-robust)"),
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
         f"of {cfg.n_relay}; planner wanted more than were available at "
         f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()})",
@@ -1077,7 +1093,7 @@ def summary_record(res: PatrolResult) -> dict:
             ("plan_lead_s", cfg.plan_lead_s),
             ("max_wait_s", cfg.motion.max_lag_s if math.isfinite(cfg.motion.max_lag_s) else None),  # None: no limit
             ("forgive_rate", cfg.motion.forgive_rate), ("filter", cfg.motion.enabled),
-            ("reinforce_after_s", cfg.reinforce_after_s if cfg.reinforce else None),
+            ("reinforce_after_s", cfg.reinforce_after_s if cfg.reinforce else None), ("robust", cfg.robust),
             ("precision", cfg.precision), ("runtime", cfg.runtime), ("name", cfg.run_name()))},
         "simulated_s": res.sim_time, "interrupted": res.interrupted or None,
         "control_steps": int(len(res.ctrl_times)), "feasible_steps": int(res.counted.sum()),
@@ -1090,7 +1106,7 @@ def summary_record(res: PatrolResult) -> dict:
                            "mean": float(res.relays_in_use.mean())} if len(res.relays_in_use)
                           else {"min": 0, "max": 0, "mean": 0.0}),
         "relay_km": res.relay_distance / 1e3, "staged_ticks": int(res.staged_ticks),
-        "reinforced_ticks": int(res.reinforced_ticks),
+        "reinforced_ticks": int(res.reinforced_ticks), "robust_ticks": int(res.robust_ticks),
         "task_delay_s": {"max": res.max_task_lag, "end": float(np.max(res.final_task_lag, initial=0.0))},
         "real_time_factor": res.real_time_factor, "wall_s": res.wall,
         "timing_s": {k: getattr(res.timing, k) for k in ("physics", "control", "planning", "recording", "setup")},

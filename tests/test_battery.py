@@ -98,6 +98,7 @@ def test_a_resumed_battery_reruns_edited_and_failed_scenarios(tmp_path: Path, mo
     ("[[scenario]]\nname = 'a'\nmax_wait = nan\n", "max_wait must be 0 s or more"),
     ("[[scenario]]\nname = 'a'\nreinforce_after = -1\n", "reinforce_after must be within"),
     ("[[scenario]]\nname = 'a'\nreinforce = 1\n", "reinforce must be true or false"),
+    ("[[scenario]]\nname = 'a'\nrobust = 'yes'\n", "robust must be true or false"),
 ])
 def test_bad_scenario_files_get_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
                                          message: str) -> None:
@@ -159,6 +160,9 @@ def test_the_failure_scenarios_are_routes_of_their_own_and_each_has_a_failure() 
     assert len(fails) >= 10 and {s.seed for s in fails}.isdisjoint({s.seed for s in others})
     assert all(1 <= len(s.failures) <= 2 for s in fails)
     assert all(0 < float(f.split("@")[1]) < s.duration for s in fails for f in s.failures)
+    tune = battery.load_scenarios(battery.DEFAULT_SCENARIOS.with_name("failures-tuning.toml"))
+    assert len(tune) >= 10 and {s.seed for s in tune}.isdisjoint({s.seed for s in others + fails})
+    assert all(1 <= len(s.failures) <= 2 for s in tune)
 
 
 @pytest.mark.parametrize("workers", [1, 2])
@@ -208,6 +212,7 @@ def test_a_scenario_left_at_its_defaults_is_the_patrol_at_its_defaults() -> None
     assert (sc.plan_margin, sc.max_wait, sc.forgive_rate, sc.filter) == (cfg.plan_margin_db, cfg.motion.max_lag_s,
                                                                          cfg.motion.forgive_rate, cfg.motion.enabled)
     assert (sc.reinforce, sc.reinforce_after, sc.precision) == (cfg.reinforce, cfg.reinforce_after_s, cfg.precision)
+    assert sc.robust == cfg.robust
 
 
 def test_reinforce_settings_reach_the_patrol(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -220,9 +225,9 @@ def test_reinforce_settings_reach_the_patrol(monkeypatch: pytest.MonkeyPatch) ->
         raise RuntimeError("captured")
 
     monkeypatch.setattr(sim.patrol, "run_patrol", capture)
-    row = battery.run_scenario(battery.Scenario(name="a", reinforce=False, reinforce_after=3.0))
+    row = battery.run_scenario(battery.Scenario(name="a", reinforce=False, reinforce_after=3.0, robust=False))
     assert "captured" in row.extra["error"]
-    assert seen[0].reinforce is False and seen[0].reinforce_after_s == 3.0
+    assert seen[0].reinforce is False and seen[0].reinforce_after_s == 3.0 and seen[0].robust is False
 
 
 def test_max_wait_inf_in_a_scenario_file_waits_without_limit(tmp_path: Path) -> None:

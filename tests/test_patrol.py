@@ -204,7 +204,7 @@ def _one_relay_bridge(reinforce: bool, after_s: float) -> tuple:
     tasks = np.array([[0.0, 0.0], [390.0, 0.0]])
     plans = [np.array([[195.0, 0.0]]), np.array([[195.0, 40.0]])]
     cfg = HighLevelConfig(power_dbm=21.0, keep_ratio=0.0, certify_floor=0.0, plan_margin_db=0.0, reinforce=reinforce,
-                          reinforce_after_s=after_s)
+                          reinforce_after_s=after_s, robust=False)
     hl = HighLevelController(_Scripted(plans), 2, cfg)
     first, start = hl.start(tasks)
     start[int(first.spare_relay[0])] = [-20.0, 60.0]
@@ -315,7 +315,7 @@ def test_a_relay_the_plan_drops_stays_in_the_network_as_a_spare() -> None:
     tasks = np.array([[-150.0, 0.0], [150.0, 0.0], [0.0, 190.0]])  # both plans connect it
     a = np.array([[0.0, 0.0], [100.0, 0.0]])
     b = np.array([[0.0, 0.0], [0.0, 165.0]])  # the second post moves to reach the third task robot
-    hl = HighLevelController(_Scripted([a, b, b]), 3, HighLevelConfig(power_dbm=21.0))
+    hl = HighLevelController(_Scripted([a, b, b]), 3, HighLevelConfig(power_dbm=21.0, robust=False))
     _, start = hl.start(tasks)
     res = hl.tick(0.5, tasks, start)
     assert res.relay_active.all() and len(res.spare_relay) == 1
@@ -437,7 +437,7 @@ def test_targets_and_released_relays_are_kept_clear() -> None:
     tasks = np.array([[-50.0, 0.0], [150.0, 0.0]])
     plans = [np.array([[0.0, 0.0], [100.0, 0.0]]), np.array([[0.0, 0.0]])]
     park = np.array([[0.0, 40.0], [5.0, 40.0]])
-    cfg = HighLevelConfig(power_dbm=35.0, keep_ratio=0.0, keep_clear=lambda xy: xy + [0.0, 30.0])
+    cfg = HighLevelConfig(power_dbm=35.0, keep_ratio=0.0, keep_clear=lambda xy: xy + [0.0, 30.0], robust=False)
     hl = HighLevelController(_Scripted(plans), 2, cfg)
     first, start = hl.start(tasks)
     np.testing.assert_allclose(first.target_xy, plans[0] + [0.0, 30.0])  # targets are moved clear too
@@ -471,7 +471,8 @@ def test_pipelined_ticks_act_on_the_plan_from_the_tick_before(thread: bool) -> N
 def test_targets_are_clipped_into_the_drivable_box() -> None:
     """A planned post inside a building block is moved to the nearest point of the free district."""
     plan = np.array([[0.0, 0.0], [100.0, -100.0], [260.0, -300.0]])
-    hl = HighLevelController(_Scripted([plan]), 3, HighLevelConfig(power_dbm=21.0, target_box=DRIVABLE_BOX))
+    hl = HighLevelController(_Scripted([plan]), 3, HighLevelConfig(power_dbm=21.0, target_box=DRIVABLE_BOX,
+                                                                   robust=False))
     res, start = hl.start(np.array([[0.0, 0.0], [200.0, -200.0]]))  # connected once clipped
     np.testing.assert_allclose(res.target_xy, [[0.0, 0.0], [100.0, -100.0], [DRIVABLE_BOX[1], DRIVABLE_BOX[2]]])
     np.testing.assert_allclose(start, res.target_xy)
@@ -814,6 +815,21 @@ def test_the_break_after_a_failure_that_left_no_spare_is_reported_not_counted() 
     assert spare.feasible_connected_share == pytest.approx(165 / 200)
     lam[180:] = 0.0  # a later break, not the failure's, counts either way
     assert not _result(lam, ((3, 10.0),), in_use=5, n_relay=5).always_connected
+
+
+def test_relays_that_robust_targets_add_are_spares_when_a_failure_is_judged() -> None:
+    """Twins of 1-robust targets stand in for a failed relay: a failure while the targets use every
+    working relay but the plan itself fewer left a spare, and its break counts."""
+    from sim.patrol import failure_break
+
+    lam = np.full(200, 0.05)
+    lam[101:136] = 0.0
+    res = _result(lam, ((3, 10.0),), in_use=5, n_relay=5)
+    assert not failure_break(res, 3, 10.0).spare_left  # the targets used every working relay
+    res = replace(res, relays_planned=np.full(len(res.times), 3))  # the plan itself 3 of them
+    fb = failure_break(res, 3, 10.0)
+    assert fb.spare_left and fb.break_s == pytest.approx(3.6)
+    assert not res.excused.any() and not res.always_connected
 
 
 def test_a_connected_team_is_never_called_infeasible(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -69,7 +69,7 @@ def test_held_up_task_robots_make_the_relays_stage_instead_of_chasing_an_unreach
     floor = HighLevelConfig().certify_floor
     for stalled in (False, True):
         hl = HighLevelController(_Scripted([star, vee]), 4,
-                                 HighLevelConfig(power_dbm=0.0, keep_ratio=0.0, plan_margin_db=0.0))
+                                 HighLevelConfig(power_dbm=0.0, keep_ratio=0.0, plan_margin_db=0.0, robust=False))
         _, start = hl.start(tasks)
         np.testing.assert_allclose(start, star)
         res = hl.tick(0.5, tasks, start, stalled=stalled)
