@@ -118,6 +118,7 @@ class Row:
     # % of control steps in breaks after failures that left no spare (`PatrolResult.excused`), not counted
     excused_pct: float = 0.0
     connected_with_excused_pct: float = 100.0  # % of feasible control steps connected, excused ones included
+    robust_pct: float = 0.0  # % of planning ticks whose targets survived the loss of any one relay (1-robust)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -267,6 +268,7 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
         relays_in_use=float(np.mean(res.relays_in_use)), relay_km=res.relay_distance / 1e3,
         real_time_factor=res.real_time_factor, robot_contacts=int(res.robot_contacts),
         max_task_lag_s=res.max_task_lag, final_task_lag_s=float(np.max(res.final_task_lag, initial=0.0)),
+        robust_pct=100.0 * res.robust_ticks / max(len(res.times), 1),
         failure_breaks=" ".join(f"{fb.relay}@{fb.t:g}:{fb.break_s:.1f}s{'*' if fb.spare_left else ''}"
                                 for fb in res.failure_breaks),
     )

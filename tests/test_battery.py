@@ -44,6 +44,7 @@ def test_a_short_battery_holds_and_writes_its_tables(tmp_path: Path, capsys: pyt
     rows = json.loads((out / "battery.json").read_text())
     assert [r["name"] for r in rows] == ["fig8", "loop-4task-15dBm", "loop-fail"]
     assert all(r["connected_pct"] == 100.0 and r["feasible_steps"] > 0 and r["real_time_factor"] > 0 for r in rows)
+    assert all(0.0 <= r["robust_pct"] <= 100.0 for r in rows)
     assert (out / "battery.csv").read_text().count("\n") == 4
     assert "3 of 3 scenarios connected" in (out / "battery.md").read_text()
     # resumable: a second run finds every row and runs nothing
