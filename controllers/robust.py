@@ -22,8 +22,9 @@ from typing import Callable
 
 import numpy as np
 
-from sim.radio import (CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, lambda2_of_adjacencies,
-                       mst_edges, relays_per_edge, split_edges)
+from controllers.limits import MAX_AGENTS
+from sim.radio import (CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_positions,
+                       lambda2_of_adjacencies, mst_edges, relays_per_edge, split_edges)
 
 ROBUST_FLOOR = 4 * CONNECTED_TOL  # λ2 the team keeps without any one relay for a plan to count as 1-robust
 TWIN_M = 5.4  # m between the two relays of a pair: just over the relays' 5 m clearance, which would push them apart
@@ -48,6 +49,7 @@ def removal_lambda2(xy: np.ndarray, candidates: np.ndarray, channel: ChannelMode
 def worst_loss_lambda2(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel) -> float:
     """The smallest λ2 of the team task `(N, 2)` + relays `(K, 2)` with one relay removed (λ2 of
     the whole team where there are no relays, 0 where it is disconnected as it is)."""
+    task_xy, relay_xy = check_positions(task_xy, "task_xy"), check_positions(relay_xy, "relay_xy")
     team = np.vstack([task_xy, relay_xy])
     if len(team) < 2:
         return 0.0
@@ -79,7 +81,7 @@ def twin_critical(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelMod
     """The targets `relay_xy` `(K, 2)` with every one whose loss leaves the planned team (task
     `(N, 2)` + targets) below `floor` replaced by a twin pair: `(K + C, 2)`, the untouched targets
     first, in their order. `removal` `(K,)`: that team's `removal_lambda2` where known."""
-    relay_xy = np.asarray(relay_xy, dtype=float).reshape(-1, 2)
+    task_xy, relay_xy = check_positions(task_xy, "task_xy"), check_positions(relay_xy, "relay_xy")
     if len(relay_xy) == 0:
         return relay_xy
     team = np.vstack([task_xy, relay_xy])
@@ -110,10 +112,15 @@ def robust_chain(task_xy: np.ndarray, channel: ChannelModel, twin_m: float = TWI
                  half_range: float = HALF_RANGE) -> np.ndarray:
     """Relays `(R, 2)` that connect the task team `(N, 2)` along its MST so that it survives the loss
     of any one: each edge split into twin pairs at hops of at most the comm range, or into hops
-    of at most `half_range` d_c, whichever takes fewer relays."""
-    task_xy = np.asarray(task_xy, dtype=float).reshape(-1, 2)
+    of at most `half_range` d_c, whichever takes fewer relays. ValueError where that team would be
+    over `controllers.limits.MAX_AGENTS` robots."""
+    task_xy = check_positions(task_xy, "task_xy")
     if len(task_xy) < 2:
         return np.zeros((0, 2))
+    size = robust_chain_size(task_xy, channel, half_range)
+    if len(task_xy) + size > MAX_AGENTS:
+        raise ValueError(f"a robust chain for {len(task_xy)} task agents needs {size} relays at "
+                         f"{channel.power_dbm:g} dBm, over the limit of {MAX_AGENTS} agents in all")
     i, j, single, half, paired = _chain_counts(task_xy, channel, half_range)
     chain = split_edges(task_xy, i[~paired], j[~paired], half[~paired])
     if not paired.any():
@@ -125,9 +132,10 @@ def robust_chain(task_xy: np.ndarray, channel: ChannelModel, twin_m: float = TWI
 
 def robust_chain_size(task_xy: np.ndarray, channel: ChannelModel, half_range: float = HALF_RANGE) -> int:
     """len(robust_chain(task_xy, channel)), without building it."""
+    task_xy = check_positions(task_xy, "task_xy")
     if len(task_xy) < 2:
         return 0
-    _, _, single, half, paired = _chain_counts(np.asarray(task_xy, dtype=float).reshape(-1, 2), channel, half_range)
+    _, _, single, half, paired = _chain_counts(task_xy, channel, half_range)
     return int(np.where(paired, 2 * single, half).sum())
 
 
@@ -139,8 +147,7 @@ def robust_targets(task_xy: np.ndarray, relay_xy: np.ndarray, n_avail: int, chan
     robust chain, whichever survives the loss of any relay best (at least `floor`) once moved
     where relays may stop (`settle`, e.g. off the lanes and apart); None where none does with the
     relays there are."""
-    task_xy = np.asarray(task_xy, dtype=float).reshape(-1, 2)
-    relay_xy = np.asarray(relay_xy, dtype=float).reshape(-1, 2)
+    task_xy, relay_xy = check_positions(task_xy, "task_xy"), check_positions(relay_xy, "relay_xy")
     team = np.vstack([task_xy, relay_xy])
     removal = (removal_lambda2(team, len(task_xy) + np.arange(len(relay_xy)), channel)
                if len(team) >= 3 and len(relay_xy) else None)

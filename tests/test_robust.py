@@ -89,6 +89,22 @@ def test_a_team_that_needs_no_relay_is_robust_as_it_is() -> None:
     assert robust_targets(np.array([[0.0, 0.0], [600.0, 0.0]]), np.zeros((0, 2)), 0, ch) is None  # too far
 
 
+@pytest.mark.parametrize("bad, message", [
+    (np.array([[0.0, np.nan], [50.0, 0.0]]), "NaN or inf"),
+    (np.zeros((3, 3)), "shape (N, 2)"),
+    (np.array([[0.0, 0.0], [1e9, 0.0]]), "over the limit of"),
+])
+def test_bad_teams_get_one_line_errors(bad: np.ndarray, message: str) -> None:
+    ch = ChannelModel(15.0)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        robust_chain(bad, ch)
+    if "limit" not in message:
+        for f in (lambda: survives_any_loss(bad, np.zeros((0, 2)), ch), lambda: robust_targets(bad, np.zeros((0, 2)), 3, ch),
+                  lambda: twin_critical(np.zeros((2, 2)), bad, ch)):
+            with pytest.raises(ValueError, match="task_xy|relay_xy"):
+                f()
+
+
 def test_removal_lambda2_is_lambda2_of_the_team_without_each() -> None:
     ch = ChannelModel(15.0)
     rng = np.random.default_rng(3)
