@@ -28,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controllers.high_level import removal_lambda2  # noqa: E402
+from controllers.robust import removal_lambda2  # noqa: E402
 from sim.radio import CONNECTED_TOL, ChannelModel  # noqa: E402
 from sim.recorders.mcap_recorder import T_STATE  # noqa: E402
 from sim.recorders.readback import read_mcap  # noqa: E402

@@ -3,7 +3,8 @@
 A relay failure breaks the team exactly when the failed relay is a cut vertex of the team as it
 stands. While the working relays outnumber what a plan needs, the patrol can spend the extra
 ones so that no relay is a cut vertex of the *plan* (`robust_targets`), and a failure is then
-not a break. Two constructions, whichever survives best with the relays there are:
+not a break once the relays are at their targets. Two constructions, whichever survives best
+with the relays there are:
 
 - *twins*: every target of the learned plan whose loss breaks the planned team gets a second
   relay beside it (the pair straddles the target, `twin_m` apart);
@@ -11,9 +12,9 @@ not a break. Two constructions, whichever survives best with the relays there ar
   usual hops or into hops of at most half the range (then each relay's two neighbours reach
   each other without it), whichever takes fewer relays on that edge.
 
-Task robots do not fail, so only relays are removed. Why constructions and not a plan for a
-weaker radio: the ConvAE at half the range asks for 2-3x the relays the paired chain needs
-(docs/DESIGN.md, "1-robust plans").
+Task robots do not fail, so only relays are removed. Why constructions and not the ConvAE
+planning for half the range: that plan asks for far more relays than the paired chain needs
+(docs/DESIGN.md, "1-robust targets").
 """
 
 from __future__ import annotations

@@ -22,8 +22,8 @@ import pytest
 
 from controllers.assignment import assign_relays, crossing_pairs, total_travel
 from controllers.motion import MotionConfig
-from controllers.high_level import (HighLevelConfig, HighLevelController, removal_lambda2, separate, spare_posts,
-                                    weak_link_posts)
+from controllers.high_level import HighLevelConfig, HighLevelController, separate, spare_posts, weak_link_posts
+from controllers.robust import removal_lambda2
 from sim import patrol
 from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity
 from sim.world.routes import (CORNER_RADIUS, CROSSING_CLEAR_M, GRID, KEEP_CLEAR_M, LANE, RING, default_routes,
