@@ -19,7 +19,8 @@ layer), `max_wait`, `forgive_rate` and `reinforce_after` (as `--max-wait`, `--fo
 
 Scenarios run in parallel in local processes (`--workers`, default the core count) or on a
 Ray cluster (`--ray`, `--ray-address`). Each finished scenario is written at once to
-`<out>/rows/<name>.json`, so a rerun skips what is done (resumable; `--force` reruns);
+`<out>/rows/<name>.json`, so a rerun skips what is done (resumable; a scenario whose table changed
+or whose row holds an error runs again; `--force` reruns all);
 then `<out>/battery.json`, `battery.csv` and `battery.md` hold the table. Connectivity is
 measured at every control step (10 Hz) over the task robots and the working relays, and
 counted only where the working relays can connect the team at all (`sim.patrol.can_connect`)
@@ -413,7 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="local worker processes (default: the core count)")
     p.add_argument("--ray", action="store_true", help="run on a local Ray instance (needs the 'cluster' extra)")
     p.add_argument("--ray-address", default=None, help="run on this Ray cluster")
-    p.add_argument("--force", action="store_true", help="rerun scenarios already in <out>/rows/")
+    p.add_argument("--force", action="store_true", help="rerun scenarios already in <out>/rows/ (without it, a row is reused only for "
+                        "the scenario it measured and only if it holds no error)")
     p.add_argument("--record", action="store_true", help="keep each patrol's .rrd and .mcap in <out>/recordings/")
     p.add_argument("--no-filter", action="store_true", help="every scenario without the connectivity filter")
     p.add_argument("--precision", choices=PRECISIONS, default=None,
