@@ -110,34 +110,27 @@ def _chain_counts(task_xy: np.ndarray, channel: ChannelModel, half_range: float
 
 
 def robust_chain(task_xy: np.ndarray, channel: ChannelModel, twin_m: float = TWIN_M,
-                 half_range: float = HALF_RANGE) -> np.ndarray:
+                 half_range: float = HALF_RANGE, max_relays: int | None = None) -> np.ndarray | None:
     """Relays `(R, 2)` that connect the task team `(N, 2)` along its MST so that it survives the loss
     of any one: each edge split into twin pairs at hops of at most the comm range, or into hops
-    of at most `half_range` d_c, whichever takes fewer relays. ValueError where that team would be
-    over `controllers.limits.MAX_AGENTS` robots."""
+    of at most `half_range` d_c, whichever takes fewer relays. None where that takes more than
+    `max_relays`; ValueError where the team would be over `controllers.limits.MAX_AGENTS` robots."""
     task_xy = check_positions(task_xy, "task_xy")
     if len(task_xy) < 2:
         return np.zeros((0, 2))
-    size = robust_chain_size(task_xy, channel, half_range)
+    i, j, single, half, paired = _chain_counts(task_xy, channel, half_range)
+    size = int(np.where(paired, 2 * single, half).sum())
+    if max_relays is not None and size > max_relays:
+        return None
     if len(task_xy) + size > MAX_AGENTS:
         raise ValueError(f"a robust chain for {len(task_xy)} task agents needs {size} relays at "
                          f"{channel.power_dbm:g} dBm, over the limit of {MAX_AGENTS} agents in all")
-    i, j, single, half, paired = _chain_counts(task_xy, channel, half_range)
     chain = split_edges(task_xy, i[~paired], j[~paired], half[~paired])
     if not paired.any():
         return chain
     spots = split_edges(task_xy, i[paired], j[paired], single[paired])  # (P, 2)
     ends = task_xy[np.repeat(j[paired], single[paired])]  # each spot's edge direction
     return np.concatenate([chain, _pairs(spots, ends, twin_m)])
-
-
-def robust_chain_size(task_xy: np.ndarray, channel: ChannelModel, half_range: float = HALF_RANGE) -> int:
-    """len(robust_chain(task_xy, channel)), without building it."""
-    task_xy = check_positions(task_xy, "task_xy")
-    if len(task_xy) < 2:
-        return 0
-    _, _, single, half, paired = _chain_counts(task_xy, channel, half_range)
-    return int(np.where(paired, 2 * single, half).sum())
 
 
 def robust_targets(task_xy: np.ndarray, relay_xy: np.ndarray, n_avail: int, channel: ChannelModel,
@@ -155,8 +148,9 @@ def robust_targets(task_xy: np.ndarray, relay_xy: np.ndarray, n_avail: int, chan
     cands = [relay_xy] if removal is None or removal.min() >= floor else []  # settling rarely makes it robust
     if removal is not None and len(relay_xy) + int(np.sum(removal < floor)) <= n_avail:
         cands.append(twin_critical(task_xy, relay_xy, channel, floor, removal=removal))
-    if robust_chain_size(task_xy, channel) <= n_avail:
-        cands.append(robust_chain(task_xy, channel))
+    chain = robust_chain(task_xy, channel, max_relays=n_avail)
+    if chain is not None:
+        cands.append(chain)
     best, best_lam = None, 0.0
     for cand in cands:
         if settle is not None and len(cand):
