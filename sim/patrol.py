@@ -53,6 +53,7 @@ from controllers.transition import in_step_velocity
 from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import Recorders, open_recorders
+from sim.recorders.background import BackgroundRecorders
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power, laplacian, mst_relays
 from sim.world.routes import PATROL_SPEED, RouteProgress, RouteSet, due_positions, off_street, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, ROBOT_XML, SceneConfig, World, build_world
@@ -97,6 +98,8 @@ class PatrolConfig:
     name: str | None = None  # recording base name; default from the settings
     overwrite: bool = False  # replace existing recordings of the same name
     live_url: str | None = None  # also stream the rerun recording to this viewer / proxy URL
+    # write the recordings in a child process (sim.recorders.background): the loop only hands frames over
+    record_process: bool = True
     summary_json: Path | None = None  # `main` also writes the summary here (summary_record)
     assert_connected: bool = False
     failures: tuple[tuple[int, float], ...] = ()  # (relay id, time s)
@@ -144,7 +147,7 @@ class PatrolConfig:
 # in the name already, or not changing what the run does
 _NAMED_OR_INERT = frozenset({"n_task", "n_relay", "power_dbm", "duration", "seed", "planner", "raw", "failures",
                              "out_dir", "name", "overwrite", "assert_connected", "progress", "torch_threads",
-                             "live_url", "summary_json"})
+                             "live_url", "summary_json", "record_process"})
 LIVE_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a rerun viewer listens by default
 
 
@@ -156,7 +159,7 @@ class Timing:
     control: float = 0.0  # routes + drive controllers + reading state
     planning: float = 0.0  # planner + assignment + λ2 and links (with --plan-thread: only the wait for the plan)
     planner_compute: float = 0.0  # the planner's own time, wherever it ran (with --plan-thread: a background thread)
-    recording: float = 0.0  # recorder calls
+    recording: float = 0.0  # recorder calls (with the recorder process: handing the frames over)
     setup: float = 0.0  # building the world, loading the planner, opening recorders
 
     @property
@@ -409,7 +412,7 @@ class _PatrolLoop:
         self.timing.planning += time.perf_counter() - t0
         self.world.set_poses(relay_start, np.zeros(m), robots=n + np.arange(m))
 
-    def fail(self, t: float, relay: int, rec: Recorders) -> None:
+    def fail(self, t: float, relay: int, rec: Recorders | BackgroundRecorders) -> None:
         """A relay stops working now."""
         text = self.hl.fail(relay)
         self.events.append((t, text))
@@ -418,7 +421,7 @@ class _PatrolLoop:
         rec.log_event(t, text)
         self.timing.recording += time.perf_counter() - tr
 
-    def plan_tick(self, t: float, rec: Recorders) -> None:
+    def plan_tick(self, t: float, rec: Recorders | BackgroundRecorders) -> None:
         """Measure the team (λ2 and links over task + active relays), replan, log a PlanFrame."""
         n = self.cfg.n_task
         tp = time.perf_counter()
@@ -475,7 +478,7 @@ class _PatrolLoop:
         self._last_relay_xy = xy[n:].copy()
         self.timing.control += time.perf_counter() - tc
 
-    def record_tick(self, t: float, rec: Recorders) -> None:
+    def record_tick(self, t: float, rec: Recorders | BackgroundRecorders) -> None:
         """Log every robot's pose; keep trajectories and safety counters for the summary."""
         n, w = self.cfg.n_task, self.world
         tc = time.perf_counter()
@@ -601,6 +604,28 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
                             SceneConfig(city_xml=cfg.city_xml, robot_xml=cfg.robot_xml, sim_dt=cfg.sim_dt))
     except (FileNotFoundError, ValueError) as exc:
         raise InputError(str(exc)) from None
+    # started before the planner loads, so that the child's imports overlap with that
+    background = _spawn_recorders() if cfg.record_process else None
+    try:
+        return _run_with(cfg, world, planner, background, t_setup)
+    finally:
+        if background is not None:
+            background.close()
+
+
+def _spawn_recorders() -> BackgroundRecorders | None:
+    """The recorders' child process, or None (in-process recording) where no process can start."""
+    try:
+        return BackgroundRecorders.spawn()
+    except (OSError, ValueError) as exc:  # ValueError: no pass_fds (Windows)
+        warnings.warn(f"recording in the loop's own process: cannot start the recorder process ({exc})",
+                      stacklevel=2)
+        return None
+
+
+def _run_with(cfg: PatrolConfig, world: World, planner: Planner | None, background: BackgroundRecorders | None,
+              t_setup: float) -> PatrolResult:
+    """`run_patrol` past the world: the planner, the routes and the high-level controller, then the loop."""
     planner = planner if planner is not None else make_planner(cfg)
     # the high-level controller replaces a plan that does not connect (and counts it): no warning each tick
     warnings.filterwarnings("ignore", category=DisconnectedPlanWarning)
@@ -616,7 +641,7 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
                                              task_forecast=progress.forecast, reinforce=cfg.reinforce,
                                              reinforce_after_s=cfg.reinforce_after_s, robust=cfg.robust))
     try:
-        return _run(cfg, world, hl, progress, t_setup)
+        return _run(cfg, world, hl, progress, t_setup, background)
     finally:
         hl.close()
 
@@ -675,9 +700,10 @@ def _ignore_signal(signum: int, frame: object) -> None:
     """A signal handler that does nothing (`_OneInterrupt.finishing`)."""
 
 
-def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: RouteProgress, t_setup: float
-         ) -> PatrolResult:
-    """The simulation loop of `run_patrol`: one control tick at a time, planning and recording at their rates."""
+def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: RouteProgress, t_setup: float,
+         background: BackgroundRecorders | None = None) -> PatrolResult:
+    """The simulation loop of `run_patrol`: one control tick at a time, planning and recording at their rates
+    (the recordings written by `background` where given, else in this process)."""
     per_plan = _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
     per_record = _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
     n_ctrl = int(math.ceil(cfg.duration / cfg.ctrl_dt - 1e-9))
@@ -690,9 +716,10 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
     with contextlib.ExitStack() as stack:
         signals = stack.enter_context(_OneInterrupt())
         try:
-            rec = open_recorders(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=cfg.n_task,
-                                 n_relay=cfg.n_relay, overwrite=cfg.overwrite, metadata=run_metadata(cfg),
-                                 live_url=cfg.live_url)
+            opener = background.open if background is not None else open_recorders
+            rec = opener(cfg.out_dir, cfg.run_name(), buildings=world.buildings(), n_task=cfg.n_task,
+                         n_relay=cfg.n_relay, overwrite=cfg.overwrite, metadata=run_metadata(cfg),
+                         live_url=cfg.live_url)
         except (OSError, ValueError) as exc:
             raise InputError(str(exc)) from None
         stack.enter_context(rec)
@@ -926,6 +953,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None, help="recording base name (default from the settings, e.g. "
                                                  "patrol-5task-5relay-21dBm-convae-180s)")
     p.add_argument("--overwrite", action="store_true", help="replace recordings of the same name (default: refuse)")
+    p.add_argument("--record-process", action=argparse.BooleanOptionalAction, default=PatrolConfig.record_process,
+                   help="write the recordings in a child process, beside the simulation (default on; "
+                        "--no-record-process: in the loop's own process, e.g. where the cores are all busy)")
     p.add_argument("--live", nargs="?", const=LIVE_URL, default=None, metavar="URL",
                    help=f"watch the run as it happens: stream the rerun recording to a viewer as well (start "
                         f"`rerun` first; default URL {LIVE_URL}, the viewer's own)")
@@ -996,6 +1026,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
                                                                      avoid=AvoidConfig(enabled=not a.no_avoid)),
                         weights=a.weights, out_dir=a.out,
                         name=a.name, overwrite=a.overwrite, live_url=a.live, summary_json=a.summary_json,
+                        record_process=a.record_process,
                         assert_connected=a.assert_connected, failures=tuple(a.fail_relay),
                         progress=not a.no_progress, precision=a.precision, runtime=a.runtime)
 

@@ -379,11 +379,11 @@ def test_a_full_disk_is_a_one_line_error(tmp_path: Path) -> None:
     one_line_error(proc, 1, "r.mcap", "no space left")
 
 
-def _start_long_patrol(out: Path) -> subprocess.Popen:
+def _start_long_patrol(out: Path, *extra: str) -> subprocess.Popen:
     # a shell that started us in the background ignores SIGINT, and children inherit that: restore
     # the default so the patrol sees Ctrl-C as a user's terminal would send it
     proc = subprocess.Popen([PY, "-m", "sim.patrol", "--duration", "900", "--no-progress", "--out", str(out),
-                             "--name", "long"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             "--name", "long", *extra], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     for _ in range(300):  # until the recorders are open and the loop has run a while
         if (out / "long.mcap").exists() and (out / "long.mcap").stat().st_size > 50_000:
@@ -454,13 +454,28 @@ def test_a_signal_between_two_series_of_one_step_still_gives_a_summary(tmp_path:
     assert patrol.summary_record(res)["control_steps"] == 24
 
 
+def test_a_hard_kill_of_the_patrol_leaves_whole_files_that_the_recorder_process_finished(tmp_path: Path) -> None:
+    """SIGKILL cannot be caught, but the recorder process outlives the patrol and ends the files."""
+    from mcap.reader import make_reader
+
+    from sim.recorders import readback
+
+    proc = _start_long_patrol(tmp_path)
+    proc.kill()
+    proc.communicate(timeout=60)  # the child holds the same stdout: this returns once it ended too
+    with open(tmp_path / "long.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count > 100
+    assert readback.verify_rrd(tmp_path / "long.rrd")
+    assert not (tmp_path / ".long.lock").exists()
+
+
 def test_after_a_hard_kill_recover_makes_both_files_whole(tmp_path: Path) -> None:
     from mcap.reader import make_reader
     from mcap.stream_reader import StreamReader
 
     from sim.recorders import readback
 
-    proc = _start_long_patrol(tmp_path)
+    proc = _start_long_patrol(tmp_path, "--no-record-process")  # recording in the killed process itself
     proc.kill()
     proc.communicate(timeout=60)
     with open(tmp_path / "long.mcap", "rb") as f:  # what a kill leaves: a seeking reader fails

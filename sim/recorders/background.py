@@ -1,0 +1,243 @@
+"""The recorders in a child process, so that the patrol loop only hands frames over.
+
+    rec = BackgroundRecorders.spawn()            # early: the child imports rerun and mcap meanwhile
+    ...                                          # load the planner, build the world
+    rec.open(out_dir, name, buildings, n_task=5, n_relay=5, overwrite=True)   # as open_recorders
+    with rec:
+        rec.log_poses(frame); rec.log_plan(plan); rec.log_event(t, "relay 3 failed")
+    rec.paths  # {"rrd": Path(...), "mcap": Path(...)}
+
+Why: encoding a pose frame for both files costs ~0.4 ms of the loop's thread, sending it to a
+child ~0.02 ms; on a machine with a second core the child encodes while the loop simulates.
+The child (`python -m sim.recorders.background READ_FD WRITE_FD`) runs `open_recorders` and
+writes exactly what an in-process `Recorders` writes. Its end is the files' end in every case:
+the parent's `close()`, the parent's death (the pipe's end of file, SIGKILL included: the files
+are then finished, not cut at the last flush), or SIGTERM sent to the child. A write failure in
+the child comes back as the same `OSError` message on the next call in the parent; Ctrl-C in a
+terminal reaches the child too, and it leaves that to the parent.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+from multiprocessing.connection import Connection
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from sim.frames import Buildings, PlanFrame, PoseFrame
+
+START_TIMEOUT_S = 60.0  # importing rerun on a cold disk can take seconds
+CLOSE_TIMEOUT_S = 120.0  # finishing the files: the rerun footer and the MCAP index
+
+# exceptions `open` re-raises by name, so that callers tell them apart as they do in process
+_ERRORS: dict[str, type[Exception]] = {e.__name__: e for e in (
+    OSError, FileExistsError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, ValueError)}
+
+
+class RecorderProcessError(OSError):
+    """The child process is gone or stopped answering; the message says what the files hold."""
+
+
+class BackgroundRecorders:
+    """`sim.recorders.Recorders`' interface, served by a child process (see the module docstring)."""
+
+    def __init__(self, proc: subprocess.Popen, send: Connection, recv: Connection) -> None:
+        self._proc, self._send, self._recv = proc, send, recv
+        self.paths: dict[str, Path] = {}
+        self._opened = False
+        self._closed = False
+
+    @classmethod
+    def spawn(cls) -> BackgroundRecorders:
+        """Start the child; it imports the recorders and waits for `open`."""
+        to_child_r, to_child_w = os.pipe()
+        to_parent_r, to_parent_w = os.pipe()
+        _widen(to_child_w)
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[2])  # the folder holding the `sim` package
+        env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+        # Ctrl-C in a terminal goes to the whole group: the parent decides when the files end. An
+        # ignored signal stays ignored across exec, so the child starts with SIGINT ignored.
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "sim.recorders.background", str(to_child_r), str(to_parent_w)],
+                pass_fds=(to_child_r, to_parent_w), env=env, stdin=subprocess.DEVNULL)
+        except OSError:
+            for fd in (to_child_w, to_parent_r):
+                os.close(fd)
+            raise
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, previous)
+            os.close(to_child_r)
+            os.close(to_parent_w)
+        return cls(proc, Connection(to_child_w, readable=False), Connection(to_parent_r, writable=False))
+
+    def open(self, out_dir: str | os.PathLike[str], name: str, buildings: Buildings, n_task: int, n_relay: int,
+             **kwargs: Any) -> BackgroundRecorders:
+        """`open_recorders(out_dir, name, buildings, n_task, n_relay, **kwargs)` in the child; its
+        errors (a file in the way, an unwritable folder) are raised here, as the same type."""
+        self._request(("open", (str(out_dir), name, buildings, n_task, n_relay), kwargs))
+        reply = self._reply(START_TIMEOUT_S)
+        if reply[0] == "error":
+            self._closed = True
+            self._stop()
+            raise _ERRORS.get(reply[1], OSError)(reply[2])
+        self.paths = reply[1]
+        self._opened = True
+        return self
+
+    def log_poses(self, frame: PoseFrame) -> None:
+        """One control step's poses, to every recorder."""
+        self._log(("log_poses", frame))
+
+    def log_plan(self, frame: PlanFrame) -> None:
+        """One planning tick, to every recorder."""
+        self._log(("log_plan", frame))
+
+    def log_event(self, t: float, text: str) -> None:
+        """An event line, to every recorder."""
+        self._log(("log_event", t, text))
+
+    def _log(self, msg: tuple) -> None:
+        if self._closed or not self._opened:
+            raise ValueError("the recorders are closed" if self._closed else "open the recorders first")
+        if self._recv.poll():  # the child reports a failed write once, then drops what follows
+            reply = self._reply(0.0)
+            raise OSError(reply[2] if reply[0] == "error" else f"unexpected reply from the recorder process: {reply}")
+        self._request(msg)
+
+    def close(self) -> None:
+        """Finish every file and end the child; raises the first write failure, if any. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        error: BaseException | None = None
+        try:
+            self._request(("close",))
+            while True:  # a write failure reported before the close's own answer
+                reply = self._reply(CLOSE_TIMEOUT_S)
+                if reply[0] == "closed":
+                    break
+                error = error or OSError(reply[2])
+        except RecorderProcessError as exc:
+            error = exc
+        finally:
+            self._stop()
+        if error is not None:
+            raise error
+
+    def _request(self, msg: tuple) -> None:
+        try:
+            self._send.send(msg)
+        except (BrokenPipeError, ConnectionError, OSError):
+            raise self._gone() from None
+
+    def _reply(self, timeout: float) -> tuple:
+        try:
+            if not self._recv.poll(timeout):
+                raise RecorderProcessError(f"the recorder process did not answer within {timeout:g} s")
+            return self._recv.recv()
+        except (EOFError, ConnectionError):
+            raise self._gone() from None
+
+    def _gone(self) -> RecorderProcessError:
+        code = self._proc.poll()
+        files = ", ".join(str(p) for p in self.paths.values()) or "no file"
+        return RecorderProcessError(f"the recorder process ended (exit code {code}); {files} hold what it had "
+                                    f"written before")
+
+    def _stop(self) -> None:
+        """Close the pipes (the child's end of input) and reap the child."""
+        for c in (self._send, self._recv):
+            c.close()
+        try:
+            self._proc.wait(CLOSE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+
+    def __enter__(self) -> BackgroundRecorders:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # an instance dropped without close(): the child still finishes its files
+        if not getattr(self, "_closed", True):
+            self._closed = True
+            for c in (self._send, self._recv):
+                c.close()
+
+
+PIPE_BYTES = 1 << 20  # a planning tick's frame with its two images is ~130 kB; Linux's default pipe holds 64 kB
+
+
+def _widen(fd: int) -> None:
+    """Let the pipe hold a few planning ticks, so that a send rarely waits for the child (Linux only)."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+    except (ImportError, OSError):  # another OS, or a lower /proc/sys/fs/pipe-max-size: the default size
+        pass
+
+
+def serve(recv: Connection, send: Connection) -> int:
+    """The child's loop: open on request, then write every frame until `close` or the parent's end."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from sim.recorders import open_recorders
+    import sim.recorders.mcap_recorder  # noqa: F401 (imported now, while the parent loads its planner)
+    import sim.recorders.rerun_recorder  # noqa: F401
+
+    rec = None
+    failed = False
+    try:
+        while True:
+            try:
+                msg = recv.recv()
+            except EOFError:  # the parent ended without closing: finish the files anyway
+                break
+            kind = msg[0]
+            if kind == "open":
+                try:
+                    rec = open_recorders(*msg[1], **msg[2])
+                except (OSError, ValueError) as exc:
+                    send.send(("error", type(exc).__name__, str(exc)))
+                    return 0
+                send.send(("opened", dict(rec.paths)))
+            elif kind == "close":
+                break
+            elif rec is not None and not failed:
+                try:
+                    getattr(rec, kind)(*msg[1:])
+                except OSError as exc:
+                    failed = True  # reported once; the frames that follow are dropped
+                    send.send(("error", type(exc).__name__, str(exc)))
+    finally:
+        if rec is not None:
+            try:
+                rec.close()
+            except OSError as exc:
+                _send_quietly(send, ("error", type(exc).__name__, str(exc)))
+        _send_quietly(send, ("closed", None))
+    return 0
+
+
+def _send_quietly(send: Connection, msg: tuple) -> None:
+    try:
+        send.send(msg)
+    except OSError:  # the parent is gone: nobody to tell
+        pass
+
+
+if __name__ == "__main__":
+    sys.exit(serve(Connection(int(sys.argv[1]), writable=False), Connection(int(sys.argv[2]), readable=False)))

@@ -1,0 +1,127 @@
+"""The recorder process: the same files as recording in process, and its errors as one line in the parent."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+from multiprocessing.connection import Pipe
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from sim.frames import PlanFrame, PoseFrame
+from sim.recorders import background, open_recorders, readback
+from sim.recorders.background import BackgroundRecorders, RecorderProcessError
+from sim.recorders.synthetic import SyntheticPatrol
+
+PATROL = SyntheticPatrol(n_task=3, n_relay=3, duration_s=10.0, fail_relay=1, fail_at_s=4.0, image_px=32)
+
+
+def _log(rec: object, frames: list) -> None:
+    for f in frames:
+        if isinstance(f, PlanFrame):
+            rec.log_plan(f)
+            for e in f.events:
+                rec.log_event(f.t, e)
+        elif isinstance(f, PoseFrame):
+            rec.log_poses(f)
+
+
+def _messages(path: Path) -> list[tuple[str, int, bytes]]:
+    return readback.read_mcap(path).messages
+
+
+def test_the_recorder_process_writes_what_recording_in_process_writes(tmp_path: Path) -> None:
+    frames = list(PATROL.frames())
+    with open_recorders(tmp_path / "a", "run", PATROL.buildings, PATROL.n_task, PATROL.n_relay) as rec:
+        _log(rec, frames)
+    bg = BackgroundRecorders.spawn().open(tmp_path / "b", "run", PATROL.buildings, PATROL.n_task, PATROL.n_relay)
+    with bg:
+        _log(bg, frames)
+    assert bg.paths == {"rrd": tmp_path / "b" / "run.rrd", "mcap": tmp_path / "b" / "run.mcap"}
+    assert _messages(tmp_path / "a" / "run.mcap") == _messages(tmp_path / "b" / "run.mcap")
+    assert readback.verify_rrd(bg.paths["rrd"])
+    with open(bg.paths["mcap"], "rb") as f:  # finished: a seeking reader gets the summary
+        assert make_reader(f).get_summary().statistics.message_count == len(_messages(bg.paths["mcap"]))
+    assert not (tmp_path / "b" / ".run.lock").exists()
+    assert bg._proc.returncode == 0
+
+
+def test_open_errors_come_back_as_the_same_one_line_exception(tmp_path: Path) -> None:
+    (tmp_path / "run.mcap").write_bytes(b"an earlier recording")
+    with pytest.raises(FileExistsError, match="exists; pass --overwrite"):
+        BackgroundRecorders.spawn().open(tmp_path, "run", PATROL.buildings, PATROL.n_task, PATROL.n_relay)
+    assert (tmp_path / "run.mcap").read_bytes() == b"an earlier recording"
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(NotADirectoryError, match="is not a folder"):
+        BackgroundRecorders.spawn().open(tmp_path / "file", "run", PATROL.buildings, PATROL.n_task, PATROL.n_relay)
+
+
+def test_a_recorder_process_that_dies_is_one_oserror_in_the_parent(tmp_path: Path) -> None:
+    frames = [f for f in PATROL.frames() if isinstance(f, PoseFrame)]
+    bg = BackgroundRecorders.spawn().open(tmp_path, "run", PATROL.buildings, PATROL.n_task, PATROL.n_relay)
+    os.kill(bg._proc.pid, signal.SIGKILL)
+    bg._proc.wait()
+    with pytest.raises(RecorderProcessError, match=r"the recorder process ended \(exit code -9\)"):
+        for f in frames:
+            bg.log_poses(f)
+    with pytest.raises(OSError):
+        bg.close()
+    bg.close()  # idempotent
+
+
+def test_sigterm_to_the_recorder_process_finishes_its_files(tmp_path: Path) -> None:
+    bg = BackgroundRecorders.spawn().open(tmp_path, "run", PATROL.buildings, PATROL.n_task, PATROL.n_relay)
+    _log(bg, list(PATROL.frames()))
+    bg._proc.send_signal(signal.SIGTERM)
+    assert bg._proc.wait(60) == 143
+    assert readback.verify_rrd(tmp_path / "run.rrd")
+    with open(tmp_path / "run.mcap", "rb") as f:  # finished, with the frames the child had taken
+        assert make_reader(f).get_summary().statistics.message_count > 0
+    with pytest.raises(OSError):
+        bg.close()
+
+
+class _Thread:
+    """A `subprocess.Popen` stand-in for `serve` running in a thread of the test."""
+
+    def __init__(self, target: threading.Thread) -> None:
+        self.t, self.pid = target, os.getpid()
+
+    def poll(self) -> int | None:
+        return None if self.t.is_alive() else 0
+
+    def wait(self, timeout: float | None = None) -> int:
+        self.t.join(timeout)
+        return 0
+
+
+def test_a_write_failure_in_the_child_is_raised_once_in_the_parent_and_close_still_ends(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    class DiskFull:
+        paths = {"mcap": tmp_path / "run.mcap"}
+        closed = 0
+
+        def log_poses(self, frame: PoseFrame) -> None:
+            raise OSError(f"cannot write {tmp_path / 'run.mcap'}: No space left on device")
+
+        def close(self) -> None:
+            DiskFull.closed += 1
+
+    monkeypatch.setattr("sim.recorders.open_recorders", lambda *a, **k: DiskFull())
+    to_child_recv, to_child_send = Pipe(duplex=False)
+    to_parent_recv, to_parent_send = Pipe(duplex=False)
+    t = threading.Thread(target=background.serve, args=(to_child_recv, to_parent_send), daemon=True)
+    monkeypatch.setattr(background.signal, "signal", lambda *a: None)  # serve runs in a thread here
+    t.start()
+    bg = BackgroundRecorders(_Thread(t), to_child_send, to_parent_recv).open(tmp_path, "run", PATROL.buildings, 3, 3)
+    poses = [f for f in PATROL.frames() if isinstance(f, PoseFrame)]
+    with pytest.raises(OSError, match="No space left on device"):
+        for f in poses:
+            bg.log_poses(f)
+            t.join(0.01)  # let the thread answer
+    bg.log_poses(poses[0])  # reported once; the frames that follow are dropped without a second error
+    bg.close()
+    assert DiskFull.closed == 1 and not t.is_alive()
