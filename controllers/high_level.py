@@ -284,12 +284,33 @@ def _timed_plan(planner: Planner, task_xy: np.ndarray, power_dbm: float, own_dbm
     return plan, 1e3 * (time.perf_counter() - t0), need < n_avail, robust_xy is not None
 
 
-class HighLevelController:
-    """Keeps the relay team's state (failed, waypoints, previous plan) between planning ticks."""
+class PlanJobs(Protocol):
+    """The pipelined jobs run elsewhere (`sim.plan_worker`: a child process with its own planner,
+    built like this controller's); each returns something whose `result()` waits for the answer."""
 
-    def __init__(self, planner: Planner, n_relay: int, cfg: HighLevelConfig = HighLevelConfig()) -> None:
+    def plan(self, task_xy: np.ndarray, power_dbm: float, own_dbm: float, n_avail: int) -> Future:
+        """`_timed_plan(planner, task_xy, power_dbm, own_dbm, n_avail, *robust_args)` there."""
+        ...
+
+    def carry(self, prev_xy: np.ndarray, task_xy: np.ndarray, power_dbm: float) -> Future:
+        """`HighLevelController._carry(prev_xy, task_xy, power_dbm)` there."""
+        ...
+
+
+class HighLevelController:
+    """Keeps the relay team's state (failed, waypoints, previous plan) between planning ticks.
+
+    `planner` computes the plans here; with `jobs` (and `planner` None) they are computed by
+    `jobs` instead, the pipelined ones while this process goes on, and the same plans result.
+    """
+
+    def __init__(self, planner: Planner | None, n_relay: int, cfg: HighLevelConfig = HighLevelConfig(),
+                 jobs: PlanJobs | None = None) -> None:
         check_assign_rule(cfg.stalled_assignment, "stalled_assignment")
+        if planner is None and jobs is None:
+            raise ValueError("a planner or the jobs that plan are needed")
         self.planner = planner
+        self._jobs = jobs
         self.cfg = cfg
         self.n_relay = n_relay
         self.failed = np.zeros(n_relay, dtype=bool)  # (M,)
@@ -361,8 +382,14 @@ class HighLevelController:
         """Start planning for the team at `t` in the background; the next tick uses it."""
         self._check_next, self._check_pending = self._check_pending, False
         self._next_for = self._plan_input(t, task_xy)
-        self._next = self._pool.submit(_timed_plan, self.planner, self._next_for, self.planning_power_dbm,
-                                       self.cfg.power_dbm, int(self.available.sum()), *self._robust_args())
+        self._next = self._submit_plan(self._next_for, self.planning_power_dbm, int(self.available.sum()))
+
+    def _submit_plan(self, task_xy: np.ndarray, power_dbm: float, n_avail: int) -> Future:
+        """`_timed_plan` for `task_xy` `(N, 2)`, on the jobs' side where there are jobs, else in the pool."""
+        if self._jobs is not None:
+            return self._jobs.plan(task_xy, power_dbm, self.cfg.power_dbm, n_avail)
+        return self._pool.submit(_timed_plan, self.planner, task_xy, power_dbm, self.cfg.power_dbm, n_avail,
+                                 *self._robust_args())
 
     def _planned(self, t: float, task_xy: np.ndarray) -> tuple[PlanLike, np.ndarray, float, np.ndarray]:
         """This tick's (plan, targets, ms, task positions `(N, 2)` it was made for): computed now, or
@@ -386,8 +413,12 @@ class HighLevelController:
         n_avail = int(self.available.sum())
         check, self._check_pending = self._check_pending, False
         planned_for = self._plan_input(t, task_xy) if forecast else np.array(task_xy, dtype=float)
-        plan, ms, spare, self.robust = _timed_plan(self.planner, planned_for, self.planning_power_dbm,
-                                                   self.cfg.power_dbm, n_avail, *self._robust_args())
+        if self._jobs is not None:
+            plan, ms, spare, self.robust = self._jobs.plan(planned_for, self.planning_power_dbm, self.cfg.power_dbm,
+                                                           n_avail).result()
+        else:
+            plan, ms, spare, self.robust = _timed_plan(self.planner, planned_for, self.planning_power_dbm,
+                                                       self.cfg.power_dbm, n_avail, *self._robust_args())
         if check:
             self._check_margin(spare)
         return plan, self._targets(plan, n_avail, planned_for), ms, planned_for
@@ -628,8 +659,9 @@ class HighLevelController:
         if self._pool is None or self._prev is None or self.cfg.carry_iters <= 0:
             return
         prev_xy, for_xy = self._prev[0].copy(), self._next_for.copy()
-        self._carry_next = (for_xy, prev_xy, self._pool.submit(self._carry, prev_xy, for_xy,
-                                                               self.planning_power_dbm))
+        power = self.planning_power_dbm
+        self._carry_next = (for_xy, prev_xy, self._jobs.carry(prev_xy, for_xy, power) if self._jobs is not None
+                            else self._pool.submit(self._carry, prev_xy, for_xy, power))
 
     def _keep_previous(self, task_xy: np.ndarray, targets: np.ndarray, robust: bool = False
                        ) -> tuple[np.ndarray, np.ndarray] | None:

@@ -44,6 +44,7 @@ def precompile_with_notice(prog: str, after_s: float = 1.0, stream: TextIO | Non
         return precompile()
     finally:
         notice.cancel()
+        notice.join()  # gone before the caller goes on: a patrol forks its planner only while single-threaded
 
 
 def main() -> None:

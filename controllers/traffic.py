@@ -1,10 +1,13 @@
-"""Traffic rules among the task robots: headway on a shared lane, giving way at crossings.
+"""Traffic rules for the task robots: headway on a shared lane, giving way at crossings, going
+round a stopped robot.
 
-Task robots follow their routes and do not steer around anything; they only slow down. These
+Task robots follow their routes and steer round nothing that moves; they only slow down. These
 caps on their speed scales (1: the route's speed) keep them from driving into each other: the
 robot behind keeps its distance on a lane, and where two routes cross the robot that would
 reach the crossing later stops short of it until the other has passed. The motion layer
-(`controllers.motion`) takes the caps as upper bounds on the scales it chooses.
+(`controllers.motion`) takes the caps as upper bounds on the scales it chooses. A robot that
+will not move again (a failed relay) is the one thing a task robot steers round
+(`passing_offset`): waiting behind it would be for good.
 """
 
 from __future__ import annotations
@@ -61,3 +64,39 @@ def crossing_scale(task_xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, 
     give_way = conflict & ((occupied_j & ~occupied_i) | (first_j & (occupied_j | ~occupied_i)))
     cap = np.clip((s_i - stop_m) / ramp_m, 0.0, 1.0)  # (N, N)
     return np.where(give_way, cap, 1.0).min(axis=1, initial=1.0)
+
+
+def passing_offset(task_xy: np.ndarray, lane_xy: np.ndarray, lane_dir: np.ndarray, obstacle_xy: np.ndarray,
+                   pass_m: float = 2.5, look_m: float = 14.0, behind_m: float = 2.0, max_offset_m: float = 3.0,
+                   stop_m: float = 3.0, ramp_m: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
+    """(lateral offsets `(N,)` m, left of the lane positive; speed-scale caps `(N,)`) for task robots
+    at `task_xy` `(N, 2)` whose lanes run through `lane_xy` `(N, 2)` (each robot's reference point on
+    its route) in the unit directions `lane_dir` `(N, 2)`, given robots that stand for good at
+    `obstacle_xy` `(K, 2)`.
+
+    The nearest obstacle within `look_m` ahead of a robot (or `behind_m` behind it, until it has
+    passed) and within `pass_m` of its lane is passed on the side away from it by `pass_m` (on the
+    left where it stands on the lane line), at most `max_offset_m` off the lane, i.e. up to the
+    centreline or as far towards the kerb. Where that offset cannot clear it by `pass_m`, the robot
+    stops `stop_m` short of it instead (cap 0 there, 1 from `ramp_m` farther). Why: a task robot
+    that only slows down stands behind a failed relay in its lane and presses into it.
+    """
+    n = len(task_xy)
+    offset, cap = np.zeros(n), np.ones(n)
+    if not len(obstacle_xy) or not n:
+        return offset, cap
+    normal = np.stack([-lane_dir[:, 1], lane_dir[:, 0]], axis=1)  # (N, 2) left of the lane
+    rel = obstacle_xy[None, :, :] - task_xy[:, None, :]  # (N, K, 2) robot to obstacle
+    along = np.einsum("nkd,nd->nk", rel, lane_dir)  # (N, K) m ahead of the robot
+    side = np.einsum("nkd,nd->nk", obstacle_xy[None, :, :] - lane_xy[:, None, :], normal)  # (N, K) left of the lane
+    in_way = (along > -behind_m) & (along < look_m) & (np.abs(side) < pass_m)
+    if not in_way.any():
+        return offset, cap
+    first = np.argmin(np.where(in_way, along, np.inf), axis=1)  # (N,) the nearest in the way
+    rows = np.flatnonzero(in_way.any(axis=1))
+    c, a = side[rows, first[rows]], along[rows, first[rows]]  # (R,)
+    want = np.where(c > 0.25, c - pass_m, c + pass_m)  # the lane offset that clears it by pass_m
+    offset[rows] = np.clip(want, -max_offset_m, max_offset_m)
+    blocked = np.abs(c - offset[rows]) < pass_m - 1e-9  # (R,) the clamp left it in the way
+    cap[rows] = np.where(blocked, np.clip((a - stop_m) / ramp_m, 0.0, 1.0), 1.0)
+    return offset, cap

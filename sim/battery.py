@@ -250,7 +250,7 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
                            motion=MotionConfig(enabled=sc.filter, task_yield=sc.max_wait > 0, max_lag_s=sc.max_wait,
                                                forgive_rate=sc.forgive_rate), progress=False, precision=sc.precision,
                            out_dir=Path(record_dir or scratch), name=sc.name,
-                           record_process=False)  # each worker takes a core already
+                           record_process=False, plan_process=False)  # each worker takes a core already
         res = run_patrol(cfg)
     if res.interrupted:  # a cut-short patrol is no result: the scenario reruns next time
         raise KeyboardInterrupt(res.interrupted)

@@ -48,11 +48,12 @@ from controllers.high_level import HighLevelConfig, HighLevelController, Planner
 from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands,
                                 nominal_velocity, slide_velocity, slides_on)
 from controllers.precompile import precompile_with_notice
-from controllers.traffic import crossing_scale, headway_scale
+from controllers.traffic import crossing_scale, headway_scale, passing_offset
 from controllers.transition import in_step_velocity
 from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import Recorders, open_recorders
+from sim.plan_worker import PlannerSetupError, PlanWorker
 from sim.recorders.background import BackgroundRecorders
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power, laplacian, mst_relays
 from sim.world.routes import PATROL_SPEED, RouteProgress, RouteSet, due_positions, off_street, routes_for
@@ -100,6 +101,10 @@ class PatrolConfig:
     live_url: str | None = None  # also stream the rerun recording to this viewer / proxy URL
     # write the recordings in a child process (sim.recorders.background): the loop only hands frames over
     record_process: bool = True
+    # compute the pipelined plans in a child process with its own planner (sim.plan_worker; the same
+    # runs); takes the place of plan_thread. Off: on 2 vCPUs the child slows the loop's own stages
+    # about as much as it saves (docs/DESIGN.md, "The recorders in a child process")
+    plan_process: bool = False
     summary_json: Path | None = None  # `main` also writes the summary here (summary_record)
     assert_connected: bool = False
     failures: tuple[tuple[int, float], ...] = ()  # (relay id, time s)
@@ -147,7 +152,8 @@ class PatrolConfig:
 # in the name already, or not changing what the run does
 _NAMED_OR_INERT = frozenset({"n_task", "n_relay", "power_dbm", "duration", "seed", "planner", "raw", "failures",
                              "out_dir", "name", "overwrite", "assert_connected", "progress", "torch_threads",
-                             "live_url", "summary_json", "record_process"})
+                             "live_url", "summary_json", "record_process",
+                             "plan_process", "plan_thread"})
 LIVE_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a rerun viewer listens by default
 
 
@@ -599,18 +605,38 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     _ratio(cfg.ctrl_dt, cfg.sim_dt, "ctrl_dt")
     _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
     _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
-    try:
-        world = build_world(cfg.n_task, cfg.n_relay,
-                            SceneConfig(city_xml=cfg.city_xml, robot_xml=cfg.robot_xml, sim_dt=cfg.sim_dt))
-    except (FileNotFoundError, ValueError) as exc:
-        raise InputError(str(exc)) from None
-    # started before the planner loads, so that the child's imports overlap with that
+    hl_cfg = high_level_config(cfg)
+    # both children start first, so that their imports (torch and the weights; rerun) overlap
+    worker = _spawn_planner(cfg, hl_cfg) if planner is None and cfg.plan_process and cfg.pipelined else None
     background = _spawn_recorders() if cfg.record_process else None
     try:
-        return _run_with(cfg, world, planner, background, t_setup)
+        try:
+            world = build_world(cfg.n_task, cfg.n_relay,
+                                SceneConfig(city_xml=cfg.city_xml, robot_xml=cfg.robot_xml, sim_dt=cfg.sim_dt))
+        except (FileNotFoundError, ValueError) as exc:
+            raise InputError(str(exc)) from None
+        return _run_with(cfg, world, planner, worker, background, hl_cfg, t_setup)
     finally:
-        if background is not None:
-            background.close()
+        for child in (worker, background):
+            if child is not None:
+                child.close()
+
+
+def high_level_config(cfg: PatrolConfig) -> HighLevelConfig:
+    """The high-level controller's settings for `cfg`, without the task robots' forecast (their routes')."""
+    return HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
+                           pipelined=cfg.pipelined, plan_thread=cfg.plan_thread and not cfg.plan_process,
+                           plan_margin_db=cfg.plan_margin_db, keep_clear=off_street, plan_lead_s=cfg.plan_lead_s,
+                           reinforce=cfg.reinforce, reinforce_after_s=cfg.reinforce_after_s, robust=cfg.robust)
+
+
+def _spawn_planner(cfg: PatrolConfig, hl_cfg: HighLevelConfig) -> PlanWorker | None:
+    """The planner's child process, or None (plans in this process) where no process can start."""
+    try:
+        return PlanWorker.spawn(cfg, hl_cfg)
+    except (OSError, ValueError) as exc:  # ValueError: no pass_fds (Windows)
+        warnings.warn(f"planning in the loop's own process: cannot start the planner process ({exc})", stacklevel=2)
+        return None
 
 
 def _spawn_recorders() -> BackgroundRecorders | None:
@@ -623,23 +649,26 @@ def _spawn_recorders() -> BackgroundRecorders | None:
         return None
 
 
-def _run_with(cfg: PatrolConfig, world: World, planner: Planner | None, background: BackgroundRecorders | None,
-              t_setup: float) -> PatrolResult:
-    """`run_patrol` past the world: the planner, the routes and the high-level controller, then the loop."""
-    planner = planner if planner is not None else make_planner(cfg)
+def _run_with(cfg: PatrolConfig, world: World, planner: Planner | None, worker: PlanWorker | None,
+              background: BackgroundRecorders | None, hl_cfg: HighLevelConfig, t_setup: float) -> PatrolResult:
+    """`run_patrol` past the world: the planner (here, or `worker`'s), the routes and the
+    high-level controller, then the loop."""
+    if worker is not None:
+        try:
+            worker.wait_ready()
+        except PlannerSetupError as exc:
+            if exc.input_error:
+                raise InputError(str(exc)) from None
+            raise RuntimeError(f"the planner process could not build its planner: {exc}") from None
+    else:
+        planner = planner if planner is not None else make_planner(cfg)
     # the high-level controller replaces a plan that does not connect (and counts it): no warning each tick
     warnings.filterwarnings("ignore", category=DisconnectedPlanWarning)
     routes = routes_for(cfg.n_task, cfg.seed, cfg.task_speed)
     check_plan_limits(routes, cfg)
     progress = RouteProgress.start(routes)
     progress.forgive_rate = cfg.motion.forgive_rate
-    hl = HighLevelController(planner, cfg.n_relay,
-                             HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
-                                             pipelined=cfg.pipelined, plan_thread=cfg.plan_thread,
-                                             plan_margin_db=cfg.plan_margin_db,
-                                             keep_clear=off_street, plan_lead_s=cfg.plan_lead_s,
-                                             task_forecast=progress.forecast, reinforce=cfg.reinforce,
-                                             reinforce_after_s=cfg.reinforce_after_s, robust=cfg.robust))
+    hl = HighLevelController(planner, cfg.n_relay, replace(hl_cfg, task_forecast=progress.forecast), jobs=worker)
     try:
         return _run(cfg, world, hl, progress, t_setup, background)
     finally:
@@ -756,6 +785,20 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
     return res
 
 
+def _carrots(xy: np.ndarray, n: int, failed: np.ndarray, progress: RouteProgress, lookahead: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The task robots' carrots `(N, 2)` `lookahead` m ahead on their routes, moved sideways round
+    failed relays (rows `failed` of `xy` `(R, 2)`) that stand in their lanes, and the speed caps
+    `(N,)` for robots that cannot get round (`controllers.traffic.passing_offset`)."""
+    carrots = progress.points(lookahead)
+    if not len(failed):
+        return carrots, np.ones(n)
+    h = progress.routes.heading_at(progress.arc)
+    offset, cap = passing_offset(xy[:n], progress.points(0.0), np.stack([np.cos(h), np.sin(h)], axis=1), xy[failed])
+    hc = progress.routes.heading_at(progress.arc + lookahead)  # the lane's direction at the carrot
+    return carrots + offset[:, None] * np.stack([-np.sin(hc), np.cos(hc)], axis=1), cap
+
+
 def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: PatrolConfig,
            channel: ChannelModel, feasible: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Wheel commands `(N + M, 2)` and the task robots' speed scales `(N,)` for one control step.
@@ -790,13 +833,14 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
         keep = np.concatenate([np.arange(n), n + np.flatnonzero(~working)])  # robots that keep their own motion
         u_nom = avoid(xy[relays], u_nom, vel[relays], xy[keep], vel[keep], cfg.motion.max_speed, cfg.motion.avoid)
     lag = progress.owed()
+    carrots, pass_cap = _carrots(xy, n, n + np.flatnonzero(~working), progress, cfg.lookahead)
     f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, motion,
                           relay_vel=vel[relays], task_vel_meas=vel[:n],
                           task_lag=lag,
                           task_scale_max=cfg.motion.max_task_scale * headway_scale(xy[:n], heading[:n])
-                          * crossing_scale(xy[:n], heading[:n], v[:n]))
+                          * crossing_scale(xy[:n], heading[:n], v[:n]) * pass_cap)
     scale = f.task_scale
-    go = track(xy[:n], yaw[:n], v[:n], progress.points(cfg.lookahead), cfg.drive, cfg.ctrl_dt,
+    go = track(xy[:n], yaw[:n], v[:n], carrots, cfg.drive, cfg.ctrl_dt,
                speed_ref=scale * progress.routes.speed, standoff=np.full(n, cfg.lookahead))
     rel = track_velocity(yaw[relays], v[relays], f.u, cfg.drive, cfg.ctrl_dt)
     if cfg.motion.enabled and cfg.motion.guard:
@@ -905,10 +949,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="each tick acts on the plan started at the tick before (0.5 s old), as a robot whose "
                         "planner runs beside its motion; deterministic (default on; --no-pipelined: each tick "
                         "plans for itself)")
+    p.add_argument("--plan-process", action=argparse.BooleanOptionalAction, default=PatrolConfig.plan_process,
+                   help="compute the pipelined plans in a child process with its own planner, beside the "
+                        "simulation (default off; pays where a core is free for it, and more with a slow "
+                        "planner; its setup takes ~1-2 s longer; the runs are the same either way)")
     p.add_argument("--plan-thread", action=argparse.BooleanOptionalAction, default=PatrolConfig.plan_thread,
-                   help="compute the pipelined plan in a background thread, overlapping the physics (default "
-                        "off: the thread shares Python's lock with the loop and made the patrol 30-45%% slower "
-                        "on 2 cores; the runs are the same either way)")
+                   help="compute the pipelined plan in a background thread instead of in line (the thread "
+                        "shares Python's lock with the loop; --plan-process takes its place; the runs are the same)")
     p.add_argument("--plan-margin", type=float, default=PatrolConfig.plan_margin_db, metavar="DB",
                    help="plan for a radio this many dB weaker than the robots', so that links keep slack while "
                         f"relays move (default {PatrolConfig.plan_margin_db:g}; 0 plans at --power)")
@@ -1017,6 +1064,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
     return PatrolConfig(n_task=a.agents, n_relay=a.relays, power_dbm=a.power, duration=a.duration, seed=a.seed,
                         planner=a.planner, raw=a.raw, refine_iters=a.refine_iters,
                         refine_ascent=a.refine_ascent, pipelined=a.pipelined, plan_thread=a.plan_thread,
+                        plan_process=a.plan_process,
                         plan_margin_db=a.plan_margin,
                         plan_lead_s=a.plan_lead, reinforce=not a.no_reinforce, reinforce_after_s=a.reinforce_after,
                         robust=not a.no_robust,

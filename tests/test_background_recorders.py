@@ -114,7 +114,6 @@ def test_a_write_failure_in_the_child_is_raised_once_in_the_parent_and_close_sti
     to_child_recv, to_child_send = Pipe(duplex=False)
     to_parent_recv, to_parent_send = Pipe(duplex=False)
     t = threading.Thread(target=background.serve, args=(to_child_recv, to_parent_send), daemon=True)
-    monkeypatch.setattr(background.signal, "signal", lambda *a: None)  # serve runs in a thread here
     t.start()
     bg = BackgroundRecorders(_Thread(t), to_child_send, to_parent_recv).open(tmp_path, "run", PATROL.buildings, 3, 3)
     poses = [f for f in PATROL.frames() if isinstance(f, PoseFrame)]

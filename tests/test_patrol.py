@@ -620,16 +620,45 @@ def test_same_seed_same_trajectory(tmp_path: Path, pipelined: bool) -> None:
     assert not np.any(a.warnings) and a.min_upright > 0.9
 
 
-def test_the_plan_thread_changes_the_speed_not_the_run(tmp_path: Path) -> None:
-    """Pipelined plans computed in a background thread or at once in the tick that starts them:
-    the same schedule, so the same trajectories bit for bit."""
+def test_the_plan_thread_and_the_plan_process_change_the_speed_not_the_run(tmp_path: Path) -> None:
+    """Pipelined plans computed in a child process, in a background thread or at once in the tick
+    that starts them: the same schedule, so the same trajectories bit for bit (a failure included)."""
     cfg = patrol.PatrolConfig(n_task=4, n_relay=5, duration=12.0, seed=3, power_dbm=15.0, progress=False,
-                              out_dir=tmp_path, pipelined=True, plan_thread=False)
+                              out_dir=tmp_path, pipelined=True, plan_thread=False, plan_process=False,
+                              failures=((1, 6.0),))
     a = patrol.run_patrol(cfg)
-    b = patrol.run_patrol(replace(cfg, plan_thread=True, name="threaded"))
-    np.testing.assert_array_equal(a.task_xy, b.task_xy)
-    np.testing.assert_array_equal(a.relay_xy, b.relay_xy)
-    np.testing.assert_array_equal(a.ctrl_lambda2, b.ctrl_lambda2)
+    for other in (replace(cfg, plan_thread=True, name="threaded"), replace(cfg, plan_process=True, name="child")):
+        b = patrol.run_patrol(other)
+        np.testing.assert_array_equal(a.task_xy, b.task_xy)
+        np.testing.assert_array_equal(a.relay_xy, b.relay_xy)
+        np.testing.assert_array_equal(a.ctrl_lambda2, b.ctrl_lambda2)
+        assert a.robust_ticks == b.robust_ticks and a.staged_ticks == b.staged_ticks
+
+
+def test_a_planner_process_that_dies_is_one_line_and_the_recordings_are_finished(tmp_path: Path,
+                                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+    import signal
+
+    from sim.plan_worker import PlanWorker, PlanWorkerError
+    from sim.recorders import readback
+
+    real, seen = PlanWorker.plan, []
+
+    def plan(self: PlanWorker, *args: object) -> object:
+        seen.append(1)
+        if len(seen) == 5:
+            os.kill(self._child.proc.pid, signal.SIGKILL)
+            self._child.proc.wait()
+        return real(self, *args)
+
+    monkeypatch.setattr(PlanWorker, "plan", plan)
+    cfg = patrol.PatrolConfig(n_task=3, n_relay=3, duration=10.0, progress=False, out_dir=tmp_path, name="dies",
+                              plan_process=True)
+    with pytest.raises(PlanWorkerError, match=r"the planner process ended \(exit code -9\)"):
+        patrol.run_patrol(cfg)
+    assert readback.verify_rrd(tmp_path / "dies.rrd")
+    assert readback.mcap_summary(tmp_path / "dies.mcap")["complete"]
 
 
 def test_the_inline_executor_hands_back_results_and_errors() -> None:

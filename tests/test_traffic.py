@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from controllers.drive import DriveConfig, track
-from controllers.traffic import crossing_scale, headway_scale
+from controllers.drive import brake
+from controllers.traffic import crossing_scale, headway_scale, passing_offset
 from sim.world.scene import SceneConfig, build_world
 
 NORTH, WEST, SOUTH = np.array([0.0, 1.0]), np.array([-1.0, 0.0]), np.array([0.0, -1.0])
@@ -81,3 +82,53 @@ def test_task_robots_due_at_one_crossing_pass_one_after_the_other(give_way: bool
         assert end[0, 1] > cross[1] + 5.0 and end[1, 0] < cross[0] - 5.0  # both went through
     else:
         assert contacts > 0  # without the rule they meet in the crossing
+
+
+def test_a_stopped_robot_in_the_lane_is_passed_on_the_side_away_from_it_and_any_order() -> None:
+    heading = np.array([NORTH, NORTH, NORTH])
+    task = np.array([[0.0, 0.0], [20.0, 0.0], [40.0, 0.0]])
+    lane_xy = task.copy()
+    obstacles = np.array([[0.8, 8.0], [19.0, 6.0], [40.0, 30.0]])  # right of lane 0, left of lane 1, far for 2
+    off, cap = passing_offset(task, lane_xy, heading, obstacles)
+    np.testing.assert_allclose(off, [-0.8 + 2.5, 1.0 - 2.5, 0.0])  # left (west) positive
+    np.testing.assert_array_equal(cap, [1.0, 1.0, 1.0])
+    perm = [2, 0, 1]
+    off_p, _ = passing_offset(task[perm], lane_xy[perm], heading[perm], obstacles[::-1])
+    np.testing.assert_allclose(off_p, off[perm])
+    # translation changes nothing; an obstacle passed by more than behind_m, or off the lane, is ignored
+    np.testing.assert_allclose(passing_offset(task + 500.0, lane_xy + 500.0, heading, obstacles + 500.0)[0], off)
+    assert passing_offset(task[:1], lane_xy[:1], heading[:1], np.array([[0.0, -3.0], [2.6, 5.0]]))[0][0] == 0.0
+    # where the lane leaves no room to pass, the robot stops short instead
+    off, cap = passing_offset(task[:1], lane_xy[:1], heading[:1], np.array([[0.0, 5.0]]), max_offset_m=1.0)
+    assert off[0] == 1.0 and cap[0] == pytest.approx(0.4)
+
+
+def _pass_stopped_robot(steer: bool) -> tuple[int, np.ndarray]:
+    """A task robot driving north on a lane at 4 m/s towards a robot braked in it, 40 m ahead, for
+    20 s with the patrol's carrot law; (contact samples, the task robot's final position)."""
+    world = build_world(1, 1, SceneConfig())
+    lane_x, y0 = -100.5, -60.0  # a north-bound lane of the avenue x = -97.5
+    world.set_poses(np.array([[lane_x, y0], [lane_x + 0.3, y0 + 40.0]]), np.array([np.pi / 2, np.pi / 2]))
+    drive, dt, speed, look = DriveConfig(), 0.1, 4.0, 5.0
+    due, contacts = 0.0, 0
+    for _ in range(200):
+        xy, yaw, v = world.state()
+        ref = np.array([[lane_x, y0 + due]])
+        off, cap = passing_offset(xy[:1], ref, NORTH[None], xy[1:]) if steer else (np.zeros(1), np.ones(1))
+        due += cap[0] * speed * dt
+        carrot = ref + np.array([[off[0] * -1.0, look]])  # left of north is west
+        cmd = track(xy[:1], yaw[:1], v[:1], carrot, drive, dt, speed_ref=cap * speed, standoff=np.full(1, look))
+        world.set_wheel_speeds(np.vstack([cmd.wheel, brake(v[1:], drive, dt).wheel]))
+        world.step(int(round(dt / world.model.opt.timestep)))
+        contacts += world.collisions()[0] > 0
+    return contacts, world.xy()[0]
+
+
+@pytest.mark.parametrize("steer", [True, False])
+def test_a_task_robot_goes_round_a_failed_relay_in_its_lane_instead_of_pressing_into_it(steer: bool) -> None:
+    contacts, end = _pass_stopped_robot(steer)
+    if steer:
+        assert contacts == 0
+        assert end[1] > -60.0 + 60.0 and abs(end[0] - -100.5) < 1.0  # past it, and back on its lane
+    else:
+        assert contacts > 0

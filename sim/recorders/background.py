@@ -9,7 +9,7 @@
 
 Why: encoding a pose frame for both files costs ~0.4 ms of the loop's thread, sending it to a
 child ~0.02 ms; on a machine with a second core the child encodes while the loop simulates.
-The child (`python -m sim.recorders.background READ_FD WRITE_FD`) runs `open_recorders` and
+The child (`python -m sim.recorders.background READ_FD WRITE_FD`, `sim.child_process`) runs `open_recorders` and
 writes exactly what an in-process `Recorders` writes. Its end is the files' end in every case:
 the parent's `close()`, the parent's death (the pipe's end of file, SIGKILL included: the files
 are then finished, not cut at the last flush), or SIGTERM sent to the child. A write failure in
@@ -20,15 +20,14 @@ terminal reaches the child too, and it leaves that to the parent.
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
-import threading
 from multiprocessing.connection import Connection
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from sim.child_process import Child, child_ends, send_quietly
 from sim.frames import Buildings, PlanFrame, PoseFrame
 
 START_TIMEOUT_S = 60.0  # importing rerun on a cold disk can take seconds
@@ -55,30 +54,8 @@ class BackgroundRecorders:
     @classmethod
     def spawn(cls) -> BackgroundRecorders:
         """Start the child; it imports the recorders and waits for `open`."""
-        to_child_r, to_child_w = os.pipe()
-        to_parent_r, to_parent_w = os.pipe()
-        _widen(to_child_w)
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])  # the folder holding the `sim` package
-        env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
-        # Ctrl-C in a terminal goes to the whole group: the parent decides when the files end. An
-        # ignored signal stays ignored across exec, so the child starts with SIGINT ignored.
-        main = threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
-        try:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "sim.recorders.background", str(to_child_r), str(to_parent_w)],
-                pass_fds=(to_child_r, to_parent_w), env=env, stdin=subprocess.DEVNULL)
-        except OSError:
-            for fd in (to_child_w, to_parent_r):
-                os.close(fd)
-            raise
-        finally:
-            if main:
-                signal.signal(signal.SIGINT, previous)
-            os.close(to_child_r)
-            os.close(to_parent_w)
-        return cls(proc, Connection(to_child_w, readable=False), Connection(to_parent_r, writable=False))
+        child = Child.spawn("sim.recorders.background")
+        return cls(child.proc, child.send, child.recv)
 
     def open(self, out_dir: str | os.PathLike[str], name: str, buildings: Buildings, n_task: int, n_relay: int,
              **kwargs: Any) -> BackgroundRecorders:
@@ -156,13 +133,7 @@ class BackgroundRecorders:
 
     def _stop(self) -> None:
         """Close the pipes (the child's end of input) and reap the child."""
-        for c in (self._send, self._recv):
-            c.close()
-        try:
-            self._proc.wait(CLOSE_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
+        Child(self._proc, self._send, self._recv).stop()
 
     def __enter__(self) -> BackgroundRecorders:
         return self
@@ -178,22 +149,8 @@ class BackgroundRecorders:
                 c.close()
 
 
-PIPE_BYTES = 1 << 20  # a planning tick's frame with its two images is ~130 kB; Linux's default pipe holds 64 kB
-
-
-def _widen(fd: int) -> None:
-    """Let the pipe hold a few planning ticks, so that a send rarely waits for the child (Linux only)."""
-    try:
-        import fcntl
-
-        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
-    except (ImportError, OSError):  # another OS, or a lower /proc/sys/fs/pipe-max-size: the default size
-        pass
-
-
 def serve(recv: Connection, send: Connection) -> int:
     """The child's loop: open on request, then write every frame until `close` or the parent's end."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
     from sim.recorders import open_recorders
     import sim.recorders.mcap_recorder  # noqa: F401 (imported now, while the parent loads its planner)
     import sim.recorders.rerun_recorder  # noqa: F401
@@ -227,17 +184,10 @@ def serve(recv: Connection, send: Connection) -> int:
             try:
                 rec.close()
             except OSError as exc:
-                _send_quietly(send, ("error", type(exc).__name__, str(exc)))
-        _send_quietly(send, ("closed", None))
+                send_quietly(send, ("error", type(exc).__name__, str(exc)))
+        send_quietly(send, ("closed", None))
     return 0
 
 
-def _send_quietly(send: Connection, msg: tuple) -> None:
-    try:
-        send.send(msg)
-    except OSError:  # the parent is gone: nobody to tell
-        pass
-
-
 if __name__ == "__main__":
-    sys.exit(serve(Connection(int(sys.argv[1]), writable=False), Connection(int(sys.argv[2]), readable=False)))
+    sys.exit(serve(*child_ends(sys.argv[1:])))

@@ -1,0 +1,153 @@
+"""A helper process on two pipes: what the recorder and planner processes start from.
+
+    child = Child.spawn("sim.recorders.background")   # python -m sim.recorders.background R W
+    child = Child.start("sim.plan_worker", serve)     # serve(recv, send) in a fork, where that is safe
+    child.send.send(obj); child.recv.poll(0); child.recv.recv()
+
+The child gets the project on its path, its own ends of two pipes (the one to it widened so
+that a planning tick's frame rarely waits), and SIGINT ignored from its first instruction (Ctrl-C
+in a terminal reaches the whole process group; the parent decides when a child ends). Why a
+fresh interpreter rather than `multiprocessing`'s spawn: that re-imports the parent's `__main__`
+(`sim.patrol`: cvxpy, numba, ~1 s) before it can do anything. A fork (`Child.start`) copies what
+the parent imported already, and is taken only while the parent runs no other thread.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import multiprocessing.process
+import os
+import signal
+import subprocess
+from subprocess import Popen
+import sys
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from pathlib import Path
+
+PIPE_BYTES = 1 << 20  # a planning tick's frame with its two images is ~130 kB; Linux's default pipe holds 64 kB
+REAP_TIMEOUT_S = 120.0
+
+
+class _Forked:
+    """A forked `multiprocessing.Process` behind the part of `subprocess.Popen` that `Child` uses."""
+
+    def __init__(self, proc: multiprocessing.process.BaseProcess) -> None:
+        self._proc = proc
+        self.pid = proc.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self._proc.exitcode
+
+    def poll(self) -> int | None:
+        return self._proc.exitcode
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._proc.join(timeout)
+        if self._proc.exitcode is None:
+            raise subprocess.TimeoutExpired("forked child", timeout or 0.0)
+        return self._proc.exitcode
+
+    def kill(self) -> None:
+        self._proc.kill()
+
+
+@dataclass
+class Child:
+    """A running helper: its process and the parent's ends of the pipes."""
+
+    proc: Popen | _Forked
+    send: Connection  # parent -> child
+    recv: Connection  # child -> parent
+
+    @classmethod
+    def start(cls, module: str, serve: Callable[[Connection, Connection], int]) -> Child:
+        """`serve(from_parent, to_parent)` in a forked copy of this process where it runs no other
+        thread (nothing to import again: the child starts in milliseconds), else `spawn(module)`."""
+        if threading.active_count() > 1 or not hasattr(os, "fork"):  # a fork copies no other thread, nor its locks
+            return cls.spawn(module)
+        ctx = multiprocessing.get_context("fork")
+        to_child_r, to_child_w = ctx.Pipe(duplex=False)
+        to_parent_r, to_parent_w = ctx.Pipe(duplex=False)
+        _widen(to_child_w.fileno())
+        proc = ctx.Process(target=_forked_main, args=(serve, to_child_r, to_parent_w, (to_child_w, to_parent_r)),
+                           name=module, daemon=True)
+        proc.start()
+        to_child_r.close()
+        to_parent_w.close()
+        return cls(_Forked(proc), to_child_w, to_parent_r)
+
+    @classmethod
+    def spawn(cls, module: str) -> Child:
+        """`python -m module READ_FD WRITE_FD`; raises OSError (or ValueError where the OS passes
+        no file descriptors, i.e. Windows) when it cannot start."""
+        to_child_r, to_child_w = os.pipe()
+        to_parent_r, to_parent_w = os.pipe()
+        _widen(to_child_w)
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])  # the folder holding the `sim` package
+        env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+        # an ignored signal stays ignored across exec, so the child starts with SIGINT ignored
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            proc = subprocess.Popen([sys.executable, "-m", module, str(to_child_r), str(to_parent_w)],
+                                    pass_fds=(to_child_r, to_parent_w), env=env, stdin=subprocess.DEVNULL)
+        except (OSError, ValueError):
+            for fd in (to_child_w, to_parent_r):
+                os.close(fd)
+            raise
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, previous)
+            os.close(to_child_r)
+            os.close(to_parent_w)
+        return cls(proc, Connection(to_child_w, readable=False), Connection(to_parent_r, writable=False))
+
+    def stop(self) -> None:
+        """Close the pipes (the child's end of input) and reap it; killed if it does not end."""
+        for c in (self.send, self.recv):
+            c.close()
+        try:
+            self.proc.wait(REAP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _forked_main(serve: Callable[[Connection, Connection], int], recv: Connection, send: Connection,
+                 parent_ends: tuple[Connection, ...]) -> None:
+    """The forked child: the parent's ends closed (so that its death is this end of file), Ctrl-C
+    left to the parent, SIGTERM its default (the parent's handler would unwind the parent's code)."""
+    for c in parent_ends:
+        c.close()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    sys.exit(serve(recv, send))
+
+
+def child_ends(argv: list[str]) -> tuple[Connection, Connection]:
+    """In the child: (from the parent, to the parent) from `argv` [READ_FD, WRITE_FD]."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return Connection(int(argv[0]), writable=False), Connection(int(argv[1]), readable=False)
+
+
+def send_quietly(conn: Connection, msg: object) -> None:
+    """Send, or nothing where the other side is gone (nobody left to tell)."""
+    try:
+        conn.send(msg)
+    except OSError:
+        pass
+
+
+def _widen(fd: int) -> None:
+    """Let the pipe hold a few planning ticks (Linux only; elsewhere the default size)."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+    except (ImportError, OSError):  # another OS, or a lower /proc/sys/fs/pipe-max-size
+        pass
