@@ -476,30 +476,32 @@ def guard_commands(team_xy: np.ndarray, team_yaw: np.ndarray, v_task: np.ndarray
     timetable (`lag` `(N,)` s) never brake for it.
     """
     may_wait = cfg.task_yield & (lag <= cfg.max_lag_s)  # (N,)
-    stop_t, stop_r = brake(v_task, drive, dt), brake(v_relay, drive, dt)
     waits = [may_wait & (effect < 0), may_wait]
+    # every fallback is made only if the guard gets that far: most steps keep the filtered commands
 
-    def task_cmd(wait: np.ndarray) -> DriveCommand:
+    @functools.cache
+    def task_cmd(i: int) -> DriveCommand:  # the task robots of waits[i] braking
+        stop_t, wait = brake(v_task, drive, dt), waits[i]
         return DriveCommand(np.where(wait, stop_t.v, go.v), np.where(wait, stop_t.omega, go.omega),
                             np.where(wait[:, None], stop_t.wheel, go.wheel))
 
-    some, every = task_cmd(waits[0]), task_cmd(waits[1])
-    options: list[tuple[DriveCommand, DriveCommand | Callable[[], DriveCommand]]] = [(go, rel), (some, rel), (every, rel)]
+    Maker = Callable[[], DriveCommand]
+    options: list[tuple[Maker, Maker]] = [(lambda: go, lambda: rel), (lambda: task_cmd(0), lambda: rel),
+                                          (lambda: task_cmd(1), lambda: rel)]
     for slide in slides:  # at the guard's floor: relays slide along it while every task robot waits
-        options.append((every, functools.cache(slide)))  # made only if the guard gets this far
-    options.append((every, stop_r))
+        options.append((lambda: task_cmd(1), functools.cache(slide)))
+    options.append((lambda: task_cmd(1), lambda: brake(v_relay, drive, dt)))
 
-    def joined(t: DriveCommand, r: DriveCommand | Callable[[], DriveCommand]) -> tuple[np.ndarray, np.ndarray]:
-        r = r() if callable(r) else r
-        return np.concatenate([t.v, r.v]), np.concatenate([t.omega, r.omega])
+    def joined(t: Maker, r: Maker) -> tuple[np.ndarray, np.ndarray]:
+        tc, rc = t(), r()
+        return np.concatenate([tc.v, rc.v]), np.concatenate([tc.omega, rc.omega])
 
     k = guarded_choice(team_xy, team_yaw, [functools.partial(joined, t, r) for t, r in options],
                        channel, cfg, dt, broken=2)
     if k == 0:
         return go, rel, scale
     t_cmd, r_cmd = options[k]
-    r_cmd = r_cmd() if callable(r_cmd) else r_cmd
-    return t_cmd, r_cmd, np.where(waits[min(k, 2) - 1], 0.0, scale)
+    return t_cmd(), r_cmd(), np.where(waits[min(k, 2) - 1], 0.0, scale)
 
 
 def task_scale_bounds(task_lag: np.ndarray | None, n: int, cfg: MotionConfig
