@@ -35,6 +35,31 @@ class AvoidConfig:
     turns_deg: tuple[float, ...] = (30.0, 60.0, 90.0, 120.0, 150.0, 180.0)  # candidate turns, both ways
 
 
+def heading_into(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, gap_m: float = 2.0,
+                 cos_min: float = 0.1) -> np.ndarray:
+    """(M,) bool: relays at `relay_xy` `(M, 2)` with headings `yaw` `(M,)` driving forward (`v` `(M,)`
+    m/s > 0) towards another relay closer than `gap_m`: one within acos(`cos_min`) of straight
+    ahead, i.e. anywhere but abeam or behind (two relays side by side close in at a shallow angle).
+
+    Why: the connectivity filter and the guard's slide correct velocities after the clearance push
+    and the avoidance, and where two relays bridge the same links they pull them onto one spot (two
+    relays there raise λ2); a unicycle steering for a velocity that no longer closes the pair
+    still drives into its neighbour while it turns. Such a relay brakes and only turns, before the
+    braking guard checks the commands.
+    """
+    m = len(relay_xy)
+    if m < 2:
+        return np.zeros(m, dtype=bool)
+    d = relay_xy[None, :, :] - relay_xy[:, None, :]  # (M, M, 2) from i to j
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (M, M)
+    close = (dist < gap_m) & ~np.eye(m, dtype=bool)
+    if not close.any():
+        return np.zeros(m, dtype=bool)
+    heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (M, 2)
+    ahead = np.einsum("ijk,ik->ij", d, heading) > cos_min * dist  # (M, M) j in front of i
+    return (close & ahead).any(axis=1) & (np.asarray(v) > 0.0)
+
+
 def _turns(cfg: AvoidConfig) -> list[float]:
     """The candidate turns in degrees, each both ways (180° once)."""
     return [x for a in cfg.turns_deg for x in ((a,) if a % 360.0 == 180.0 else (a, -a))]

@@ -41,8 +41,8 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from controllers.avoidance import AvoidConfig, avoid
-from controllers.drive import DriveCommand, DriveConfig, brake, track, track_velocity
+from controllers.avoidance import AvoidConfig, avoid, heading_into
+from controllers.drive import DriveCommand, DriveConfig, brake, track, track_velocity, unicycle_to_wheels
 from controllers.expert import DisconnectedPlanWarning
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
 from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands,
@@ -842,7 +842,14 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     scale = f.task_scale
     go = track(xy[:n], yaw[:n], v[:n], carrots, cfg.drive, cfg.ctrl_dt,
                speed_ref=scale * progress.routes.speed, standoff=np.full(n, cfg.lookahead))
-    rel = track_velocity(yaw[relays], v[relays], f.u, cfg.drive, cfg.ctrl_dt)
+    def apart(cmd: DriveCommand) -> DriveCommand:  # a relay that would drive into a touching one brakes
+        into = heading_into(xy[relays], yaw[relays], cmd.v) if cfg.motion.enabled and cfg.motion.avoid.enabled else ()
+        if not np.any(into):
+            return cmd
+        speed = np.where(into, brake(v[relays], cfg.drive, cfg.ctrl_dt).v, cmd.v)  # (M,) it still turns
+        return DriveCommand(speed, cmd.omega, unicycle_to_wheels(speed, cmd.omega, cfg.drive))
+
+    rel = apart(track_velocity(yaw[relays], v[relays], f.u, cfg.drive, cfg.ctrl_dt))
     if cfg.motion.enabled and cfg.motion.guard:
         team = np.concatenate([np.arange(n), relays])
 
@@ -855,7 +862,7 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
             u = slide_u(climb)
             if not climb and not slides_on(u, yaw[relays]):
                 u = slide_u(True)
-            return track_velocity(yaw[relays], v[relays], u, cfg.drive, cfg.ctrl_dt)
+            return apart(track_velocity(yaw[relays], v[relays], u, cfg.drive, cfg.ctrl_dt))
 
         go, rel, scale = guard_commands(xy[team], yaw[team], v[:n], v[relays], go, rel, scale, f.task_effect, lag,
                                         channel, motion, cfg.drive, cfg.ctrl_dt,

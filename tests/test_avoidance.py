@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controllers.avoidance import AvoidConfig, avoid, candidate_velocities, closest_pass
-from controllers.drive import DriveConfig, track, track_velocity
+from controllers.avoidance import AvoidConfig, avoid, candidate_velocities, closest_pass, heading_into
+from controllers.drive import DriveCommand, DriveConfig, track, track_velocity, unicycle_to_wheels
 from sim.world.scene import SceneConfig, build_world
 
 CFG = AvoidConfig()
@@ -114,3 +114,40 @@ def test_a_relay_and_a_task_robot_meeting_on_a_lane_pass_each_other(with_avoidan
         assert end[0, 1] > -110.0 and end[1, 1] < -160.0  # both got past
     else:
         assert contacts > 0  # straight at each other, they collide
+
+
+def test_a_relay_heading_into_a_touching_one_is_found_in_any_order() -> None:
+    xy = np.array([[0.0, 0.0], [1.5, 0.0], [30.0, 0.0], [31.0, 1.8]])
+    yaw = np.array([0.0, np.pi / 2, 0.0, np.pi])  # 0 faces 1; 1 drives past 0 sideways; 2 far; 3 faces 2 but not within 2 m
+    into = heading_into(xy, yaw, np.full(4, 3.0))
+    np.testing.assert_array_equal(into, [True, False, False, False])
+    np.testing.assert_array_equal(heading_into(xy, yaw, np.array([-1.0, 3.0, 3.0, 3.0])), [False] * 4)  # reversing
+    perm = [3, 1, 0, 2]
+    np.testing.assert_array_equal(heading_into(xy[perm] + 100.0, yaw[perm], np.full(4, 3.0)), into[perm])
+    assert not heading_into(xy[:1], yaw[:1], np.ones(1)).any()
+
+
+def _converge(brake_into: bool) -> int:
+    """Two relays 6 m apart side by side, both steered at one point 30 m ahead (as the filter pulls two
+    relays that bridge the same links) in the MuJoCo world for 12 s; contact samples."""
+    from controllers.drive import brake
+
+    world = build_world(0, 2, SceneConfig())
+    world.set_poses(np.array([[-150.0, -103.0], [-150.0, -97.0]]), np.zeros(2))
+    drive, dt, goal, contacts = DriveConfig(), 0.1, np.array([-120.0, -100.0]), 0
+    for _ in range(120):
+        xy, yaw, v = world.state()
+        cmd = track_velocity(yaw, v, (goal - xy) * 0.3, drive, dt)
+        if brake_into:
+            into = heading_into(xy, yaw, cmd.v)
+            speed = np.where(into, brake(v, drive, dt).v, cmd.v)
+            cmd = DriveCommand(speed, cmd.omega, unicycle_to_wheels(speed, cmd.omega, drive))
+        world.set_wheel_speeds(cmd.wheel)
+        world.step(int(round(dt / world.model.opt.timestep)))
+        contacts += world.collisions()[0] > 0
+    return contacts
+
+
+def test_relays_pulled_onto_one_spot_stop_short_of_each_other_instead_of_pressing_together() -> None:
+    assert _converge(brake_into=False) > 0
+    assert _converge(brake_into=True) == 0
