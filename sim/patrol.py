@@ -102,8 +102,8 @@ class PatrolConfig:
     # write the recordings in a child process (sim.recorders.background): the loop only hands frames over
     record_process: bool = True
     # compute the pipelined plans in a child process with its own planner (sim.plan_worker; the same
-    # runs); takes the place of plan_thread. Off: on 2 vCPUs the child slows the loop's own stages
-    # about as much as it saves (docs/DESIGN.md, "The recorders in a child process")
+    # runs); takes the place of plan_thread. Off: its setup waits ~1 s for the child's planner, more
+    # than a default 180 s run gains in the loop (docs/DESIGN.md, "The recorders (and, opt-in, ...")
     plan_process: bool = False
     summary_json: Path | None = None  # `main` also writes the summary here (summary_record)
     assert_connected: bool = False
