@@ -300,8 +300,9 @@ class PlanJobs(Protocol):
 class HighLevelController:
     """Keeps the relay team's state (failed, waypoints, previous plan) between planning ticks.
 
-    `planner` computes the plans here; with `jobs` (and `planner` None) they are computed by
-    `jobs` instead, the pipelined ones while this process goes on, and the same plans result.
+    `planner` computes the plans here; with `jobs` the pipelined ones are computed by `jobs`
+    instead, while this process goes on (and every plan where `planner` is None), and the same
+    plans result.
     """
 
     def __init__(self, planner: Planner | None, n_relay: int, cfg: HighLevelConfig = HighLevelConfig(),
@@ -413,7 +414,7 @@ class HighLevelController:
         n_avail = int(self.available.sum())
         check, self._check_pending = self._check_pending, False
         planned_for = self._plan_input(t, task_xy) if forecast else np.array(task_xy, dtype=float)
-        if self._jobs is not None:
+        if self.planner is None:
             plan, ms, spare, self.robust = self._jobs.plan(planned_for, self.planning_power_dbm, self.cfg.power_dbm,
                                                            n_avail).result()
         else:

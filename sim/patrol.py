@@ -53,7 +53,7 @@ from controllers.transition import in_step_velocity
 from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import Recorders, open_recorders
-from sim.plan_worker import PlannerSetupError, PlanWorker
+from sim.plan_worker import PlanWorker
 from sim.recorders.background import BackgroundRecorders
 from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power, laplacian, mst_relays
 from sim.world.routes import PATROL_SPEED, RouteProgress, RouteSet, due_positions, off_street, routes_for
@@ -102,9 +102,8 @@ class PatrolConfig:
     # write the recordings in a child process (sim.recorders.background): the loop only hands frames over
     record_process: bool = True
     # compute the pipelined plans in a child process with its own planner (sim.plan_worker; the same
-    # runs); takes the place of plan_thread. Off: its setup waits ~1 s for the child's planner, more
-    # than a default 180 s run gains in the loop (docs/DESIGN.md, "The recorders (and, opt-in, ...")
-    plan_process: bool = False
+    # runs) where this process may use two CPUs or more; takes the place of plan_thread
+    plan_process: bool = True
     summary_json: Path | None = None  # `main` also writes the summary here (summary_record)
     assert_connected: bool = False
     failures: tuple[tuple[int, float], ...] = ()  # (relay id, time s)
@@ -607,7 +606,8 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
     _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
     hl_cfg = high_level_config(cfg)
     # both children start first, so that their imports (torch and the weights; rerun) overlap
-    worker = _spawn_planner(cfg, hl_cfg) if planner is None and cfg.plan_process and cfg.pipelined else None
+    worker = (_spawn_planner(cfg, hl_cfg) if planner is None and cfg.plan_process and cfg.pipelined
+              and usable_cpus() >= 2 else None)
     background = _spawn_recorders() if cfg.record_process else None
     try:
         try:
@@ -628,6 +628,14 @@ def high_level_config(cfg: PatrolConfig) -> HighLevelConfig:
                            pipelined=cfg.pipelined, plan_thread=cfg.plan_thread and not cfg.plan_process,
                            plan_margin_db=cfg.plan_margin_db, keep_clear=off_street, plan_lead_s=cfg.plan_lead_s,
                            reinforce=cfg.reinforce, reinforce_after_s=cfg.reinforce_after_s, robust=cfg.robust)
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity where the OS reports one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
 
 
 def _spawn_planner(cfg: PatrolConfig, hl_cfg: HighLevelConfig) -> PlanWorker | None:
@@ -653,15 +661,8 @@ def _run_with(cfg: PatrolConfig, world: World, planner: Planner | None, worker: 
               background: BackgroundRecorders | None, hl_cfg: HighLevelConfig, t_setup: float) -> PatrolResult:
     """`run_patrol` past the world: the planner (here, or `worker`'s), the routes and the
     high-level controller, then the loop."""
-    if worker is not None:
-        try:
-            worker.wait_ready()
-        except PlannerSetupError as exc:
-            if exc.input_error:
-                raise InputError(str(exc)) from None
-            raise RuntimeError(f"the planner process could not build its planner: {exc}") from None
-    else:
-        planner = planner if planner is not None else make_planner(cfg)
+    # this process plans tick 0 itself (while the child loads its copy), the child the pipelined plans
+    planner = planner if planner is not None else make_planner(cfg)
     # the high-level controller replaces a plan that does not connect (and counts it): no warning each tick
     warnings.filterwarnings("ignore", category=DisconnectedPlanWarning)
     routes = routes_for(cfg.n_task, cfg.seed, cfg.task_speed)
@@ -958,11 +959,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "plans for itself)")
     p.add_argument("--plan-process", action=argparse.BooleanOptionalAction, default=PatrolConfig.plan_process,
                    help="compute the pipelined plans in a child process with its own planner, beside the "
-                        "simulation (default off; pays where a core is free for it, and more with a slow "
-                        "planner; its setup takes ~1-2 s longer; the runs are the same either way)")
+                        "simulation (default on where two CPUs or more are free to this process; the runs are "
+                        "the same either way)")
     p.add_argument("--plan-thread", action=argparse.BooleanOptionalAction, default=PatrolConfig.plan_thread,
-                   help="compute the pipelined plan in a background thread instead of in line (the thread "
-                        "shares Python's lock with the loop; --plan-process takes its place; the runs are the same)")
+                   help="with --no-plan-process: compute the pipelined plan in a background thread instead "
+                        "of in line (the thread shares Python's lock with the loop; the runs are the same)")
     p.add_argument("--plan-margin", type=float, default=PatrolConfig.plan_margin_db, metavar="DB",
                    help="plan for a radio this many dB weaker than the robots', so that links keep slack while "
                         f"relays move (default {PatrolConfig.plan_margin_db:g}; 0 plans at --power)")

@@ -1,9 +1,8 @@
 """The patrol's pipelined plans in a child process with its own planner (`PatrolConfig.plan_process`).
 
     worker = PlanWorker.spawn(cfg, hl_cfg)     # early: the child loads torch and the weights meanwhile
-    ...                                        # build the world, open the recorders
-    worker.wait_ready()                        # InputError here for a corrupt model, as in process
-    hl = HighLevelController(None, cfg.n_relay, hl_cfg, jobs=worker)
+    ...                                        # build the world and this process's planner for tick 0
+    hl = HighLevelController(planner, cfg.n_relay, hl_cfg, jobs=worker)   # the pipelined plans: the child's
     ...
     worker.close()
 
@@ -13,8 +12,8 @@ does not. The child (a fork of the patrol where it runs no other thread, else `p
 sim.plan_worker READ_FD WRITE_FD`; `sim.child_process`) builds
 its planner with `sim.patrol.make_planner` from the same settings and runs the two jobs the
 controller hands out (`controllers.high_level.PlanJobs`), in order, so the runs are the
-in-line runs. Its planner's load (torch, the weights: ~1-2 s) overlaps with the parent's setup,
-and the parent never loads torch.
+in-line runs. Its planner's load (torch, the weights: ~1-2 s) overlaps with the parent's own
+(the parent plans tick 0 itself), so the setup takes about as long as without it.
 """
 
 from __future__ import annotations
@@ -116,7 +115,10 @@ class PlanWorker:
     def _job(self, name: str, *args: object) -> _Answer:
         if self._closed:
             raise ValueError("the planner process is closed")
-        self.wait_ready()
+        try:
+            self.wait_ready()
+        except PlannerSetupError as exc:  # the parent's own copy was built: an internal failure, one line
+            raise PlanWorkerError(f"the planner process could not build its planner: {exc}") from None
         answer = _Answer(self)
         self._send(("job", name, args))
         self._pending.append(answer)
