@@ -6,8 +6,8 @@ Runtime (this code) and on PyTorch eager (the code before), and in bf16, on one 
 
 - `plan()` median at about 10 and 20 agents in all (raw CNN and refined; teams as in
   `benchmarks/bench_planner.py`);
-- the default patrol (5 + 5 robots, 21 dBm, both recorders) on this code's fp32 and bf16 paths
-  and on the code before (fp32 on PyTorch, the pipelined plan in a background thread, the full
+- the default patrol (5 + 5 robots, 21 dBm, both recorders) on this code's fp32 and bf16 paths,
+  with the pipelined plan in a child process (the default) and in line, and on the code before (fp32 on PyTorch, the pipelined plan in a background thread, the full
   model in fp32): the loop's wall time, its `mj_step` time, and `mj_step` alone on the same world
   for the same simulated time.
 
@@ -76,11 +76,14 @@ def mj_step_alone(cfg: PatrolConfig) -> float:
     return time.perf_counter() - t0
 
 
-# (precision, runtime, weights, plan in a thread): this code's fp32 and bf16 patrols first, then
-# the code before (fp32 on PyTorch eager; the plan in a thread; the full model in fp32)
-PATROLS = (("fp32", "onnx", FAST_WEIGHTS, False), ("fp32", "torch", FAST_WEIGHTS, False),
-           ("fp32", "torch", FAST_WEIGHTS, True), ("fp32", "torch", DEFAULT_WEIGHTS, False),
-           ("bf16", "torch", DEFAULT_WEIGHTS, False), ("bf16", "torch", DEFAULT_WEIGHTS, True))
+# (precision, runtime, weights, where the pipelined plan runs: "line", "thread" or "process"): this
+# code's fp32 and bf16 patrols with the plan in a child process (the default) and in line, then the
+# paths before (fp32 on PyTorch eager; the plan in a thread; the full model in fp32)
+PATROLS = (("fp32", "onnx", FAST_WEIGHTS, "process"), ("fp32", "onnx", FAST_WEIGHTS, "line"),
+           ("fp32", "torch", FAST_WEIGHTS, "line"), ("fp32", "torch", FAST_WEIGHTS, "thread"),
+           ("fp32", "torch", DEFAULT_WEIGHTS, "line"), ("bf16", "torch", DEFAULT_WEIGHTS, "process"),
+           ("bf16", "torch", DEFAULT_WEIGHTS, "line"), ("bf16", "torch", DEFAULT_WEIGHTS, "thread"))
+WHERE = {"line": "in line", "thread": "thread", "process": "child process"}
 
 
 def patrol_rows(duration: float) -> list[str]:
@@ -89,10 +92,11 @@ def patrol_rows(duration: float) -> list[str]:
     with tempfile.TemporaryDirectory() as tmp:
         base = PatrolConfig(duration=duration, progress=False, out_dir=Path(tmp), name="bench", overwrite=True)
         alone = mj_step_alone(base)
-        for precision, runtime, weights, thread in PATROLS:
-            r = run_patrol(replace(base, precision=precision, runtime=runtime, weights=weights, plan_thread=thread))
+        for precision, runtime, weights, where in PATROLS:
+            r = run_patrol(replace(base, precision=precision, runtime=runtime, weights=weights,
+                                   plan_thread=where == "thread", plan_process=where == "process"))
             t = r.timing
-            rows.append(f"| {precision} | {runtime} | {weights.name} | {'thread' if thread else 'in line'} | "
+            rows.append(f"| {precision} | {runtime} | {weights.name} | {WHERE[where]} | "
                         f"{r.real_time_factor:.1f}x | {r.wall:.2f} s | {t.physics:.2f} s | {alone:.2f} s | "
                         f"{r.wall / alone:.1f}x | {t.control:.2f} / {t.planning:.2f} / {t.recording:.2f} s | "
                         f"{100 * r.feasible_connected_share:.1f} % |")

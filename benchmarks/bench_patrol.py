@@ -86,8 +86,10 @@ def main() -> int:
     p.add_argument("--refine-ascent", choices=("repair", "always"), default=PatrolConfig.refine_ascent)
     p.add_argument("--pipelined", action=argparse.BooleanOptionalAction, default=PatrolConfig.pipelined,
                    help="act on the plan started one tick before (default on, as the patrol)")
+    p.add_argument("--plan-process", action=argparse.BooleanOptionalAction, default=PatrolConfig.plan_process,
+                   help="compute that plan in a child process (default on where two CPUs are free, as the patrol)")
     p.add_argument("--plan-thread", action=argparse.BooleanOptionalAction, default=PatrolConfig.plan_thread,
-                   help="compute that plan in a background thread (default off, as the patrol)")
+                   help="compute that plan in a background thread instead (implies --no-plan-process)")
     p.add_argument("--plan-margin", type=float, default=PatrolConfig.plan_margin_db, metavar="DB",
                    help="plan for a radio this many dB weaker (as the patrol's --plan-margin)")
     p.add_argument("--seed", type=int, default=None, help="seeded street loops instead of the Fig. 8 ring")
@@ -106,7 +108,8 @@ def main() -> int:
         out = a.out or Path(tmp)
         planner = _SeedPlanner() if a.planner == "seed" else None
         cfg = replace(PatrolConfig(), duration=a.duration, planner=a.planner, raw=a.raw, weights=a.weights,
-                      refine_iters=a.refine_iters, refine_ascent=a.refine_ascent, pipelined=a.pipelined, plan_thread=a.plan_thread, sim_dt=a.sim_dt,
+                      refine_iters=a.refine_iters, refine_ascent=a.refine_ascent, pipelined=a.pipelined, plan_thread=a.plan_thread,
+                      plan_process=a.plan_process and not a.plan_thread, sim_dt=a.sim_dt,
                       plan_margin_db=a.plan_margin, seed=a.seed, precision=a.precision, runtime=a.runtime,
                       motion=MotionConfig(enabled=not a.no_filter),
                       ctrl_dt=a.ctrl_dt, out_dir=out, name="bench", progress=False)
@@ -121,7 +124,7 @@ def main() -> int:
     tm = res.timing
     n_plan = len(res.lambda2)
     print(f"patrol benchmark: {cfg.n_task} task + {cfg.n_relay} relay, {cfg.duration:g} s simulated, "
-          f"planner {cfg.planner}{' raw' if cfg.raw else f' (refine {cfg.refine_iters} its, ascent {cfg.refine_ascent})'}{', pipelined' if cfg.pipelined else ''}{' in a thread' if cfg.plan_thread else ''}, "
+          f"planner {cfg.planner}{' raw' if cfg.raw else f' (refine {cfg.refine_iters} its, ascent {cfg.refine_ascent})'}{', pipelined' if cfg.pipelined else ''}{' in a thread' if cfg.plan_thread else ' in a child process' if cfg.plan_process else ''}, "
           f"margin {cfg.plan_margin_db:g} dB{'' if cfg.seed is None else f', seed {cfg.seed}'}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
           f"plan_dt {cfg.plan_dt:g} s, record_dt {cfg.record_dt:g} s; cpus {os.cpu_count()}, "
           f"load {os.getloadavg()[0]:.1f}, CPU time stolen by the hypervisor {steal_share(cpu0, cpu1)}")
@@ -131,7 +134,7 @@ def main() -> int:
     print(f"  control   {tm.control:7.2f} s  ({1e6 * tm.control / (cfg.duration / cfg.ctrl_dt):.0f} µs per tick)")
     print(f"  planning  {tm.planning:7.2f} s  ({1e3 * tm.planning / max(n_plan, 1):.1f} ms per tick, {n_plan} ticks"
           + (f"; waiting for the background planner, whose own time was {tm.planner_compute:.2f} s)"
-             if cfg.plan_thread else ")"))
+             if cfg.plan_thread or cfg.plan_process else ")"))
     print(f"  recording {tm.recording:7.2f} s  ({', '.join(f'{k} {v / 1e6:.1f} MB' for k, v in sizes.items())})")
     print(f"  loop      {res.wall:7.2f} s  -> real-time factor {res.real_time_factor:.1f}x "
           f"(target >= 20x: {'met' if res.real_time_factor >= 20 else 'NOT met'})")
