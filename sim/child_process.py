@@ -66,8 +66,11 @@ class Child:
     @classmethod
     def start(cls, module: str, serve: Callable[[Connection, Connection], int]) -> Child:
         """`serve(from_parent, to_parent)` in a forked copy of this process where it runs no other
-        thread (nothing to import again: the child starts in milliseconds), else `spawn(module)`."""
-        if threading.active_count() > 1 or not hasattr(os, "fork"):  # a fork copies no other thread, nor its locks
+        thread, on Linux (nothing to import again: the child starts in milliseconds), else
+        `spawn(module)`."""
+        # a fork copies no other thread (nor the locks they hold); outside Linux system libraries may
+        # not survive one (Python's own default there is a fresh interpreter too)
+        if threading.active_count() > 1 or not sys.platform.startswith("linux"):
             return cls.spawn(module)
         ctx = multiprocessing.get_context("fork")
         to_child_r, to_child_w = ctx.Pipe(duplex=False)
