@@ -301,15 +301,12 @@ class HighLevelController:
     """Keeps the relay team's state (failed, waypoints, previous plan) between planning ticks.
 
     `planner` computes the plans here; with `jobs` the pipelined ones are computed by `jobs`
-    instead, while this process goes on (and every plan where `planner` is None), and the same
-    plans result.
+    instead, while this process goes on, and the same plans result.
     """
 
-    def __init__(self, planner: Planner | None, n_relay: int, cfg: HighLevelConfig = HighLevelConfig(),
+    def __init__(self, planner: Planner, n_relay: int, cfg: HighLevelConfig = HighLevelConfig(),
                  jobs: PlanJobs | None = None) -> None:
         check_assign_rule(cfg.stalled_assignment, "stalled_assignment")
-        if planner is None and jobs is None:
-            raise ValueError("a planner or the jobs that plan are needed")
         self.planner = planner
         self._jobs = jobs
         self.cfg = cfg
@@ -414,12 +411,8 @@ class HighLevelController:
         n_avail = int(self.available.sum())
         check, self._check_pending = self._check_pending, False
         planned_for = self._plan_input(t, task_xy) if forecast else np.array(task_xy, dtype=float)
-        if self.planner is None:
-            plan, ms, spare, self.robust = self._jobs.plan(planned_for, self.planning_power_dbm, self.cfg.power_dbm,
-                                                           n_avail).result()
-        else:
-            plan, ms, spare, self.robust = _timed_plan(self.planner, planned_for, self.planning_power_dbm,
-                                                       self.cfg.power_dbm, n_avail, *self._robust_args())
+        plan, ms, spare, self.robust = _timed_plan(self.planner, planned_for, self.planning_power_dbm,
+                                                   self.cfg.power_dbm, n_avail, *self._robust_args())
         if check:
             self._check_margin(spare)
         return plan, self._targets(plan, n_avail, planned_for), ms, planned_for

@@ -26,6 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
+from typing import Any
 
 PIPE_BYTES = 1 << 20  # a planning tick's frame with its two images is ~130 kB; Linux's default pipe holds 64 kB
 REAP_TIMEOUT_S = 120.0
@@ -37,10 +38,6 @@ class _Forked:
     def __init__(self, proc: multiprocessing.process.BaseProcess) -> None:
         self._proc = proc
         self.pid = proc.pid
-
-    @property
-    def returncode(self) -> int | None:
-        return self._proc.exitcode
 
     def poll(self) -> int | None:
         return self._proc.exitcode
@@ -55,23 +52,49 @@ class _Forked:
         self._proc.kill()
 
 
+class ChildGone(OSError):
+    """The child process ended, or stopped answering (one line: which, and its exit code)."""
+
+
 @dataclass
 class Child:
-    """A running helper: its process and the parent's ends of the pipes."""
+    """A running helper: its process, the parent's ends of the pipes, and what to call it in messages."""
 
     proc: Popen | _Forked
     send: Connection  # parent -> child
     recv: Connection  # child -> parent
+    what: str = "helper"  # "the <what> process ended ..."
+
+    def put(self, msg: object) -> None:
+        """Send `msg`; `ChildGone` where the child is gone."""
+        try:
+            self.send.send(msg)
+        except OSError:
+            raise self.gone() from None
+
+    def get(self, timeout: float) -> Any:
+        """The child's next message, waiting at most `timeout` s; `ChildGone` where it is gone or silent."""
+        try:
+            ready = self.recv.poll(timeout)
+            if ready:
+                return self.recv.recv()
+        except (EOFError, OSError):
+            raise self.gone() from None
+        raise ChildGone(f"the {self.what} process did not answer within {timeout:g} s")
+
+    def gone(self, detail: str = "") -> ChildGone:
+        """The error for a child that ended (`detail`: what that left, e.g. the files)."""
+        return ChildGone(f"the {self.what} process ended (exit code {self.proc.poll()}){detail}")
 
     @classmethod
-    def start(cls, module: str, serve: Callable[[Connection, Connection], int]) -> Child:
+    def start(cls, module: str, serve: Callable[[Connection, Connection], int], what: str = "helper") -> Child:
         """`serve(from_parent, to_parent)` in a forked copy of this process where it runs no other
         thread, on Linux (nothing to import again: the child starts in milliseconds), else
         `spawn(module)`."""
         # a fork copies no other thread (nor the locks they hold); outside Linux system libraries may
         # not survive one (Python's own default there is a fresh interpreter too)
         if threading.active_count() > 1 or not sys.platform.startswith("linux"):
-            return cls.spawn(module)
+            return cls.spawn(module, what)
         ctx = multiprocessing.get_context("fork")
         to_child_r, to_child_w = ctx.Pipe(duplex=False)
         to_parent_r, to_parent_w = ctx.Pipe(duplex=False)
@@ -81,10 +104,10 @@ class Child:
         proc.start()
         to_child_r.close()
         to_parent_w.close()
-        return cls(_Forked(proc), to_child_w, to_parent_r)
+        return cls(_Forked(proc), to_child_w, to_parent_r, what)
 
     @classmethod
-    def spawn(cls, module: str) -> Child:
+    def spawn(cls, module: str, what: str = "helper") -> Child:
         """`python -m module READ_FD WRITE_FD`; raises OSError (or ValueError where the OS passes
         no file descriptors, i.e. Windows) when it cannot start."""
         to_child_r, to_child_w = os.pipe()
@@ -108,7 +131,7 @@ class Child:
                 signal.signal(signal.SIGINT, previous)
             os.close(to_child_r)
             os.close(to_parent_w)
-        return cls(proc, Connection(to_child_w, readable=False), Connection(to_parent_r, writable=False))
+        return cls(proc, Connection(to_child_w, readable=False), Connection(to_parent_r, writable=False), what)
 
     def stop(self) -> None:
         """Close the pipes (the child's end of input) and reap it; killed if it does not end."""

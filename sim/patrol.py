@@ -102,7 +102,7 @@ class PatrolConfig:
     # write the recordings in a child process (sim.recorders.background): the loop only hands frames over
     record_process: bool = True
     # compute the pipelined plans in a child process with its own planner (sim.plan_worker; the same
-    # runs) where this process may use two CPUs or more; takes the place of plan_thread
+    # runs) where this process may use two CPUs or more; plan_thread is then unused
     plan_process: bool = True
     summary_json: Path | None = None  # `main` also writes the summary here (summary_record)
     assert_connected: bool = False
@@ -625,7 +625,7 @@ def run_patrol(cfg: PatrolConfig, planner: Planner | None = None) -> PatrolResul
 def high_level_config(cfg: PatrolConfig) -> HighLevelConfig:
     """The high-level controller's settings for `cfg`, without the task robots' forecast (their routes')."""
     return HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
-                           pipelined=cfg.pipelined, plan_thread=cfg.plan_thread and not cfg.plan_process,
+                           pipelined=cfg.pipelined, plan_thread=cfg.plan_thread,
                            plan_margin_db=cfg.plan_margin_db, keep_clear=off_street, plan_lead_s=cfg.plan_lead_s,
                            reinforce=cfg.reinforce, reinforce_after_s=cfg.reinforce_after_s, robust=cfg.robust)
 
@@ -844,8 +844,10 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     go = track(xy[:n], yaw[:n], v[:n], carrots, cfg.drive, cfg.ctrl_dt,
                speed_ref=scale * progress.routes.speed, standoff=np.full(n, cfg.lookahead))
     def apart(cmd: DriveCommand) -> DriveCommand:  # a relay that would drive into a touching one brakes
-        into = heading_into(xy[relays], yaw[relays], cmd.v) if cfg.motion.enabled and cfg.motion.avoid.enabled else ()
-        if not np.any(into):
+        if not (cfg.motion.enabled and cfg.motion.avoid.enabled):
+            return cmd
+        into = heading_into(xy[relays], yaw[relays], cmd.v)  # (M,)
+        if not into.any():
             return cmd
         speed = np.where(into, brake(v[relays], cfg.drive, cfg.ctrl_dt).v, cmd.v)  # (M,) it still turns
         return DriveCommand(speed, cmd.omega, unicycle_to_wheels(speed, cmd.omega, cfg.drive))

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sim.child_process import Child, child_ends, send_quietly
+from sim.child_process import Child, ChildGone, child_ends, send_quietly
 
 if TYPE_CHECKING:
     from multiprocessing.connection import Connection
@@ -35,10 +35,6 @@ if TYPE_CHECKING:
 
 READY_TIMEOUT_S = 300.0  # a first import of torch on a cold disk, and numba's cache check
 JOB_TIMEOUT_S = 600.0  # a plan at the largest team the limits allow, on a slow CPU
-
-
-class PlanWorkerError(OSError):
-    """The planner process is gone or stopped answering (one line: what happened)."""
 
 
 class PlannerSetupError(Exception):
@@ -87,10 +83,10 @@ class PlanWorker:
     def spawn(cls, cfg: PatrolConfig, hl_cfg: HighLevelConfig) -> PlanWorker:
         """Start the child and ask it to build `cfg`'s planner and a controller on `hl_cfg` (whose
         forecast, a function of the parent's routes, stays here: the jobs do not use it)."""
-        worker = cls(Child.start("sim.plan_worker", serve))
+        worker = cls(Child.start("sim.plan_worker", serve, "planner"))
         # as fields: run as `python -m sim.patrol`, the class lives in `__main__`, which the child cannot import
         settings = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
-        worker._send(("init", settings, replace(hl_cfg, task_forecast=None, pipelined=False, plan_thread=False)))
+        worker._child.put(("init", settings, replace(hl_cfg, task_forecast=None, pipelined=False, plan_thread=False)))
         return worker
 
     def wait_ready(self) -> None:
@@ -98,7 +94,7 @@ class PlanWorker:
         one-line message (`input_error`: it was `sim.patrol.InputError`, e.g. a corrupt model file)."""
         if self._ready:
             return
-        kind, value = self._receive(READY_TIMEOUT_S)
+        kind, value = self._child.get(READY_TIMEOUT_S)
         if kind != "ready":
             self.close()
             raise PlannerSetupError(*value)
@@ -118,37 +114,18 @@ class PlanWorker:
         try:
             self.wait_ready()
         except PlannerSetupError as exc:  # the parent's own copy was built: an internal failure, one line
-            raise PlanWorkerError(f"the planner process could not build its planner: {exc}") from None
+            raise ChildGone(f"the planner process could not build its planner: {exc}") from None
         answer = _Answer(self)
-        self._send(("job", name, args))
+        self._child.put(("job", name, args))
         self._pending.append(answer)
         return answer
 
     def _take_answer(self) -> None:
         """Read the next answer into the oldest pending job."""
         if not self._pending:
-            raise PlanWorkerError("no job is waiting for the planner process")
-        kind, value = self._receive(JOB_TIMEOUT_S)
+            raise RuntimeError("no job is waiting for the planner process")
+        kind, value = self._child.get(JOB_TIMEOUT_S)
         self._pending.popleft()._set(kind == "ok", value)
-
-    def _send(self, msg: tuple) -> None:
-        try:
-            self._child.send.send(msg)
-        except OSError:
-            raise self._gone() from None
-
-    def _receive(self, timeout: float) -> tuple[str, Any]:
-        try:
-            if not self._child.recv.poll(timeout):
-                raise PlanWorkerError(f"the planner process did not answer within {timeout:g} s")
-            return self._child.recv.recv()
-        except (EOFError, OSError) as exc:
-            if isinstance(exc, PlanWorkerError):
-                raise
-            raise self._gone() from None
-
-    def _gone(self) -> PlanWorkerError:
-        return PlanWorkerError(f"the planner process ended (exit code {self._child.proc.poll()})")
 
     def close(self) -> None:
         """End the child (jobs still running there are dropped). Idempotent."""

@@ -13,7 +13,8 @@ from mcap.reader import make_reader
 
 from sim.frames import PlanFrame, PoseFrame
 from sim.recorders import background, open_recorders, readback
-from sim.recorders.background import BackgroundRecorders, RecorderProcessError
+from sim.child_process import Child, ChildGone
+from sim.recorders.background import BackgroundRecorders
 from sim.recorders.synthetic import SyntheticPatrol
 
 PATROL = SyntheticPatrol(n_task=3, n_relay=3, duration_s=10.0, fail_relay=1, fail_at_s=4.0, image_px=32)
@@ -46,7 +47,7 @@ def test_the_recorder_process_writes_what_recording_in_process_writes(tmp_path: 
     with open(bg.paths["mcap"], "rb") as f:  # finished: a seeking reader gets the summary
         assert make_reader(f).get_summary().statistics.message_count == len(_messages(bg.paths["mcap"]))
     assert not (tmp_path / "b" / ".run.lock").exists()
-    assert bg._proc.returncode == 0
+    assert bg._child.proc.returncode == 0
 
 
 def test_open_errors_come_back_as_the_same_one_line_exception(tmp_path: Path) -> None:
@@ -62,9 +63,9 @@ def test_open_errors_come_back_as_the_same_one_line_exception(tmp_path: Path) ->
 def test_a_recorder_process_that_dies_is_one_oserror_in_the_parent(tmp_path: Path) -> None:
     frames = [f for f in PATROL.frames() if isinstance(f, PoseFrame)]
     bg = BackgroundRecorders.spawn().open(tmp_path, "run", PATROL.buildings, PATROL.n_task, PATROL.n_relay)
-    os.kill(bg._proc.pid, signal.SIGKILL)
-    bg._proc.wait()
-    with pytest.raises(RecorderProcessError, match=r"the recorder process ended \(exit code -9\)"):
+    os.kill(bg._child.proc.pid, signal.SIGKILL)
+    bg._child.proc.wait()
+    with pytest.raises(ChildGone, match=r"the recorder process ended \(exit code -9\)"):
         for f in frames:
             bg.log_poses(f)
     with pytest.raises(OSError):
@@ -75,8 +76,8 @@ def test_a_recorder_process_that_dies_is_one_oserror_in_the_parent(tmp_path: Pat
 def test_sigterm_to_the_recorder_process_finishes_its_files(tmp_path: Path) -> None:
     bg = BackgroundRecorders.spawn().open(tmp_path, "run", PATROL.buildings, PATROL.n_task, PATROL.n_relay)
     _log(bg, list(PATROL.frames()))
-    bg._proc.send_signal(signal.SIGTERM)
-    assert bg._proc.wait(60) == 143
+    bg._child.proc.send_signal(signal.SIGTERM)
+    assert bg._child.proc.wait(60) == 143
     assert readback.verify_rrd(tmp_path / "run.rrd")
     with open(tmp_path / "run.mcap", "rb") as f:  # finished, with the frames the child had taken
         assert make_reader(f).get_summary().statistics.message_count > 0
@@ -115,7 +116,8 @@ def test_a_write_failure_in_the_child_is_raised_once_in_the_parent_and_close_sti
     to_parent_recv, to_parent_send = Pipe(duplex=False)
     t = threading.Thread(target=background.serve, args=(to_child_recv, to_parent_send), daemon=True)
     t.start()
-    bg = BackgroundRecorders(_Thread(t), to_child_send, to_parent_recv).open(tmp_path, "run", PATROL.buildings, 3, 3)
+    child = Child(_Thread(t), to_child_send, to_parent_recv, "recorder")
+    bg = BackgroundRecorders(child).open(tmp_path, "run", PATROL.buildings, 3, 3)
     poses = [f for f in PATROL.frames() if isinstance(f, PoseFrame)]
     with pytest.raises(OSError, match="No space left on device"):
         for f in poses:

@@ -640,7 +640,8 @@ def test_a_planner_process_that_dies_is_one_line_and_the_recordings_are_finished
     import os
     import signal
 
-    from sim.plan_worker import PlanWorker, PlanWorkerError
+    from sim.child_process import ChildGone
+    from sim.plan_worker import PlanWorker
     from sim.recorders import readback
 
     real, seen = PlanWorker.plan, []
@@ -655,7 +656,7 @@ def test_a_planner_process_that_dies_is_one_line_and_the_recordings_are_finished
     monkeypatch.setattr(PlanWorker, "plan", plan)
     cfg = patrol.PatrolConfig(n_task=3, n_relay=3, duration=10.0, progress=False, out_dir=tmp_path, name="dies",
                               plan_process=True)
-    with pytest.raises(PlanWorkerError, match=r"the planner process ended \(exit code -9\)"):
+    with pytest.raises(ChildGone, match=r"the planner process ended \(exit code -9\)"):
         patrol.run_patrol(cfg)
     assert readback.verify_rrd(tmp_path / "dies.rrd")
     assert readback.mcap_summary(tmp_path / "dies.mcap")["complete"]

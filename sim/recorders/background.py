@@ -20,14 +20,13 @@ terminal reaches the child too, and it leaves that to the parent.
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 from multiprocessing.connection import Connection
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from sim.child_process import Child, child_ends, send_quietly
+from sim.child_process import Child, ChildGone, child_ends, send_quietly
 from sim.frames import Buildings, PlanFrame, PoseFrame
 
 START_TIMEOUT_S = 60.0  # importing rerun on a cold disk can take seconds
@@ -38,15 +37,11 @@ _ERRORS: dict[str, type[Exception]] = {e.__name__: e for e in (
     OSError, FileExistsError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, ValueError)}
 
 
-class RecorderProcessError(OSError):
-    """The child process is gone or stopped answering; the message says what the files hold."""
-
-
 class BackgroundRecorders:
     """`sim.recorders.Recorders`' interface, served by a child process (see the module docstring)."""
 
-    def __init__(self, proc: subprocess.Popen, send: Connection, recv: Connection) -> None:
-        self._proc, self._send, self._recv = proc, send, recv
+    def __init__(self, child: Child) -> None:
+        self._child = child
         self.paths: dict[str, Path] = {}
         self._opened = False
         self._closed = False
@@ -54,8 +49,7 @@ class BackgroundRecorders:
     @classmethod
     def spawn(cls) -> BackgroundRecorders:
         """Start the child; it imports the recorders and waits for `open`."""
-        child = Child.spawn("sim.recorders.background")
-        return cls(child.proc, child.send, child.recv)
+        return cls(Child.spawn("sim.recorders.background", "recorder"))
 
     def open(self, out_dir: str | os.PathLike[str], name: str, buildings: Buildings, n_task: int, n_relay: int,
              **kwargs: Any) -> BackgroundRecorders:
@@ -86,7 +80,7 @@ class BackgroundRecorders:
     def _log(self, msg: tuple) -> None:
         if self._closed or not self._opened:
             raise ValueError("the recorders are closed" if self._closed else "open the recorders first")
-        if self._recv.poll():  # the child reports a failed write once, then drops what follows
+        if self._child.recv.poll():  # the child reports a failed write once, then drops what follows
             reply = self._reply(0.0)
             raise OSError(reply[2] if reply[0] == "error" else f"unexpected reply from the recorder process: {reply}")
         self._request(msg)
@@ -104,7 +98,7 @@ class BackgroundRecorders:
                 if reply[0] == "closed":
                     break
                 error = error or OSError(reply[2])
-        except RecorderProcessError as exc:
+        except ChildGone as exc:
             error = exc
         finally:
             self._stop()
@@ -113,27 +107,25 @@ class BackgroundRecorders:
 
     def _request(self, msg: tuple) -> None:
         try:
-            self._send.send(msg)
-        except (BrokenPipeError, ConnectionError, OSError):
+            self._child.put(msg)
+        except ChildGone:
             raise self._gone() from None
 
     def _reply(self, timeout: float) -> tuple:
         try:
-            if not self._recv.poll(timeout):
-                raise RecorderProcessError(f"the recorder process did not answer within {timeout:g} s")
-            return self._recv.recv()
-        except (EOFError, ConnectionError):
+            return self._child.get(timeout)
+        except ChildGone:
+            if self._child.proc.poll() is None:  # alive but silent: that message as it is
+                raise
             raise self._gone() from None
 
-    def _gone(self) -> RecorderProcessError:
-        code = self._proc.poll()
+    def _gone(self) -> ChildGone:
         files = ", ".join(str(p) for p in self.paths.values()) or "no file"
-        return RecorderProcessError(f"the recorder process ended (exit code {code}); {files} hold what it had "
-                                    f"written before")
+        return self._child.gone(f"; {files} hold what it had written before")
 
     def _stop(self) -> None:
         """Close the pipes (the child's end of input) and reap the child."""
-        Child(self._proc, self._send, self._recv).stop()
+        self._child.stop()
 
     def __enter__(self) -> BackgroundRecorders:
         return self
@@ -145,7 +137,7 @@ class BackgroundRecorders:
     def __del__(self) -> None:  # an instance dropped without close(): the child still finishes its files
         if not getattr(self, "_closed", True):
             self._closed = True
-            for c in (self._send, self._recv):
+            for c in (self._child.send, self._child.recv):
                 c.close()
 
 
