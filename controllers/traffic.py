@@ -20,12 +20,17 @@ def headway_scale(task_xy: np.ndarray, heading: np.ndarray, gap_m: float = 8.0, 
     robots ahead of it: 1 beyond `gap_m`, 0 at `stop_m` or closer, linear between.
 
     Robots sharing a lane keep their spacing on the timetable; once one yields to its relays,
-    the one behind must not drive into it. "Ahead" is within 30° of the robot's heading.
+    the one behind must not drive into it. "Ahead" is within 30° of the robot's heading. Two
+    robots each ahead of the other (facing each other, e.g. turning at one corner) are no lane
+    queue: there only the higher index keeps its distance, since each waiting for the other
+    stands both still for good.
     """
     d = task_xy[None, :, :] - task_xy[:, None, :]  # (N, N, 2) from robot i to robot j
     dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (N, N)
     np.fill_diagonal(dist, np.inf)
     ahead = np.einsum("ijk,ik->ij", d, heading) > np.cos(np.pi / 6) * dist  # (N, N)
+    idx = np.arange(len(task_xy))
+    ahead &= ~(ahead.T & (idx[:, None] < idx[None, :]))  # a face-off: the lower index has the right of way
     near = np.where(ahead, dist, np.inf).min(axis=1, initial=np.inf)  # (N,)
     return np.clip((near - stop_m) / (gap_m - stop_m), 0.0, 1.0)
 

@@ -50,6 +50,45 @@ def test_the_robot_behind_on_a_lane_keeps_its_headway() -> None:
     np.testing.assert_allclose(headway_scale(task[[2, 0, 1]], heading), [1.0, 0.5, 1.0])  # any order
 
 
+def test_two_robots_facing_each_other_do_not_both_wait_and_the_lower_index_goes_first() -> None:
+    # 3 m apart, each within 30° of the other's heading: each would keep its headway to the other
+    task, heading = np.array([[0.0, 0.0], [0.5, 3.0]]), np.array([NORTH, SOUTH])
+    np.testing.assert_allclose(headway_scale(task, heading), [1.0, 0.0])
+    np.testing.assert_allclose(headway_scale(task[::-1], heading[::-1]), [1.0, 0.0])  # by index, not by place
+    # a queue on a lane is unchanged: the robot behind waits whatever its index
+    np.testing.assert_allclose(headway_scale(np.array([[0.0, 5.0], [0.0, 0.0]]), np.array([NORTH, NORTH])), [1.0, 0.25])
+
+
+def _corner_face_off(steps: int = 100) -> tuple[int, np.ndarray]:
+    """Robot 0 heading west and robot 1 heading north-east 3.7 m from it at a corner, each ahead of
+    the other (as traced on a 10-robot street patrol, where both then stood still for 120 s), driven
+    with the patrol's carrot law and both traffic caps for 10 s; (contact samples, metres each drove)."""
+    world = build_world(2, 0, SceneConfig())
+    corner = np.array([-94.5, -94.5])
+    path = np.array([[-1.0, 0.0], [np.cos(np.radians(43.0)), np.sin(np.radians(43.0))]])
+    start = corner + np.array([[1.6, 1.9], [-1.7, 0.0]])
+    world.set_poses(start, np.arctan2(path[:, 1], path[:, 0]))
+    drive, dt, speed, look = DriveConfig(), 0.1, 4.0, 5.0
+    due, contacts = np.zeros(2), 0
+    for _ in range(steps):
+        xy, yaw, v = world.state()
+        unit = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
+        scale = np.minimum(headway_scale(xy, unit), crossing_scale(xy, unit, v))
+        due += scale * speed * dt
+        cmd = track(xy, yaw, v, start + (due + look)[:, None] * path, drive, dt, speed_ref=scale * speed,
+                    standoff=np.full(2, look))
+        world.set_wheel_speeds(cmd.wheel)
+        world.step(int(round(dt / world.model.opt.timestep)))
+        contacts += world.collisions()[0] > 0
+    return contacts, due
+
+
+def test_robots_facing_each_other_at_a_corner_both_drive_on_without_touching() -> None:
+    contacts, driven = _corner_face_off()
+    assert contacts == 0
+    assert driven.min() > 15.0  # both went on (each waiting for the other, neither moved)
+
+
 def _drive_to_crossing(give_way: bool) -> tuple[int, np.ndarray]:
     """Two task robots on straight perpendicular lanes, due at the same crossing at the same time,
     driven by the patrol's carrot law for 16 s; (contact samples, final positions `(2, 2)`)."""
