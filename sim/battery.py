@@ -115,7 +115,9 @@ class Row:
     robot_contacts: int  # pose samples with a robot-robot contact
     max_task_lag_s: float = 0.0  # the most a task robot ran behind its timetable, yielding to its relays
     final_task_lag_s: float = 0.0  # the most a task robot was behind at the end
-    failure_breaks: str = ""  # per failure: "relay@t:break_s" (+ "*" where a spare was left)
+    # per failure: "relay@t:break_s" (+ "*" where a spare was left; + "(Dm)" after a break: the
+    # nearest working relay stood D m from the failed one)
+    failure_breaks: str = ""
     # % of control steps in breaks after failures that left no spare (`PatrolResult.excused`), not counted
     excused_pct: float = 0.0
     connected_with_excused_pct: float = 100.0  # % of feasible control steps connected, excused ones included
@@ -272,6 +274,7 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
         max_task_lag_s=res.max_task_lag, final_task_lag_s=float(np.max(res.final_task_lag, initial=0.0)),
         robust_pct=100.0 * res.robust_ticks / max(len(res.times), 1),
         failure_breaks=" ".join(f"{fb.relay}@{fb.t:g}:{fb.break_s:.1f}s{'*' if fb.spare_left else ''}"
+                                + ("" if fb.break_s == 0 or math.isnan(fb.nearest_m) else f"({fb.nearest_m:.0f}m)")
                                 for fb in res.failure_breaks),
     )
 
@@ -338,7 +341,8 @@ def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
                      f"{r.max_task_lag_s:.1f} / {r.final_task_lag_s:.1f} s | {r.real_time_factor:.1f}x | {r.robot_contacts} | "
                      f"{r.failure_breaks or '–'} |")
     lines += ["", "Breaks after failures: `relay@t:s`, how long the team stayed disconnected after relay `relay` "
-              "failed at `t` s (0.0s: it stayed connected); `*`: as many relays worked after it as the plan used. "
+              "failed at `t` s (0.0s: it stayed connected); `*`: as many relays worked after it as the plan used; "
+              "`(Dm)`: the nearest working relay stood D m from the failed one (at 5 m/s, D / 5 s away). "
               "The break after a failure without `*` (no spare was left) is not counted in the connected column; "
               "counted, it gives: " + (", ".join(f"{r.name} {r.connected_with_excused_pct:.2f} %" for r in rows
                                                   if r.excused_pct > 0) or "no change") + "."]

@@ -280,6 +280,9 @@ class FailureBreak:
     break_s: float  # s from the failure until the team was connected again (0: it never broke)
     spare_left: bool  # as many relays worked after the failure as the plan before it used (`relays_planned`)
     recovered: bool  # connected again before the run ended
+    # m from the failed relay to the nearest relay still working, at the failure (nan: none works or
+    # no poses); over the relays' top speed, the least time any replacement takes to arrive
+    nearest_m: float = math.nan
 
 
 FAILURE_WINDOW_S = 1.0  # a break that starts this soon after a failure is the failure's
@@ -296,13 +299,28 @@ def failure_break(res: PatrolResult, relay: int, t: float) -> FailureBreak:
     in_use = int(planned[before[-1]]) if len(before) else 0
     working = res.config.n_relay - sum(1 for _, tf in res.config.failures if tf <= t)  # after it
     spare = working >= in_use
+    near = _nearest_working(res, relay, t)
     start = np.flatnonzero(broken & (times <= t + FAILURE_WINDOW_S))
     if not len(start):
-        return FailureBreak(relay, t, 0.0, spare, True)
+        return FailureBreak(relay, t, 0.0, spare, True, near)
     ok = np.flatnonzero(~broken[start[0]:])
     if not len(ok):
-        return FailureBreak(relay, t, float(times[-1] - t), spare, False)
-    return FailureBreak(relay, t, float(times[start[0] + ok[0]] - t), spare, True)
+        return FailureBreak(relay, t, float(times[-1] - t), spare, False, near)
+    return FailureBreak(relay, t, float(times[start[0] + ok[0]] - t), spare, True, near)
+
+
+def _nearest_working(res: PatrolResult, relay: int, t: float) -> float:
+    """m from relay `relay` to the nearest relay working after its failure at `t` s, at the last
+    pose sample before it (nan where no other relay works or no pose was recorded)."""
+    if not len(res.relay_xy):
+        return math.nan
+    k = min(int(math.floor(t / res.config.record_dt + 1e-9)), len(res.relay_xy) - 1)
+    xy = res.relay_xy[k]  # (M, 2)
+    failed = {r for r, tf in res.config.failures if tf <= t + 1e-9} | {relay}
+    others = np.array([r for r in range(len(xy)) if r not in failed], dtype=int)
+    if not len(others):
+        return math.nan
+    return float(np.min(np.hypot(*(xy[others] - xy[relay]).T)))
 
 
 # ---- planner and recorders ------------------------------------------------------------------
@@ -1156,7 +1174,10 @@ def summary(res: PatrolResult) -> str:
         lines.append(f"relay {fb.relay} failed at t = {fb.t:.1f} s: " + (
             "the team stayed connected" if fb.break_s == 0 else
             f"the team was broken for {fb.break_s:.1f} s" + ("" if fb.recovered else " (to the end of the run)"))
-            + f" ({'a spare was left' if fb.spare_left else 'no spare was left'})")
+            + f" ({'a spare was left' if fb.spare_left else 'no spare was left'}"
+            + ("" if math.isnan(fb.nearest_m) else
+               f"; the nearest working relay stood {fb.nearest_m:.0f} m away, "
+               f"{fb.nearest_m / res.config.motion.max_speed:.1f} s at {res.config.motion.max_speed:g} m/s") + ")")
     for t, e in res.events[:MAX_EVENT_LINES]:
         lines.append(f"event t = {t:.1f} s: {e}")
     if len(res.events) > MAX_EVENT_LINES:
@@ -1202,7 +1223,8 @@ def summary_record(res: PatrolResult) -> dict:
         "timing_s": {k: getattr(res.timing, k) for k in ("physics", "control", "planning", "recording", "setup")},
         "robot_contacts": int(res.robot_contacts), "building_contacts": int(res.building_contacts),
         "mujoco_warnings": int(np.sum(res.warnings)), "min_upright": res.min_upright,
-        "failure_breaks": [asdict(fb) for fb in res.failure_breaks],
+        "failure_breaks": [{**asdict(fb), "nearest_m": None if math.isnan(fb.nearest_m) else fb.nearest_m}
+                           for fb in res.failure_breaks],
         "events": [{"t": t, "text": e} for t, e in res.events],
         "recordings": {k: str(v) for k, v in res.paths.items()},
     }

@@ -831,6 +831,27 @@ def test_failure_break_measures_how_long_the_team_stayed_broken() -> None:
     assert not fb.recovered and fb.break_s == pytest.approx(19.9 - 14.5)
 
 
+def test_failure_break_names_how_far_the_nearest_working_relay_stood() -> None:
+    """The least time any replacement takes: the distance from the failed relay to the nearest one
+    still working, at the pose sample before the failure (relays failed earlier do not count)."""
+    from dataclasses import replace
+
+    from sim.patrol import failure_break
+
+    lam = np.full(200, 0.05)
+    lam[101:136] = 0.0
+    res = _result(lam, ((1, 4.0), (3, 10.0)), in_use=3, n_relay=4)
+    xy = np.zeros((200, 4, 2))
+    xy[:, 0] = [60.0, 0.0]  # working, 60 m from relay 3
+    xy[:, 1] = [10.0, 0.0]  # nearest, but failed at 4 s
+    xy[:, 2] = [0.0, -80.0]
+    xy[95:, 2] = [0.0, -40.0]  # nearer from 9.5 s on
+    res = replace(res, relay_xy=xy)
+    assert failure_break(res, 3, 10.0).nearest_m == pytest.approx(40.0)
+    assert failure_break(res, 3, 9.0).nearest_m == pytest.approx(60.0)
+    assert np.isnan(failure_break(_result(lam, ((3, 10.0),), in_use=1, n_relay=4), 3, 10.0).nearest_m)  # no poses
+
+
 def test_the_break_after_a_failure_that_left_no_spare_is_reported_not_counted() -> None:
     """The issue's measure: failure moments count wherever a spare was left; where the plan used every
     working relay, the break is reported (its length) but does not fail the run."""
