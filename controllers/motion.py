@@ -79,9 +79,10 @@ class MotionConfig:
     infeasible_max_lag_s: float = 60.0
     forgive_rate: float = 0.5  # s of lag forgiven per s driven on schedule (0: lag is owed for good)
     # Guard (a backup-set check, see the module docstring): braking paths are checked with every
-    # distance `guard_margin_m` longer than it is (slack for wheel slip and turns a step cannot model).
+    # distance `guard_margin_m` longer than it is (slack for wheel slip and turns a step cannot model;
+    # more slack than that holds long chains still at the guard's floor: docs/DESIGN.md "Guard margin").
     guard: bool = True
-    guard_margin_m: float = 1.5
+    guard_margin_m: float = 0.75
     guard_decel: float = 1.6  # m/s^2 assumed when braking: below the drive's 2.0, for wheel slip
     guard_samples: int = 8
     enabled: bool = True  # False: relays drive their nominal velocities (no connectivity guarantee)

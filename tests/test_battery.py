@@ -166,25 +166,29 @@ def test_the_failure_scenarios_are_routes_of_their_own_and_each_has_a_failure() 
     assert all(1 <= len(s.failures) <= 2 for s in tune)
 
 
-def test_the_mixed_set_is_routes_of_its_own_and_remade_from_its_header(tmp_path: Path) -> None:
-    """`mixed.toml` is on route seeds no other set uses, and `benchmarks/make_scenarios.py` with the
-    arguments its header names makes the same scenarios again."""
+@pytest.mark.parametrize("name", ["mixed.toml", "mixed2.toml", "fig8.toml"])
+def test_the_fresh_sets_are_routes_of_their_own_and_remade_from_their_headers(tmp_path: Path, name: str) -> None:
+    """The sets made by `benchmarks/make_scenarios.py` are on route seeds (or, Fig. 8, names) no
+    other set uses, and the script with the arguments a file's header names makes it again."""
     import re
     import subprocess
     import sys
 
-    path = battery.DEFAULT_SCENARIOS.with_name("mixed.toml")
-    mixed = battery.load_scenarios(path)
+    path = battery.DEFAULT_SCENARIOS.with_name(name)
+    fresh = battery.load_scenarios(path)
     others = []
-    for name in ("battery.toml", "tuning.toml", "holdout.toml", "failures.toml", "failures-tuning.toml"):
-        others += battery.load_scenarios(battery.DEFAULT_SCENARIOS.with_name(name))
-    assert len(mixed) >= 20 and {s.seed for s in mixed}.isdisjoint({s.seed for s in others})
-    assert 0 < sum(bool(s.failures) for s in mixed) < len(mixed)
+    for other in ("battery.toml", "tuning.toml", "holdout.toml", "failures.toml", "failures-tuning.toml",
+                  "mixed.toml", "mixed2.toml", "fig8.toml"):
+        if other != name:
+            others += battery.load_scenarios(battery.DEFAULT_SCENARIOS.with_name(other))
+    assert len(fresh) >= 20 and {s.seed for s in fresh if s.seed is not None}.isdisjoint({s.seed for s in others})
+    assert {s.name for s in fresh}.isdisjoint({s.name for s in others})
+    assert 0 < sum(bool(s.failures) for s in fresh) < len(fresh)
     args = re.search(r"make_scenarios.py (.*) --out", path.read_text()).group(1).split()
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "make_scenarios.py"
     subprocess.run([sys.executable, str(script), *args, "--out", str(tmp_path / "m.toml")], check=True,
                    capture_output=True)
-    assert battery.load_scenarios(tmp_path / "m.toml") == mixed
+    assert battery.load_scenarios(tmp_path / "m.toml") == fresh
 
 
 @pytest.mark.parametrize("workers", [1, 2])
