@@ -1,6 +1,6 @@
 """Where a battery scenario loses connectivity: the plan, or the motion toward it.
 
-Not a benchmark of speed: a diagnostic that runs one scenario of `sim/scenarios/battery.toml`
+Not a benchmark of speed: a diagnostic that runs one scenario of `sim/scenarios/battery.toml` (or `--scenarios FILE`)
 with wrappers around the controllers (the patrol itself is unchanged) and prints
 
 - `plans` (default): at every planning tick, whether the plan's waypoints (targets and spare
@@ -14,6 +14,7 @@ with wrappers around the controllers (the patrol itself is unchanged) and prints
 
     .venv/bin/python benchmarks/diag_motion.py seed107-9task-9dBm-14relay            # ~1 min
     .venv/bin/python benchmarks/diag_motion.py seed113-5task-9dBm-12relay --guard 100 110
+    .venv/bin/python benchmarks/diag_motion.py seed954-6task-9dBm-11relay --scenarios sim/scenarios/mixed.toml --guard 60 62
 """
 
 from __future__ import annotations
@@ -45,11 +46,14 @@ def spread_over_mst(task_xy: np.ndarray, budget: int) -> np.ndarray:
     return split_edges(task_xy, i, j, count)
 
 
-def scenario_config(name: str, out: Path, duration: float | None) -> patrol.PatrolConfig:
-    """The battery scenario `name` as a PatrolConfig writing into `out`."""
-    scenarios = {s["name"]: s for s in tomllib.loads(BATTERY.read_text())["scenario"]}
+def scenario_config(name: str, out: Path, duration: float | None, path: Path = BATTERY) -> patrol.PatrolConfig:
+    """The scenario `name` of the scenario file `path` as a PatrolConfig writing into `out`."""
+    try:
+        scenarios = {s["name"]: s for s in tomllib.loads(path.read_text())["scenario"]}
+    except (OSError, tomllib.TOMLDecodeError, KeyError) as exc:
+        raise SystemExit(f"diag_motion: cannot read scenarios from {path}: {exc}") from None
     if name not in scenarios:
-        raise SystemExit(f"diag_motion: no scenario {name!r} in {BATTERY}")
+        raise SystemExit(f"diag_motion: no scenario {name!r} in {path}")
     sc = scenarios[name]
     fails = tuple((int(f.split("@")[0]), float(f.split("@")[1])) for f in sc.get("failures", []))
     return patrol.PatrolConfig(n_task=sc["agents"], n_relay=sc["relays"], power_dbm=sc["power"],
@@ -112,14 +116,15 @@ def guard(cfg: patrol.PatrolConfig, t0: float, t1: float) -> None:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("scenario", help="a scenario name from sim/scenarios/battery.toml")
+    p.add_argument("scenario", help="a scenario name from the scenario file")
+    p.add_argument("--scenarios", type=Path, default=BATTERY, help="scenario file (default: sim/scenarios/battery.toml)")
     p.add_argument("--guard", nargs=2, type=float, metavar=("T0", "T1"), help="trace the guard between T0 and T1 s")
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         if a.guard:
-            guard(scenario_config(a.scenario, Path(tmp), a.guard[1]), *a.guard)
+            guard(scenario_config(a.scenario, Path(tmp), a.guard[1], a.scenarios), *a.guard)
         else:
-            plans(scenario_config(a.scenario, Path(tmp), None))
+            plans(scenario_config(a.scenario, Path(tmp), None, a.scenarios))
     return 0
 
 
