@@ -42,12 +42,17 @@ def scenario(seed: int, rng: np.random.Generator, fail_share: float, duration: f
         times = np.sort(rng.uniform(30.0, min(150.0, duration), len(which)))
         failures = [f"{int(r)}@{int(t)}" for r, t in zip(which, times)]
     name = f"seed{seed}-{n}task-{int(power)}dBm-{relays}relay" + (f"-fail{len(failures)}" if failures else "")
-    lines = ["[[scenario]]", f'name = "{name}"', f"agents = {n}", f"power = {power}", f"relays = {relays}",
-             f"seed = {seed}", f"duration = {duration}"]
+    return _table(name, n, power, relays, seed, duration, failures, f"need {need}, +{relays - need}")
+
+
+def _table(name: str, n: int, power: float, relays: int, seed: int | None, duration: float,
+           failures: list[str], comment: str) -> str:
+    """One `[[scenario]]` table as `sim.battery` reads it (no `seed` line: the Fig. 8 routes)."""
+    lines = ["[[scenario]]", f'name = "{name}"', f"agents = {n}", f"power = {power}", f"relays = {relays}"]
+    lines += ([] if seed is None else [f"seed = {seed}"]) + [f"duration = {duration}"]
     if failures:
         lines.append("failures = [" + ", ".join(f'"{f}"' for f in failures) + "]")
-    lines.append(f"# need {need}, +{relays - need}")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + [f"# {comment}"]) + "\n"
 
 
 def fig8_scenarios(count: int, rng: np.random.Generator, fail_share: float, duration: float) -> list[str]:
@@ -60,19 +65,14 @@ def fig8_scenarios(count: int, rng: np.random.Generator, fail_share: float, dura
         if need > MAX_NEED:
             continue
         relays = max(1, need + int(rng.integers(0, 4)))
-        failures = []
+        failures: list[str] = []
         if rng.random() < fail_share and relays > 1:
             failures = [f"{int(rng.integers(0, relays))}@{int(rng.uniform(20.0, min(150.0, duration)))}"]
         name = f"fig8-{n}task-{int(power)}dBm-{relays}relay" + ("-fail1" if failures else "")
         if name in names:
             continue
         names.add(name)
-        lines = ["[[scenario]]", f'name = "{name}"', f"agents = {n}", f"power = {power}", f"relays = {relays}",
-                 f"duration = {duration}"]
-        if failures:
-            lines.append(f'failures = ["{failures[0]}"]')
-        lines.append(f"# need {need}")
-        out.append("\n".join(lines) + "\n")
+        out.append(_table(name, n, power, relays, None, duration, failures, f"need {need}"))
     return out
 
 

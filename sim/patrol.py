@@ -316,11 +316,11 @@ def _nearest_working(res: PatrolResult, relay: int, t: float) -> float:
         return math.nan
     k = min(int(math.floor(t / res.config.record_dt + 1e-9)), len(res.relay_xy) - 1)
     xy = res.relay_xy[k]  # (M, 2)
-    failed = {r for r, tf in res.config.failures if tf <= t + 1e-9} | {relay}
-    others = np.array([r for r in range(len(xy)) if r not in failed], dtype=int)
-    if not len(others):
+    working = np.ones(len(xy), dtype=bool)  # (M,)
+    working[[r for r, tf in res.config.failures if tf <= t + 1e-9] + [relay]] = False
+    if not working.any():
         return math.nan
-    return float(np.min(np.hypot(*(xy[others] - xy[relay]).T)))
+    return float(np.min(np.hypot(*(xy[working] - xy[relay]).T)))
 
 
 # ---- planner and recorders ------------------------------------------------------------------
