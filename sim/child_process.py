@@ -4,8 +4,8 @@
     child = Child.start("sim.plan_worker", serve)     # serve(recv, send) in a fork, where that is safe
     child.send.send(obj); child.recv.poll(0); child.recv.recv()
 
-The child gets the project on its path, its own ends of two pipes (the one to it widened so
-that a planning tick's frame rarely waits), and SIGINT ignored from its first instruction (Ctrl-C
+The child gets the project on its path, its own ends of two pipes (both widened so that a
+planning tick's frame, or a plan with its images, rarely waits for the reader), and SIGINT ignored from its first instruction (Ctrl-C
 in a terminal reaches the whole process group; the parent decides when a child ends). Why a
 fresh interpreter rather than `multiprocessing`'s spawn: that re-imports the parent's `__main__`
 (`sim.patrol`: cvxpy, numba, ~1 s) before it can do anything. A fork (`Child.start`) copies what
@@ -28,7 +28,9 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-PIPE_BYTES = 1 << 20  # a planning tick's frame with its two images is ~130 kB; Linux's default pipe holds 64 kB
+# a planning tick's frame with its two images is ~130 kB; Linux's default pipe holds 64 kB. Both ways:
+# a plan coming back that does not fit blocks the planner process until the loop reads it, a tick later
+PIPE_BYTES = 1 << 20
 REAP_TIMEOUT_S = 120.0
 
 
@@ -99,6 +101,7 @@ class Child:
         to_child_r, to_child_w = ctx.Pipe(duplex=False)
         to_parent_r, to_parent_w = ctx.Pipe(duplex=False)
         _widen(to_child_w.fileno())
+        _widen(to_parent_w.fileno())
         proc = ctx.Process(target=_forked_main, args=(serve, to_child_r, to_parent_w, (to_child_w, to_parent_r)),
                            name=module, daemon=True)
         proc.start()
@@ -113,6 +116,7 @@ class Child:
         to_child_r, to_child_w = os.pipe()
         to_parent_r, to_parent_w = os.pipe()
         _widen(to_child_w)
+        _widen(to_parent_w)
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])  # the folder holding the `sim` package
         env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))

@@ -34,6 +34,25 @@ class PoseFrame:
     feasible: bool = True  # the working relays can connect the task team at all (task MST count)
     power_dbm: float = float("nan")
 
+    def packed(self) -> tuple[float, int, int, bytes, float, bool, float]:
+        """The frame as plain values and one float64 buffer, for `unpacked` in another process.
+        Why: a pickled frame costs the sender ~20 µs (one pickle per array), the packed one ~4."""
+        buf = np.concatenate([np.ravel(self.task_xy), np.ravel(self.task_yaw), np.ravel(self.relay_xy),
+                              np.ravel(self.relay_yaw), np.ravel(self.relay_active)]).astype(float, copy=False)
+        return (float(self.t), len(self.task_yaw), len(self.relay_yaw), buf.tobytes(), float(self.lambda2),
+                bool(self.feasible), float(self.power_dbm))
+
+    @classmethod
+    def unpacked(cls, t: float, n: int, m: int, buf: bytes, lambda2: float, feasible: bool,
+                 power_dbm: float) -> PoseFrame:
+        """The frame `packed` made (N task and M relay robots)."""
+        a = np.frombuffer(buf, dtype=float).copy()  # (3N + 4M,)
+        cut = np.cumsum([2 * n, n, 2 * m, m])
+        task_xy, task_yaw, relay_xy, relay_yaw, active = np.split(a, cut)
+        return cls(t=t, task_xy=task_xy.reshape(n, 2), task_yaw=task_yaw, relay_xy=relay_xy.reshape(m, 2),
+                   relay_yaw=relay_yaw, relay_active=active.astype(bool), lambda2=lambda2, feasible=feasible,
+                   power_dbm=power_dbm)
+
 
 @dataclass(frozen=True)
 class PlanFrame:

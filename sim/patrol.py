@@ -424,6 +424,9 @@ class _PatrolLoop:
         self._last_relay_xy: np.ndarray | None = None
         self.max_lag = 0.0  # s, the most any task robot fell behind its timetable
         self._tick_lag = 0.0  # s, the largest task lag at the last planning tick
+        # this control step's (positions (R, 2), headings (R,), forward speeds (R,)), read once by
+        # `measure` for every stage of the step: nothing moves between it and the physics
+        self.state: tuple[np.ndarray, np.ndarray, np.ndarray] = _read_only(world.state())
 
     def start(self) -> None:
         """t = 0: task robots on their routes, first plan, relays teleported onto it."""
@@ -448,7 +451,7 @@ class _PatrolLoop:
         """Measure the team (λ2 and links over task + active relays), replan, log a PlanFrame."""
         n = self.cfg.n_task
         tp = time.perf_counter()
-        task_xy, relay_xy = self.world.task_xy(), self.world.relay_xy()
+        task_xy, relay_xy = self.state[0][:n], self.state[0][n:]
         active = self.hl.available.copy()  # relays serving the network now (before replanning)
         mask = np.concatenate([np.ones(n, bool), active])  # (N + M,) task + active relays
         lam, links, rates = team_links(np.vstack([task_xy, relay_xy])[mask], self.channel)
@@ -482,9 +485,11 @@ class _PatrolLoop:
         self.timing.recording += time.perf_counter() - tr
 
     def measure(self, t: float) -> None:
-        """λ2 of task + working relays and whether they can connect at all, at a control step."""
+        """Read every robot's state for this control step (`state`), then λ2 of task + working
+        relays and whether they can connect at all."""
         tc = time.perf_counter()
-        n, xy = self.cfg.n_task, self.world.xy()
+        self.state = _read_only(self.world.state())
+        n, xy = self.cfg.n_task, self.state[0]
         working = self.hl.available
         team = np.vstack([xy[:n], xy[n:][working]])
         lam = algebraic_connectivity(team, self.channel) if len(team) > 1 else 1.0
@@ -505,11 +510,11 @@ class _PatrolLoop:
         """Log every robot's pose; keep trajectories and safety counters for the summary."""
         n, w = self.cfg.n_task, self.world
         tc = time.perf_counter()
-        xy, yaw = w.xy(), w.yaw()
+        xy, yaw, v = self.state
         self.min_up = min(self.min_up, float(w.uprightness().min()) if w.n_robots else 1.0)
         rr, rb = w.collisions()
         if w.n_robots:
-            self.max_lat = max(self.max_lat, float(np.max(np.abs(w.forward_speed() * w.yaw_rate()))))
+            self.max_lat = max(self.max_lat, float(np.max(np.abs(v * w.yaw_rate()))))
         self.hits[0] += rr > 0
         self.hits[1] += rb > 0
         self.task_rec.append(xy[:n])
@@ -524,7 +529,7 @@ class _PatrolLoop:
     def control_step(self, t: float) -> None:
         """Drive commands for every robot, then physics until the next control tick."""
         tc = time.perf_counter()
-        wheel, scale = _drive(self.world, self.hl, self.progress, self.cfg, self.channel, self.ctrl_ok[-1])
+        wheel, scale = _drive(self.world, self.state, self.hl, self.progress, self.cfg, self.channel, self.ctrl_ok[-1])
         self.world.set_wheel_speeds(wheel)
         self.progress.advance(self.cfg.ctrl_dt, scale)
         self.max_lag = max(self.max_lag, float(np.max(self.progress.lag(), initial=0.0)))
@@ -804,6 +809,14 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
     return res
 
 
+def _read_only(arrays: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """`arrays` marked read-only: a step's state is shared by every stage and the records, so a
+    stage that wrote into it would corrupt the others' view (NumPy then raises instead)."""
+    for a in arrays:
+        a.flags.writeable = False
+    return arrays
+
+
 def _carrots(xy: np.ndarray, n: int, failed: np.ndarray, progress: RouteProgress, lookahead: float
              ) -> tuple[np.ndarray, np.ndarray]:
     """The task robots' carrots `(N, 2)` `lookahead` m ahead on their routes, moved sideways round
@@ -818,9 +831,11 @@ def _carrots(xy: np.ndarray, n: int, failed: np.ndarray, progress: RouteProgress
     return carrots + offset[:, None] * np.stack([-np.sin(hc), np.cos(hc)], axis=1), cap
 
 
-def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: PatrolConfig,
-           channel: ChannelModel, feasible: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Wheel commands `(N + M, 2)` and the task robots' speed scales `(N,)` for one control step.
+def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: HighLevelController,
+           progress: RouteProgress, cfg: PatrolConfig, channel: ChannelModel, feasible: bool = True
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Wheel commands `(N + M, 2)` and the task robots' speed scales `(N,)` for one control step,
+    from every robot's `state` (positions, headings, forward speeds: `World.state`).
 
     The working relays' velocities toward their waypoints go round other robots
     (`controllers.avoidance`), then the connectivity filter corrects them and
@@ -836,7 +851,7 @@ def _drive(world: World, hl: HighLevelController, progress: RouteProgress, cfg: 
     motion = cfg.motion
     if not feasible and progress.waiting and motion.infeasible_max_lag_s < motion.max_lag_s:
         motion = replace(motion, max_lag_s=motion.infeasible_max_lag_s)
-    xy, yaw, v = world.state()
+    xy, yaw, v = state
     heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (N + M, 2)
     wheel = np.empty((world.n_robots, 2))
     working = hl.available  # (M,)

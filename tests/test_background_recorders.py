@@ -8,6 +8,7 @@ import threading
 from multiprocessing.connection import Pipe
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -126,3 +127,18 @@ def test_a_write_failure_in_the_child_is_raised_once_in_the_parent_and_close_sti
     bg.log_poses(poses[0])  # reported once; the frames that follow are dropped without a second error
     bg.close()
     assert DiskFull.closed == 1 and not t.is_alive()
+
+
+def test_a_packed_pose_frame_comes_back_exactly() -> None:
+    rng = np.random.default_rng(3)
+    f = PoseFrame(t=1.25, task_xy=rng.normal(size=(4, 2)), task_yaw=rng.normal(size=4), relay_xy=rng.normal(size=(3, 2)),
+                  relay_yaw=rng.normal(size=3), relay_active=np.array([True, False, True]), lambda2=0.0123,
+                  feasible=False, power_dbm=12.0)
+    g = PoseFrame.unpacked(*f.packed())
+    for name in ("task_xy", "task_yaw", "relay_xy", "relay_yaw", "relay_active"):
+        a, b = getattr(f, name), getattr(g, name)
+        assert a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b), name
+    assert (g.t, g.lambda2, g.feasible, g.power_dbm) == (f.t, f.lambda2, f.feasible, f.power_dbm)
+    empty = PoseFrame(t=0.0, task_xy=np.zeros((0, 2)), task_yaw=np.zeros(0), relay_xy=np.zeros((2, 2)),
+                      relay_yaw=np.zeros(2), relay_active=np.ones(2, bool))
+    assert PoseFrame.unpacked(*empty.packed()).task_xy.shape == (0, 2)

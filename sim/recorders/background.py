@@ -67,7 +67,7 @@ class BackgroundRecorders:
 
     def log_poses(self, frame: PoseFrame) -> None:
         """One control step's poses, to every recorder."""
-        self._log(("log_poses", frame))
+        self._log(("poses", *frame.packed()))
 
     def log_plan(self, frame: PlanFrame) -> None:
         """One planning tick, to every recorder."""
@@ -166,6 +166,8 @@ def serve(recv: Connection, send: Connection) -> int:
             elif kind == "close":
                 break
             elif rec is not None and not failed:
+                if kind == "poses":  # a PoseFrame, packed (`PoseFrame.packed`)
+                    kind, msg = "log_poses", ("log_poses", PoseFrame.unpacked(*msg[1:]))
                 try:
                     getattr(rec, kind)(*msg[1:])
                 except OSError as exc:
