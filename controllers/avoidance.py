@@ -50,6 +50,9 @@ def heading_into(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, gap_m: fl
     m = len(relay_xy)
     if m < 2:
         return np.zeros(m, dtype=bool)
+    if jit.ENABLED:
+        f = np.ascontiguousarray
+        return _heading_into_loops(f(relay_xy, float), f(yaw, float), f(v, float), float(gap_m), float(cos_min))
     d = relay_xy[None, :, :] - relay_xy[:, None, :]  # (M, M, 2) from i to j
     dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (M, M)
     close = (dist < gap_m) & ~np.eye(m, dtype=bool)
@@ -58,6 +61,24 @@ def heading_into(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, gap_m: fl
     heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (M, 2)
     ahead = np.einsum("ijk,ik->ij", d, heading) > cos_min * dist  # (M, M) j in front of i
     return (close & ahead).any(axis=1) & (np.asarray(v) > 0.0)
+
+
+@jit.compiled
+def _heading_into_loops(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, gap_m: float, cos_min: float
+                        ) -> np.ndarray:
+    """`heading_into`, pair by pair (M >= 2)."""
+    m = relay_xy.shape[0]
+    out = np.zeros(m, dtype=np.bool_)
+    for i in range(m):
+        if not v[i] > 0.0:
+            continue
+        hx, hy = math.cos(yaw[i]), math.sin(yaw[i])
+        for j in range(m):
+            dx, dy = relay_xy[j, 0] - relay_xy[i, 0], relay_xy[j, 1] - relay_xy[i, 1]
+            dist = math.sqrt(dx * dx + dy * dy)
+            if j != i and dist < gap_m and dx * hx + dy * hy > cos_min * dist:
+                out[i] = True
+    return out
 
 
 def _turns(cfg: AvoidConfig) -> list[float]:
@@ -230,4 +251,5 @@ def precompile() -> bool:
     """Compile the avoidance loops now (or load them from numba's cache): True, or False where NumPy runs."""
     if jit.ENABLED:
         avoid(np.zeros((1, 2)), np.ones((1, 2)), np.zeros((1, 2)), np.array([[1.0, 0.0]]), np.zeros((1, 2)), 5.0)
+        heading_into(np.array([[0.0, 0.0], [1.0, 0.0]]), np.zeros(2), np.ones(2))
     return jit.ENABLED

@@ -153,6 +153,10 @@ def smooth_lambda2_numpy(xy: np.ndarray, channel: ChannelModel, beta: float, mar
 
 def nominal_velocity(relay_xy: np.ndarray, goal_xy: np.ndarray, cfg: MotionConfig) -> np.ndarray:
     """Velocities `(M, 2)` toward the waypoints, k_goal per metre, capped at max_speed."""
+    if jit.ENABLED:
+        f = np.ascontiguousarray
+        return _nominal_loops(f(relay_xy, float).reshape(-1, 2), f(goal_xy, float).reshape(-1, 2), float(cfg.k_goal),
+                              float(cfg.max_speed), float(cfg.arrive_tol))
     d = goal_xy - relay_xy  # (M, 2)
     dist = np.hypot(d[:, 0], d[:, 1])  # (M,)
     speed = np.minimum(cfg.k_goal * dist, cfg.max_speed)
@@ -166,6 +170,10 @@ def clearance_velocity(relay_xy: np.ndarray, task_xy: np.ndarray, cfg: MotionCon
 
     Task robots do not steer around relays (they only slow down on their routes), so relays keep clear of them.
     """
+    if jit.ENABLED:
+        f = np.ascontiguousarray
+        return _clearance_loops(f(relay_xy, float).reshape(-1, 2), f(task_xy, float).reshape(-1, 2),
+                                float(cfg.clear_task_m), float(cfg.clear_relay_m), float(cfg.k_clear))
     push = np.zeros_like(relay_xy)
     for others, clear, own in ((task_xy, cfg.clear_task_m, False), (relay_xy, cfg.clear_relay_m, True)):
         if len(others) == 0:
@@ -176,6 +184,40 @@ def clearance_velocity(relay_xy: np.ndarray, task_xy: np.ndarray, cfg: MotionCon
             np.fill_diagonal(dist, np.inf)
         w = cfg.k_clear * np.maximum(1.0 - dist / clear, 0.0) / np.maximum(dist, 1e-6)  # (M, O)
         push += np.einsum("mo,mok->mk", w, d)
+    return push
+
+
+@jit.compiled
+def _nominal_loops(relay_xy: np.ndarray, goal_xy: np.ndarray, k_goal: float, max_speed: float, arrive_tol: float
+                   ) -> np.ndarray:
+    """`nominal_velocity`, robot by robot."""
+    out = np.empty_like(relay_xy)
+    for i in range(relay_xy.shape[0]):
+        dx, dy = goal_xy[i, 0] - relay_xy[i, 0], goal_xy[i, 1] - relay_xy[i, 1]
+        dist = math.hypot(dx, dy)
+        scale = min(k_goal * dist, max_speed) / max(dist, 1e-9) if dist > arrive_tol else 0.0
+        out[i, 0], out[i, 1] = dx * scale, dy * scale
+    return out
+
+
+@jit.compiled
+def _clearance_loops(relay_xy: np.ndarray, task_xy: np.ndarray, clear_task: float, clear_relay: float,
+                     k_clear: float) -> np.ndarray:
+    """`clearance_velocity`, pair by pair (the task robots' pushes summed first, then the relays')."""
+    m = relay_xy.shape[0]
+    push = np.zeros((m, 2))
+    for i in range(m):
+        for own in (False, True):
+            others, clear = (relay_xy, clear_relay) if own else (task_xy, clear_task)
+            px, py = 0.0, 0.0
+            for o in range(others.shape[0]):
+                dx, dy = relay_xy[i, 0] - others[o, 0], relay_xy[i, 1] - others[o, 1]
+                dist = np.inf if own and o == i else math.sqrt(dx * dx + dy * dy)
+                w = k_clear * max(1.0 - dist / clear, 0.0) / max(dist, 1e-6)
+                px += w * dx
+                py += w * dy
+            push[i, 0] += px
+            push[i, 1] += py
     return push
 
 
@@ -366,6 +408,36 @@ def stopping_lambda2(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, channel: Ch
     return float(batch_algebraic_connectivity(path, channel, cfg.guard_margin_m).min())
 
 
+@jit.compiled
+def _step_stopping_lambda2(xy: np.ndarray, yaw: np.ndarray, v_cmd: np.ndarray, omega: np.ndarray, dt: float,
+                           k: tuple, decel: float, margin: float, samples: int) -> float:
+    """`stopping_lambda2` of the team one `after_step` on: one compiled call for the command the
+    guard checks first at every control step (`guarded_choice`'s first candidate)."""
+    r = xy.shape[0]
+    nxt, head, reach = np.empty((r, 2)), np.empty((r, 2)), np.empty(r)
+    for i in range(r):
+        turn = omega[i] * dt
+        x = turn / (2.0 * np.pi)
+        y = np.pi * (x if x != 0.0 else 1e-20)
+        chord = v_cmd[i] * dt * (math.sin(y) / y)
+        mid = yaw[i] + 0.5 * turn
+        nxt[i, 0], nxt[i, 1] = xy[i, 0] + chord * math.cos(mid), xy[i, 1] + chord * math.sin(mid)
+        head[i, 0], head[i, 1] = math.cos(yaw[i] + turn), math.sin(yaw[i] + turn)
+        reach[i] = v_cmd[i] * v_cmd[i] / (2.0 * decel)
+    bound = radio_kernels.stretched_lambda2(nxt, k, reach, margin)
+    if bound >= 2 * CONNECTED_TOL or not np.any(reach > 0):
+        return bound
+    t_stop = np.abs(v_cmd) / decel
+    tau = np.linspace(0.0, t_stop.max(), samples + 1)
+    path = np.empty((samples + 1, r, 2))
+    for s in range(samples + 1):
+        for i in range(r):
+            tt = min(tau[s], t_stop[i])
+            along = v_cmd[i] * tt - np.sign(v_cmd[i]) * 0.5 * decel * tt * tt
+            path[s, i, 0], path[s, i, 1] = nxt[i, 0] + along * head[i, 0], nxt[i, 1] + along * head[i, 1]
+    return radio_kernels.min_lambda2(path, k, margin)
+
+
 def after_step(xy: np.ndarray, yaw: np.ndarray, v_cmd: np.ndarray, omega: np.ndarray, dt: float
                ) -> tuple[np.ndarray, np.ndarray]:
     """Positions `(R, 2)` and headings `(R,)` one control step `dt` on, driving (v_cmd, ω) `(R,)`
@@ -476,6 +548,13 @@ def guard_commands(team_xy: np.ndarray, team_yaw: np.ndarray, v_task: np.ndarray
     speed scales `(N,)`, 0 where a robot waits). Task robots more than `max_lag_s` behind their
     timetable (`lag` `(N,)` s) never brake for it.
     """
+    if jit.ENABLED and len(team_xy) >= 2:  # the common case, the filtered commands pass, in one compiled call
+        f = np.ascontiguousarray
+        lam = _step_stopping_lambda2(f(team_xy, float), f(team_yaw, float), np.concatenate([go.v, rel.v]),
+                                     np.concatenate([go.omega, rel.omega]), float(dt), channel.kernel_constants(),
+                                     float(cfg.guard_decel), float(cfg.guard_margin_m), int(cfg.guard_samples))
+        if lam >= 2 * CONNECTED_TOL:
+            return go, rel, scale
     may_wait = cfg.task_yield & (lag <= cfg.max_lag_s)  # (N,)
     waits = [may_wait & (effect < 0), may_wait]
     # every fallback is made only if the guard gets that far: most steps keep the filtered commands
@@ -536,6 +615,17 @@ def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.nd
     """
     n = len(task_xy)
     u_nom = np.asarray(u_nom, dtype=float).reshape(-1, 2)
+    if jit.ENABLED:  # the same steps in one compiled call (the code below is the reference)
+        f = np.ascontiguousarray
+        m = len(u_nom)
+        u, sc, effect, h, lam2, changed, ok = _filter_loops(
+            f(task_xy, float).reshape(-1, 2), f(task_vel, float).reshape(-1, 2), f(relay_xy, float).reshape(-1, 2),
+            f(u_nom), channel.kernel_constants(),
+            np.zeros((m, 2)) if relay_vel is None else f(relay_vel, float).reshape(-1, 2),
+            np.zeros((0, 2)) if task_vel_meas is None else f(task_vel_meas, float).reshape(-1, 2),
+            np.zeros(n) if task_lag is None else f(task_lag, float),
+            np.full(n, np.inf) if task_scale_max is None else f(task_scale_max, float), _filter_constants(cfg))
+        return FilterResult(u, sc, effect, float(h), float(lam2), bool(changed), bool(ok))
     s_nom, s_lo, s_hi = task_scale_bounds(task_lag, n, cfg)
     if task_scale_max is not None:
         s_hi = np.minimum(s_hi, task_scale_max)
@@ -564,8 +654,90 @@ def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.nd
     return FilterResult(p.u, p.s, effect, h, lam2, changed, p.feasible)
 
 
+@functools.lru_cache(maxsize=16)
+def _filter_constants(cfg: MotionConfig) -> tuple[float, ...]:
+    """`_filter_loops`' settings: (h_min, alpha, beta, max_speed, momentum_s, task_weight, catchup_s,
+    max_task_scale, max_lag_s, task_yield, enabled)."""
+    return (float(cfg.h_min), float(cfg.alpha), float(cfg.beta), float(cfg.max_speed), float(cfg.momentum_s),
+            float(cfg.task_weight), float(cfg.catchup_s), float(cfg.max_task_scale), float(cfg.max_lag_s),
+            float(cfg.task_yield), float(cfg.enabled))
+
+
+@jit.compiled
+def _ball_into(u_nom: np.ndarray, r: float, out: np.ndarray) -> None:
+    """`_ball(u_nom, r)` written into `out` `(M, 2)`."""
+    for i in range(u_nom.shape[0]):
+        k = min(1.0, r / max(math.hypot(u_nom[i, 0], u_nom[i, 1]), 1e-12))
+        out[i, 0], out[i, 1] = u_nom[i, 0] * k, u_nom[i, 1] * k
+
+
+@jit.compiled
+def _filter_loops(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.ndarray, u_nom: np.ndarray, k: tuple,
+                  relay_vel: np.ndarray, v_meas: np.ndarray, lag: np.ndarray, s_max: np.ndarray, cfg: tuple
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float, bool, bool]:
+    """`filter_velocities` (v_meas `(0, 2)`: the task robots on their routes at their nominal scales;
+    s_max inf: no bound from elsewhere): (u, task_scale, task_effect, h, λ2, changed, feasible)."""
+    h_min, alpha, beta, max_speed, momentum_s, task_weight, catchup_s, max_scale, max_lag, yield_, enabled = cfg
+    task_yield, on = yield_ > 0.0, enabled > 0.0
+    n, m = task_xy.shape[0], relay_xy.shape[0]
+    s_nom, s_lo, s_hi = np.ones(n), np.ones(n), np.ones(n)
+    for j in range(n):  # task_scale_bounds, then the bound from elsewhere
+        lj = max(lag[j], 0.0)
+        nom = min(1.0 + lj / catchup_s, max_scale)
+        if on and task_yield:
+            s_nom[j], s_lo[j], s_hi[j] = nom, (nom if lj > max_lag else 0.0), max_scale
+        s_hi[j] = min(s_hi[j], s_max[j])
+        s_lo[j], s_nom[j] = min(s_lo[j], s_hi[j]), min(s_nom[j], s_hi[j])
+    u_ball = np.empty((m, 2))
+    _ball_into(u_nom, max_speed, u_ball)
+    effect = np.zeros(n)
+    if not on or n + m < 2 or (m == 0 and not task_yield):
+        return u_ball, s_nom, effect, 1.0, 1.0, False, True
+    h, lam2, grad = radio_kernels.smooth_lambda2(np.vstack((task_xy, relay_xy)), k, beta, 0.0)
+    a = np.ascontiguousarray(grad[n:])
+    coast, drift, moves = 0.0, 0.0, False
+    for j in range(n):
+        effect[j] = grad[j, 0] * task_vel[j, 0] + grad[j, 1] * task_vel[j, 1]
+        vx, vy = ((s_nom[j] * task_vel[j, 0], s_nom[j] * task_vel[j, 1]) if v_meas.shape[0] == 0
+                  else (v_meas[j, 0], v_meas[j, 1]))
+        coast += grad[j, 0] * vx + grad[j, 1] * vy
+        drift += grad[j, 0] * (s_nom[j] * task_vel[j, 0]) + grad[j, 1] * (s_nom[j] * task_vel[j, 1])
+        moves = moves or (task_yield and effect[j] != 0.0)
+    for i in range(m):
+        coast += a[i, 0] * relay_vel[i, 0] + a[i, 1] * relay_vel[i, 1]
+        moves = moves or a[i, 0] != 0.0 or a[i, 1] != 0.0
+    h_ahead = min(h, h + momentum_s * coast)
+    b = -alpha * (h_ahead - h_min)
+    if lam2 <= 0.1 * CONNECTED_TOL or not moves:
+        # disconnected: λ2 carries no direction that reconnects; the plan's waypoints do
+        return u_ball, s_nom, effect, h, lam2, False, False
+    c = effect.copy() if task_yield else np.zeros(n)
+    if not task_yield:  # the task robots' motion is a fixed drift
+        b -= drift
+    w = np.empty(n)
+    for j in range(n):
+        w[j] = task_weight * (task_vel[j, 0] * task_vel[j, 0] + task_vel[j, 1] * task_vel[j, 1]) + 1e-12
+    u, sc, ok = _project_loops(u_nom, a, b, max_speed, c, w, s_nom, s_lo, s_hi, 60)
+    changed = False
+    for i in range(m):
+        changed = changed or abs(u[i, 0] - u_ball[i, 0]) > 1e-9 or abs(u[i, 1] - u_ball[i, 1]) > 1e-9
+    for j in range(n):
+        changed = changed or abs(sc[j] - s_nom[j]) > 1e-9
+    return u, sc, effect, h, lam2, changed, ok
+
+
 def precompile() -> bool:
-    """Compile the projection now (or load it from numba's cache): True, or False where NumPy runs it."""
+    """Compile the projection, the filter and the guard's check now (or load them from numba's
+    cache): True, or False where NumPy runs them."""
     if jit.ENABLED:
         project_halfspace_balls(np.ones((1, 2)), np.ones((1, 2)), 1.0, 5.0, np.ones(1))
+        nominal_velocity(np.zeros((1, 2)), np.ones((1, 2)), MotionConfig())
+        clearance_velocity(np.zeros((2, 2)), np.ones((1, 2)), MotionConfig())
+        ch = ChannelModel(21.0)
+        xy = np.array([[0.0, 0.0], [30.0, 0.0], [0.0, 40.0]])
+        filter_velocities(xy[:1], np.ones((1, 2)), xy[1:], np.ones((2, 2)), ch, relay_vel=np.zeros((2, 2)),
+                          task_vel_meas=np.ones((1, 2)), task_lag=np.zeros(1), task_scale_max=np.ones(1))
+        filter_velocities(xy[:1], np.ones((1, 2)), xy[1:], np.ones((2, 2)), ch)
+        stopping_lambda2(xy, np.zeros(3), np.ones(3), ch, MotionConfig())
+        _step_stopping_lambda2(xy, np.zeros(3), np.ones(3), np.zeros(3), 0.1, ch.kernel_constants(), 1.6, 0.75, 8)
     return jit.ENABLED

@@ -12,7 +12,11 @@ will not move again (a failed relay) is the one thing a task robot steers round
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from sim import jit
 
 
 def headway_scale(task_xy: np.ndarray, heading: np.ndarray, gap_m: float = 8.0, stop_m: float = 4.0) -> np.ndarray:
@@ -25,6 +29,10 @@ def headway_scale(task_xy: np.ndarray, heading: np.ndarray, gap_m: float = 8.0, 
     queue: there only the higher index keeps its distance, since each waiting for the other
     stands both still for good.
     """
+    if jit.ENABLED:
+        f = np.ascontiguousarray
+        return _headway_loops(f(task_xy, float).reshape(-1, 2), f(heading, float).reshape(-1, 2), float(gap_m),
+                              float(stop_m))
     d = task_xy[None, :, :] - task_xy[:, None, :]  # (N, N, 2) from robot i to robot j
     dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (N, N)
     np.fill_diagonal(dist, np.inf)
@@ -33,6 +41,36 @@ def headway_scale(task_xy: np.ndarray, heading: np.ndarray, gap_m: float = 8.0, 
     ahead &= ~(ahead.T & (idx[:, None] < idx[None, :]))  # a face-off: the lower index has the right of way
     near = np.where(ahead, dist, np.inf).min(axis=1, initial=np.inf)  # (N,)
     return np.clip((near - stop_m) / (gap_m - stop_m), 0.0, 1.0)
+
+
+@jit.compiled
+def _headway_loops(task_xy: np.ndarray, heading: np.ndarray, gap_m: float, stop_m: float) -> np.ndarray:
+    """`headway_scale`, pair by pair."""
+    n = task_xy.shape[0]
+    cos30 = math.cos(math.pi / 6)
+    ahead = np.zeros((n, n), dtype=np.bool_)
+    dist = np.full((n, n), np.inf)
+    for i in range(n):
+        for j in range(n):
+            if i != j:
+                dx, dy = task_xy[j, 0] - task_xy[i, 0], task_xy[j, 1] - task_xy[i, 1]
+                dist[i, j] = math.sqrt(dx * dx + dy * dy)
+                ahead[i, j] = dx * heading[i, 0] + dy * heading[i, 1] > cos30 * dist[i, j]
+    out = np.empty(n)
+    for i in range(n):
+        near = np.inf
+        for j in range(n):
+            if ahead[i, j] and not (ahead[j, i] and i < j):  # a face-off: the lower index has the right of way
+                near = min(near, dist[i, j])
+        out[i] = min(max((near - stop_m) / (gap_m - stop_m), 0.0), 1.0)
+    return out
+
+
+def precompile() -> bool:
+    """Compile the headway rule now (or load it from numba's cache): True, or False where NumPy runs it."""
+    if jit.ENABLED:
+        headway_scale(np.array([[0.0, 0.0], [5.0, 0.0]]), np.array([[1.0, 0.0], [1.0, 0.0]]))
+    return jit.ENABLED
 
 
 def crossing_scale(task_xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, look_m: float = 16.0,

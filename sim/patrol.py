@@ -425,8 +425,10 @@ class _PatrolLoop:
         self.max_lag = 0.0  # s, the most any task robot fell behind its timetable
         self._tick_lag = 0.0  # s, the largest task lag at the last planning tick
         # this control step's (positions (R, 2), headings (R,), forward speeds (R,)), read once by
-        # `measure` for every stage of the step: nothing moves between it and the physics
-        self.state: tuple[np.ndarray, np.ndarray, np.ndarray] = _read_only(world.state())
+        # `measure` for every stage of the step (nothing moves between it and the physics); the
+        # stages and the records share these arrays and never write into them. (Not flagged
+        # read-only: numba compiles each kernel again for read-only arrays, a few seconds per run.)
+        self.state: tuple[np.ndarray, np.ndarray, np.ndarray] = world.state()
 
     def start(self) -> None:
         """t = 0: task robots on their routes, first plan, relays teleported onto it."""
@@ -488,7 +490,7 @@ class _PatrolLoop:
         """Read every robot's state for this control step (`state`), then λ2 of task + working
         relays and whether they can connect at all."""
         tc = time.perf_counter()
-        self.state = _read_only(self.world.state())
+        self.state = self.world.state()
         n, xy = self.cfg.n_task, self.state[0]
         working = self.hl.available
         team = np.vstack([xy[:n], xy[n:][working]])
@@ -807,14 +809,6 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
     res = loop.result(wall, paths)
     res.interrupted = interrupted
     return res
-
-
-def _read_only(arrays: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
-    """`arrays` marked read-only: a step's state is shared by every stage and the records, so a
-    stage that wrote into it would corrupt the others' view (NumPy then raises instead)."""
-    for a in arrays:
-        a.flags.writeable = False
-    return arrays
 
 
 def _carrots(xy: np.ndarray, n: int, failed: np.ndarray, progress: RouteProgress, lookahead: float

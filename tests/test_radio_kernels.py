@@ -239,3 +239,92 @@ def test_a_numba_that_cannot_compile_switches_every_kernel_off(monkeypatch: pyte
     xy = np.array([[0.0, 0.0], [10.0, 0.0], [5.0, 4.0]])
     lam, grad = lambda2_gradient_unchecked(xy, ChannelModel())  # the NumPy path now
     assert lam == pytest.approx(lambda2_gradient_numpy(xy, ChannelModel())[0])
+
+
+def _both(monkeypatch: pytest.MonkeyPatch, fn, *args, **kwargs):  # noqa: ANN001, ANN202
+    """fn(*args, **kwargs) compiled, then with the NumPy paths."""
+    fast = fn(*args, **kwargs)
+    with monkeypatch.context() as m:
+        m.setattr(jit, "ENABLED", False)
+        return fast, fn(*args, **kwargs)
+
+
+def test_control_step_geometry_is_the_numpy_arithmetic_to_the_bit(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The per-step kernels without transcendental functions give the NumPy paths' exact numbers
+    (so compiling them leaves a patrol the same run), on crowded teams where every rule acts."""
+    from controllers.traffic import headway_scale
+    from sim.world.routes import off_street, seeded_routes
+    rng = np.random.default_rng(11)
+    cfg = MotionConfig()
+    for _ in range(300):
+        n, m = int(rng.integers(1, 9)), int(rng.integers(1, 9))
+        task, relay = rng.uniform(0, 25, (n, 2)), rng.uniform(0, 25, (m, 2))
+        relay[rng.random(m) < 0.2] = task[0]  # a relay on a task robot: the clearance's zero-distance case
+        yaw = rng.uniform(-np.pi, np.pi, m)
+        heading = rng.normal(size=(n, 2))
+        heading /= np.linalg.norm(heading, axis=1, keepdims=True)
+        goal = relay + rng.normal(0, 4, (m, 2)) * (rng.random((m, 1)) > 0.3)
+        for fn, args in ((motion.nominal_velocity, (relay, goal, cfg)), (motion.clearance_velocity, (relay, task, cfg)),
+                         (headway_scale, (task, heading)), (avoidance.heading_into, (relay, yaw, rng.normal(1, 2, m)))):
+            fast, ref = _both(monkeypatch, fn, *args)
+            assert fast.dtype == ref.dtype and np.array_equal(fast, ref), fn.__name__
+    xy = rng.uniform(-260, 260, (3000, 2))
+    xy[:1000] = np.round(xy[:1000] / 97.5) * 97.5 + rng.normal(0, 8, (1000, 2))  # near streets and crossings
+    fast, ref = _both(monkeypatch, off_street, xy)
+    assert np.array_equal(fast, ref)
+    routes = seeded_routes(6, 3)
+    for s in rng.uniform(-3000, 3000, (200, 6)):
+        fast, ref = _both(monkeypatch, routes.point_at, s)
+        assert np.array_equal(fast, ref)
+
+
+def test_the_connectivity_filter_matches_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    from dataclasses import replace
+    rng = np.random.default_rng(12)
+    configs = (MotionConfig(), replace(MotionConfig(), task_yield=False), replace(MotionConfig(), max_lag_s=5.0),
+               replace(MotionConfig(), enabled=False))
+    for k, (xy, ch) in enumerate(_teams(13, 60)):
+        n = int(rng.integers(1, len(xy)))
+        task, relay = xy[:n], xy[n:]
+        kwargs = {} if k % 4 == 0 else dict(
+            relay_vel=rng.normal(0, 2, relay.shape), task_vel_meas=rng.normal(0, 2, task.shape),
+            task_lag=rng.uniform(-1, 30, n), task_scale_max=rng.uniform(0, 1.2, n))
+        args = (task, rng.normal(0, 4, task.shape), relay, rng.normal(0, 4, relay.shape), ch, configs[k % 4])
+        fast, ref = _both(monkeypatch, motion.filter_velocities, *args, **kwargs)
+        np.testing.assert_allclose(fast.u, ref.u, atol=1e-9)
+        np.testing.assert_allclose(fast.task_scale, ref.task_scale, atol=1e-9)
+        np.testing.assert_allclose(fast.task_effect, ref.task_effect, rtol=1e-9, atol=1e-15)
+        assert (fast.h, fast.lambda2) == pytest.approx((ref.h, ref.lambda2), rel=1e-9, abs=1e-15)
+        assert (fast.active, fast.feasible) == (ref.active, ref.feasible)
+
+
+def test_the_guards_first_check_matches_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled check of the filtered commands picks what the NumPy guard picks."""
+    cfg, dc = MotionConfig(), DriveConfig()
+    rng = np.random.default_rng(14)
+    chosen = set()
+    for xy, ch in _teams(15, 60):
+        n = max(1, len(xy) // 2)
+        m = len(xy) - n
+        yaw, v = rng.uniform(-np.pi, np.pi, len(xy)), rng.uniform(-1, 6, len(xy))
+        go = track(xy[:n], yaw[:n], v[:n], xy[:n] + rng.normal(0, 9, (n, 2)), dc, 0.1)
+        rel = track(xy[n:], yaw[n:], v[n:], xy[n:] + rng.normal(0, 9, (m, 2)), dc, 0.1)
+        args = (xy, yaw, v[:n], v[n:], go, rel, np.ones(n), rng.normal(0, 1, n), np.zeros(n), ch, cfg, dc, 0.1)
+        fast, ref = _both(monkeypatch, motion.guard_commands, *args)
+        for a, b in zip(fast[:2], ref[:2]):
+            assert np.array_equal(a.v, b.v) and np.array_equal(a.omega, b.omega)
+        assert np.array_equal(fast[2], ref[2])
+        chosen.add(fast[0] is go)
+    assert chosen == {True, False}  # both the pass and the fall-back to braking were checked
+
+
+def test_contacts_are_counted_as_numpy_counts_them(monkeypatch: pytest.MonkeyPatch) -> None:
+    from sim.world.scene import count_contacts
+    rng = np.random.default_rng(16)
+    geom_robot = np.array([-1, -1, 0, 0, 3, 3, 7, -1], dtype=np.int64)  # ground, a building, robots 0, 3, 7
+    building = np.array([False, True, False, False, False, False, False, True])
+    for _ in range(200):
+        pairs = rng.integers(0, 8, (int(rng.integers(1, 30)), 2)).astype(np.int32)
+        fast, ref = _both(monkeypatch, count_contacts, pairs, geom_robot, building)
+        assert fast == ref
+    assert count_contacts(np.array([[2, 4], [3, 2], [4, 1], [0, 6]], dtype=np.int32), geom_robot, building) == (1, 1)

@@ -29,6 +29,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from sim import jit
 from sim.radio import ChannelModel, check_positions, mst_relays
 
 RING = 195.0  # m, ring road centreline half-size (assets/city/make_city.py)
@@ -151,6 +153,8 @@ class RouteSet:
 
     def point_at(self, s: np.ndarray) -> np.ndarray:
         """Point of route n at arc length s[n], `(N,)` -> `(N, 2)`."""
+        if jit.ENABLED:
+            return _point_at_loops(self.points, self.n_seg, self.length, np.ascontiguousarray(s, dtype=float))
         u = np.mod(s, self.length) / self.length * self.n_seg  # (N,) in samples
         i = np.minimum(u.astype(int), self.n_seg - 1)
         f = (u - i)[:, None]
@@ -161,6 +165,19 @@ class RouteSet:
         """Direction of travel (rad) `(N,)` at arc lengths s `(N,)`."""
         d = self.point_at(s + ds) - self.point_at(s - ds)
         return np.arctan2(d[:, 1], d[:, 0])
+
+
+@jit.compiled
+def _point_at_loops(points: np.ndarray, n_seg: np.ndarray, length: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """`RouteSet.point_at`, robot by robot."""
+    out = np.empty((s.shape[0], 2))
+    for k in range(s.shape[0]):
+        u = np.mod(s[k], length[k]) / length[k] * n_seg[k]
+        i = min(int(u), n_seg[k] - 1)
+        f = u - i
+        out[k, 0] = (1.0 - f) * points[k, i, 0] + f * points[k, i + 1, 0]
+        out[k, 1] = (1.0 - f) * points[k, i, 1] + f * points[k, i + 1, 1]
+    return out
 
 
 @dataclass
@@ -262,6 +279,34 @@ def carrots(routes: RouteSet, t: float, lookahead: float) -> np.ndarray:
     return routes.point_at(routes.due_arc(t) + lookahead)
 
 
+@jit.compiled
+def _off_street_into(out: np.ndarray, grid: np.ndarray, keep_m: float, crossing_m: float, turn_m: float,
+                     ring: float) -> None:
+    """`off_street` in place on `out` `(K, 2)`, point by point (the same order of moves)."""
+    for k in range(out.shape[0]):
+        at_crossing = True
+        for axis in range(2):
+            near = np.inf
+            for g in grid:
+                near = min(near, abs(out[k, axis] - g))
+            at_crossing = at_crossing and near < turn_m
+        lim = crossing_m if at_crossing else keep_m
+        for axis in range(2):
+            for g in grid:
+                c = out[k, axis]
+                if abs(c - g) < lim:
+                    side = -np.sign(g) if abs(g) >= ring else (1.0 if c >= g else -1.0)
+                    out[k, axis] = g + side * lim
+
+
+def precompile() -> bool:
+    """Compile the route lookups now (or load them from numba's cache): True, or False where NumPy runs them."""
+    if jit.ENABLED:
+        off_street(np.zeros((1, 2)))
+        default_routes(2).point_at(np.zeros(2))
+    return jit.ENABLED
+
+
 def mst_relay_count(task_xy: np.ndarray, channel: ChannelModel) -> int:
     """Relays the MST seed deploys: Σ over task-team MST edges of ceil(d / comm_range) - 1.
 
@@ -289,6 +334,9 @@ def off_street(xy: np.ndarray, keep_m: float = KEEP_CLEAR_M, crossing_m: float =
     Points farther out stay where they are.
     """
     out = np.array(check_positions(xy, "xy"), dtype=float).reshape(-1, 2)
+    if jit.ENABLED:
+        _off_street_into(out, np.array(GRID), float(keep_m), float(crossing_m), LANE + CORNER_RADIUS, RING)
+        return out
     grid = np.array(GRID)
     near = np.abs(out[:, :, None] - grid).min(axis=2) < LANE + CORNER_RADIUS  # (K, 2) within a turn's reach
     at_crossing = near.all(axis=1)  # (K,)

@@ -21,6 +21,7 @@ import mujoco
 import numpy as np
 
 import assets
+from sim import jit
 from sim.frames import Buildings
 
 ASSETS = assets.path()
@@ -105,6 +106,36 @@ def _yaw_from_quat(q: np.ndarray) -> np.ndarray:
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+def count_contacts(geom: np.ndarray, geom_robot: np.ndarray, building: np.ndarray) -> tuple[int, int]:
+    """(robot-robot, robot-building) contacts among geom pairs `(C, 2)`, given each geom's robot
+    (its root body, -1 for none) `(G,)` and which geoms are buildings `(G,)`."""
+    if jit.ENABLED:
+        return _count_contacts(np.ascontiguousarray(geom), geom_robot, building)
+    root = geom_robot[geom]  # (C, 2)
+    is_robot = root >= 0
+    robot_robot = int(np.sum(is_robot.all(axis=1) & (root[:, 0] != root[:, 1])))
+    robot_building = int(np.sum(is_robot.any(axis=1) & building[geom].any(axis=1)))
+    return robot_robot, robot_building
+
+
+@jit.compiled
+def _count_contacts(geom: np.ndarray, geom_robot: np.ndarray, building: np.ndarray) -> tuple[int, int]:
+    """`count_contacts`, contact by contact."""
+    rr, rb = 0, 0
+    for c in range(geom.shape[0]):
+        a, b = geom_robot[geom[c, 0]], geom_robot[geom[c, 1]]
+        rr += a >= 0 and b >= 0 and a != b
+        rb += (a >= 0 or b >= 0) and (building[geom[c, 0]] or building[geom[c, 1]])
+    return rr, rb
+
+
+def precompile() -> bool:
+    """Compile the contact count now (or load it from numba's cache): True, or False where NumPy runs it."""
+    if jit.ENABLED:
+        _count_contacts(np.zeros((1, 2), dtype=np.int32), np.full(1, -1, dtype=np.int64), np.zeros(1, dtype=bool))
+    return jit.ENABLED
+
+
 class World:
     """The compiled city with its robots: measured state in, wheel commands out.
 
@@ -130,6 +161,12 @@ class World:
         self._z0 = float(model.body(names[0] + "base").pos[2]) if names else 0.15
         self._building_mask = np.array([model.geom(g).name.startswith(BUILDING_PREFIX)
                                         for g in range(model.ngeom)], dtype=bool)  # (G,)
+        self._xy_idx = np.stack([self._qadr, self._qadr + 1], axis=1)  # (R, 2) qpos of x, y
+        self._quat_idx = self._qadr[:, None] + np.arange(3, 7)  # (R, 4) qpos of the quaternion
+        self._vadr1 = self._vadr + 1
+        # (G,) the robot-root body of each geom, -1 for a geom of no robot (ground, buildings)
+        root = model.body_rootid[model.geom_bodyid]
+        self._geom_robot = np.where(self._is_robot_body[root], root, -1).astype(np.int64)
         wheel = model.geom(names[0] + "left_wheel") if names else None
         self.wheel_radius = float(wheel.size[0]) if wheel is not None else 0.15
         self.track_width = (2.0 * abs(float(model.body(names[0] + "left_wheel").pos[1]))
@@ -175,9 +212,9 @@ class World:
     def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions `(R, 2)`, headings `(R,)` and forward speeds `(R,)` in one gather (control hot path)."""
         q, v = self.data.qpos, self.data.qvel
-        xy = np.stack([q[self._qadr], q[self._qadr + 1]], axis=1)
-        yaw = _yaw_from_quat(q[self._qadr[:, None] + np.arange(3, 7)])
-        fwd = v[self._vadr] * np.cos(yaw) + v[self._vadr + 1] * np.sin(yaw)
+        xy = q[self._xy_idx]
+        yaw = _yaw_from_quat(q[self._quat_idx])
+        fwd = v[self._vadr] * np.cos(yaw) + v[self._vadr1] * np.sin(yaw)
         return xy, yaw, fwd
 
     def forward_speed(self) -> np.ndarray:
@@ -195,20 +232,15 @@ class World:
         return self.data.xmat[self._base, 8].copy()
 
     def collisions(self) -> tuple[int, int]:
-        """Contacts now between two robots, and between a robot and a building (vectorized over contacts).
+        """Contacts now between two robots, and between a robot and a building (`count_contacts`).
 
         Neither should happen in a patrol (no collision avoidance is modelled; routes and
         straight relay paths are meant to keep robots apart): the patrol counts them.
         """
         if self.data.ncon == 0:
             return 0, 0
-        geom = self.data.contact.geom  # (C, 2)
-        root = self.model.body_rootid[self.model.geom_bodyid[geom]]  # (C, 2)
-        is_robot = self._is_robot_body[root]
-        robot_robot = int(np.sum(is_robot.all(axis=1) & (root[:, 0] != root[:, 1])))
-        building = self._building_mask[geom]
-        robot_building = int(np.sum(is_robot.any(axis=1) & building.any(axis=1)))
-        return robot_robot, robot_building
+        rr, rb = count_contacts(self.data.contact.geom, self._geom_robot, self._building_mask)
+        return int(rr), int(rb)
 
     def warnings(self) -> np.ndarray:
         """MuJoCo warning counters `(mjNWARNING,)`; all zero on a healthy run."""
