@@ -72,8 +72,10 @@ class PlanFrame:
     relays_in_use: int  # K
     relays_needed: int  # what the planner asked for before capping to the available count
     planner_ms: float  # wall time of the planner call
-    input_image: np.ndarray | None = None  # (H, W) in [0, 1], planner input (ConvAE only)
-    output_image: np.ndarray | None = None  # (H, W) in [0, 1], planner output (ConvAE only)
+    # (H, W) in [0, 1], planner input / output (ConvAE only); or uint8 as the recorders store them
+    # (`sim.recorders.palette.image_u8`: the patrol's planner process sends them so, a quarter of the bytes)
+    input_image: np.ndarray | None = None
+    output_image: np.ndarray | None = None
     image_extent: tuple[float, float, float, float] | None = None  # (xmin, xmax, ymin, ymax) m the images cover
     events: list[str] = field(default_factory=list)  # e.g. "relay 3 failed"
     target_relay: np.ndarray | None = None  # (K,) int: relay index assigned to each target_xy row

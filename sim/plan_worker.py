@@ -142,6 +142,21 @@ class PlanWorker:
         self.close()
 
 
+def _recorded_images(timed: tuple) -> tuple:
+    """`_timed_plan`'s answer with the plan's images as the recorders store them (uint8, at most
+    `IMAGE_MAX_PX` a side: `sim.recorders.palette.image_u8`). Why: the images are all the
+    recorders use them for, and float images of 128-256 px are 130-525 kB per tick through two
+    pipes (~60 µs to ~1.5 ms each way), the uint8 ones at most 33 kB."""
+    from sim.recorders.palette import IMAGE_MAX_PX, image_u8
+
+    plan = timed[0]
+    if plan.input_image is None and plan.output_image is None:
+        return timed
+    small = {k: None if getattr(plan, k) is None else image_u8(getattr(plan, k), IMAGE_MAX_PX)
+             for k in ("input_image", "output_image")}
+    return (replace(plan, **small), *timed[1:])
+
+
 def serve(recv: Connection, send: Connection) -> int:
     """The child's loop: build the planner, then answer each job in order until `close` or the parent's end."""
     try:
@@ -162,7 +177,7 @@ def serve(recv: Connection, send: Connection) -> int:
     except OSError:  # the parent closed before it needed the planner
         return 0
     jobs = {
-        "plan": lambda *a: _timed_plan(ctrl.planner, *a, *ctrl._robust_args()),
+        "plan": lambda *a: _recorded_images(_timed_plan(ctrl.planner, *a, *ctrl._robust_args())),
         "carry": ctrl._carry,
     }
     while True:

@@ -286,6 +286,11 @@ def test_planner_images_are_block_averaged_to_128_px() -> None:
     assert small[50:52, 20:22].min() == 255 and small.sum() == 4 * 255
     assert pal.image_u8(img, None).shape == (256, 256)
     assert pal.image_u8(np.full((64, 64), 2.0)).max() == 255  # clipped to [0, 1]
+    # what the patrol's planner process sends already converted comes through as it is
+    assert pal.image_u8(small.copy()).tobytes() == small.tobytes()
+    direct = pal.image_u8(np.random.default_rng(0).random((256, 256)), 64)
+    via_u8 = pal.image_u8(pal.image_u8(np.random.default_rng(0).random((256, 256))), 64)  # smaller than sent
+    assert via_u8.shape == direct.shape and np.abs(via_u8.astype(int) - direct.astype(int)).max() <= 1
 
 
 # ---- errors a user can cause --------------------------------------------------------------

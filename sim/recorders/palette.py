@@ -95,7 +95,8 @@ _recent_images: list[tuple[object, int | None, np.ndarray]] = []  # (input, max_
 
 
 def image_u8(img: np.ndarray, max_px: int | None = IMAGE_MAX_PX) -> np.ndarray:
-    """(H, W) floats in [0, 1] -> (H', W') uint8, block-averaged down to <= max_px per side.
+    """(H, W) floats in [0, 1] -> (H', W') uint8, block-averaged down to <= max_px per side (an
+    image this already made, uint8, comes back as it is where it fits in max_px).
 
     Why: a quarter of float32's bytes and what viewers expect; and two full-size images per
     planning tick would make the planner images most of a recording's size and time, while
@@ -106,7 +107,11 @@ def image_u8(img: np.ndarray, max_px: int | None = IMAGE_MAX_PX) -> np.ndarray:
     for src, px, out in _recent_images:
         if src is img and px == max_px:
             return out
-    a = np.asarray(img)  # (H, W), any float dtype
+    a = np.asarray(img)  # (H, W), any float dtype, or uint8 from this function already
+    if a.dtype == np.uint8:
+        if max_px is None or max(a.shape) <= max_px:
+            return a
+        a = a.astype(np.float32) / np.float32(255.0)
     if max_px is not None and max(a.shape) > max_px:
         f = -(-max(a.shape) // max_px)  # ceil: integer block size
         h, w = (a.shape[0] // f) * f, (a.shape[1] // f) * f
