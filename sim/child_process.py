@@ -5,8 +5,9 @@
     child.send.send(obj); child.recv.poll(0); child.recv.recv()
 
 The child gets the project on its path, its own ends of two pipes (both widened so that a
-planning tick's frame, or a plan with its images, rarely waits for the reader), and SIGINT ignored from its first instruction (Ctrl-C
-in a terminal reaches the whole process group; the parent decides when a child ends). Why a
+planning tick's frame, or a plan with its images, rarely waits for the reader), SIGINT ignored
+from its first instruction (Ctrl-C in a terminal reaches the whole process group; the parent
+decides when a child ends) and Linux's batch scheduling (`batch_scheduling`). Why a
 fresh interpreter rather than `multiprocessing`'s spawn: that re-imports the parent's `__main__`
 (`sim.patrol`: cvxpy, numba, ~1 s) before it can do anything. A fork (`Child.start`) copies what
 the parent imported already, and is taken only while the parent runs no other thread.
@@ -156,13 +157,31 @@ def _forked_main(serve: Callable[[Connection, Connection], int], recv: Connectio
         c.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    batch_scheduling()
     sys.exit(serve(recv, send))
 
 
 def child_ends(argv: list[str]) -> tuple[Connection, Connection]:
     """In the child: (from the parent, to the parent) from `argv` [READ_FD, WRITE_FD]."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    batch_scheduling()
     return Connection(int(argv[0]), writable=False), Connection(int(argv[1]), readable=False)
+
+
+def batch_scheduling() -> None:
+    """Run this process under Linux's SCHED_BATCH (elsewhere, or where refused: as it is).
+
+    Why: a helper woken by the loop's message otherwise preempts the loop on its own core, so
+    on a machine with fewer free cores than processes every hand-over costs the loop the
+    helper's turn; a batch task waits for the next tick of the scheduler instead and takes
+    the same share of the CPU (docs/DESIGN.md "Helpers under SCHED_BATCH")."""
+    policy = getattr(os, "SCHED_BATCH", None)
+    if policy is None:
+        return
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(0))
+    except OSError:
+        pass
 
 
 def send_quietly(conn: Connection, msg: object) -> None:
