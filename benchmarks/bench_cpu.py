@@ -9,7 +9,8 @@ Runtime (this code) and on PyTorch eager (the code before), and in bf16, on one 
 - the default patrol (5 + 5 robots, 21 dBm, both recorders) on this code's fp32 and bf16 paths,
   with the pipelined plan in a child process (the default) and in line, and on the code before (fp32 on PyTorch, the pipelined plan in a background thread, the full
   model in fp32): the loop's wall time, its `mj_step` time, and `mj_step` alone on the same world
-  for the same simulated time.
+  for the same simulated time; the CPU time of the loop's process and of its helper processes
+  (planner, recorder), and the floor they set where cores are fewer than processes.
 
     .venv/bin/python benchmarks/bench_cpu.py                  # ~5 min on 2 cores
     .venv/bin/python benchmarks/bench_cpu.py --teams 10 --duration 30
@@ -39,7 +40,7 @@ from bench_patrol import cpu_features, cpu_times, steal_share  # noqa: E402
 from bench_planner import bench_model, teams_with_total  # noqa: E402
 from controllers.convae.model import cpu_has_bf16  # noqa: E402
 from controllers.planner import DEFAULT_WEIGHTS, FAST_WEIGHTS  # noqa: E402
-from sim.patrol import PatrolConfig, run_patrol  # noqa: E402
+from sim.patrol import PatrolConfig, run_patrol, usable_cpus  # noqa: E402
 from sim.world.scene import SceneConfig, build_world  # noqa: E402
 
 
@@ -96,11 +97,20 @@ def patrol_rows(duration: float) -> list[str]:
             r = run_patrol(replace(base, precision=precision, runtime=runtime, weights=weights,
                                    plan_thread=where == "thread", plan_process=where == "process"))
             t = r.timing
+            helpers = t.helper_cpu.get("planner", 0.0), t.helper_cpu.get("recorder", 0.0)
             rows.append(f"| {precision} | {runtime} | {weights.name} | {WHERE[where]} | "
                         f"{r.real_time_factor:.1f}x | {r.wall:.2f} s | {t.physics:.2f} s | {alone:.2f} s | "
-                        f"{r.wall / alone:.1f}x | {t.control:.2f} / {t.planning:.2f} / {t.recording:.2f} s | "
+                        f"{r.wall / alone:.2f}x | {t.control:.2f} / {t.planning:.2f} / {t.recording:.2f} s | "
+                        f"{t.loop_cpu:.2f} / {helpers[0]:.2f} / {helpers[1]:.2f} s | "
+                        f"{cpu_floor(t.loop_cpu, sum(helpers)) / alone:.2f}x | "
                         f"{100 * r.feasible_connected_share:.1f} % |")
     return rows
+
+
+def cpu_floor(loop_cpu: float, helper_cpu: float) -> float:
+    """The least wall time the loop can take, s: its own CPU time, or the CPU time of it and its
+    helper processes spread over the usable cores, whichever is longer."""
+    return max(loop_cpu, (loop_cpu + helper_cpu) / usable_cpus())
 
 
 def main() -> int:
@@ -119,9 +129,13 @@ def main() -> int:
     for row in latency_rows(a.teams):
         print(row, flush=True)
     print(f"\npatrol, 5 + 5 robots, 21 dBm, {a.duration:g} s simulated, both recorders\n")
+    print(f"CPU columns: the loop's own process / the planner process / the recorder process during the loop; "
+          f"the floor is the larger of the loop's CPU and all three spread over the {usable_cpus()} usable cores, "
+          f"over mj_step alone\n")
     print("| precision | runtime | model | pipelined plan | real time | loop | mj_step in loop | mj_step alone | "
-          "loop / mj_step alone | control / planning / recording | connected |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "loop / mj_step alone | control / planning / recording | CPU: loop / planner / recorder | CPU floor | "
+          "connected |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for row in patrol_rows(a.duration):
         print(row, flush=True)
     print(f"\nCPU time stolen by the hypervisor during the run: {steal_share(cpu0, cpu_times())}")

@@ -35,9 +35,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT))
 
 from bench_patrol import cpu_features, cpu_times, steal_share  # noqa: E402
-from controllers import avoidance, drive, expert, motion  # noqa: E402
+from controllers import avoidance, drive, expert, motion, traffic  # noqa: E402
 from controllers.convae import extract  # noqa: E402
 from sim import jit, radio  # noqa: E402
+from sim.world import routes  # noqa: E402
 
 STAGES = ("physics", "control", "planning", "recording")
 
@@ -70,7 +71,8 @@ def kernel_rows(calls: int) -> list[str]:
         yaw, v = rng.uniform(-3, 3, n), rng.uniform(0, 5, n)
         m = n // 2
         u = rng.normal(0, 3, (m, 2))
-        task = xy[: n - n // 2]
+        task = xy[: n - n // 2]  # the rest, m robots, relays
+        task_vel = rng.normal(0, 3, task.shape)
         seed = expert.mst_seed(task * 3.0, ch)
         qn_cfg = expert.ExpertConfig(max_iters=20)
         pr = (u, u[::-1], 1e3, 5.0, v[:m], v[:m] + 1.0, np.ones(m), np.zeros(m), np.full(m, 2.0))  # bisection
@@ -84,6 +86,16 @@ def kernel_rows(calls: int) -> list[str]:
             ("drive law", lambda: drive.track_velocity(yaw, v, xy, drive.DriveConfig(), 0.1)),
             (f"L-BFGS ascent, 20 steps, {len(seed)} relays", lambda: expert._quasi_newton(task * 3.0, seed, ch, qn_cfg, [])),
             ("greedy pruning", lambda: extract.prune_mask(task * 3.0, np.vstack([seed, seed + 1.0]), ch)),
+            ("connectivity filter", lambda: motion.filter_velocities(
+                task, task_vel, xy[len(task):], u, ch, relay_vel=u, task_lag=np.zeros(len(task)),
+                task_scale_max=np.ones(len(task)))),
+            ("guard, filtered commands", lambda: motion.guard_commands(
+                xy, yaw, v[:m], v[m:], drive.brake(v[:m], drive.DriveConfig(), 0.1),
+                drive.brake(v[m:], drive.DriveConfig(), 0.1), np.ones(m), np.zeros(m), np.zeros(m), ch, cfg,
+                drive.DriveConfig(), 0.1)),
+            ("clearance push", lambda: motion.clearance_velocity(xy[:m], xy[m:], cfg)),
+            ("headway rule", lambda: traffic.headway_scale(xy, np.stack([np.cos(yaw), np.sin(yaw)], axis=1))),
+            ("off the lanes", lambda: routes.off_street(xy)),
         ]
         for name, call in cases:  # the reference: the same call with every kernel switched off
             ref_us = _with_kernels_off(lambda: _median_us(call, calls))  # noqa: B023 (called at once)

@@ -672,6 +672,33 @@ def _ball_into(u_nom: np.ndarray, r: float, out: np.ndarray) -> None:
 
 
 @jit.compiled
+def _np_sum(x: np.ndarray) -> float:
+    """Σ x `(K,)` in NumPy's own order (pairwise, 8 partial sums per block), so that the compiled
+    filter gives the NumPy code's numbers to the bit and a patrol stays the same run."""
+    k = x.shape[0]
+    if k < 8:
+        res = -0.0
+        for i in range(k):
+            res += x[i]
+        return res
+    if k <= 128:
+        r = x[:8].copy()
+        i = 8
+        while i < k - k % 8:
+            for j in range(8):
+                r[j] += x[i + j]
+            i += 8
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        while i < k:
+            res += x[i]
+            i += 1
+        return res
+    half = k // 2
+    half -= half % 8
+    return _np_sum(x[:half]) + _np_sum(x[half:])
+
+
+@jit.compiled
 def _filter_loops(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.ndarray, u_nom: np.ndarray, k: tuple,
                   relay_vel: np.ndarray, v_meas: np.ndarray, lag: np.ndarray, s_max: np.ndarray, cfg: tuple
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float, bool, bool]:
@@ -695,17 +722,17 @@ def _filter_loops(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.ndarra
         return u_ball, s_nom, effect, 1.0, 1.0, False, True
     h, lam2, grad = radio_kernels.smooth_lambda2(np.vstack((task_xy, relay_xy)), k, beta, 0.0)
     a = np.ascontiguousarray(grad[n:])
-    coast, drift, moves = 0.0, 0.0, False
+    moves = False
+    along = np.empty((n, 2))  # the task robots' motion along their routes at their nominal scales
     for j in range(n):
         effect[j] = grad[j, 0] * task_vel[j, 0] + grad[j, 1] * task_vel[j, 1]
-        vx, vy = ((s_nom[j] * task_vel[j, 0], s_nom[j] * task_vel[j, 1]) if v_meas.shape[0] == 0
-                  else (v_meas[j, 0], v_meas[j, 1]))
-        coast += grad[j, 0] * vx + grad[j, 1] * vy
-        drift += grad[j, 0] * (s_nom[j] * task_vel[j, 0]) + grad[j, 1] * (s_nom[j] * task_vel[j, 1])
+        along[j, 0], along[j, 1] = s_nom[j] * task_vel[j, 0], s_nom[j] * task_vel[j, 1]
         moves = moves or (task_yield and effect[j] != 0.0)
     for i in range(m):
-        coast += a[i, 0] * relay_vel[i, 0] + a[i, 1] * relay_vel[i, 1]
         moves = moves or a[i, 0] != 0.0 or a[i, 1] != 0.0
+    g_task = grad[:n]
+    coast = _np_sum((g_task * (along if v_meas.shape[0] == 0 else v_meas)).ravel()) + _np_sum((a * relay_vel).ravel())
+    drift = _np_sum((g_task * along).ravel())
     h_ahead = min(h, h + momentum_s * coast)
     b = -alpha * (h_ahead - h_min)
     if lam2 <= 0.1 * CONNECTED_TOL or not moves:

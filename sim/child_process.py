@@ -85,6 +85,10 @@ class Child:
             raise self.gone() from None
         raise ChildGone(f"the {self.what} process did not answer within {timeout:g} s")
 
+    def cpu_seconds(self) -> float | None:
+        """CPU seconds the child has used so far, every thread (`cpu_seconds`)."""
+        return cpu_seconds(self.proc.pid)
+
     def gone(self, detail: str = "") -> ChildGone:
         """The error for a child that ended (`detail`: what that left, e.g. the files)."""
         return ChildGone(f"the {self.what} process ended (exit code {self.proc.poll()}){detail}")
@@ -166,6 +170,17 @@ def child_ends(argv: list[str]) -> tuple[Connection, Connection]:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     batch_scheduling()
     return Connection(int(argv[0]), writable=False), Connection(int(argv[1]), readable=False)
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of process `pid` so far, all its threads (Linux's /proc; None
+    elsewhere or once it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # past the command name, which may hold spaces
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
 
 
 def batch_scheduling() -> None:

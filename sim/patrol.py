@@ -166,6 +166,11 @@ class Timing:
     planner_compute: float = 0.0  # the planner's own time, wherever it ran (with --plan-thread: a background thread)
     recording: float = 0.0  # recorder calls (with the recorder process: handing the frames over)
     setup: float = 0.0  # building the world, loading the planner, opening recorders
+    # CPU seconds during the loop: this process's (every thread), and each helper process's
+    # ("planner", "recorder"; Linux only). Why: where cores are fewer than processes, the loop's
+    # wall time is bounded by their sum over the cores, not by this process's stages alone.
+    loop_cpu: float = 0.0
+    helper_cpu: dict[str, float] = field(default_factory=dict)
 
     @property
     def loop(self) -> float:
@@ -696,7 +701,7 @@ def _run_with(cfg: PatrolConfig, world: World, planner: Planner | None, worker: 
     progress.forgive_rate = cfg.motion.forgive_rate
     hl = HighLevelController(planner, cfg.n_relay, replace(hl_cfg, task_forecast=progress.forecast), jobs=worker)
     try:
-        return _run(cfg, world, hl, progress, t_setup, background)
+        return _run(cfg, world, hl, progress, t_setup, background, worker)
     finally:
         hl.close()
 
@@ -756,9 +761,11 @@ def _ignore_signal(signum: int, frame: object) -> None:
 
 
 def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: RouteProgress, t_setup: float,
-         background: BackgroundRecorders | None = None) -> PatrolResult:
+         background: BackgroundRecorders | None = None, worker: PlanWorker | None = None) -> PatrolResult:
     """The simulation loop of `run_patrol`: one control tick at a time, planning and recording at their rates
-    (the recordings written by `background` where given, else in this process)."""
+    (the recordings written by `background` where given, else in this process; `worker` is the
+    planner process, whose CPU time is counted with the recorder process's)."""
+    helpers = {name: h for name, h in (("planner", worker), ("recorder", background)) if h is not None}
     per_plan = _ratio(cfg.plan_dt, cfg.ctrl_dt, "plan_dt")
     per_record = _ratio(cfg.record_dt, cfg.ctrl_dt, "record_dt")
     n_ctrl = int(math.ceil(cfg.duration / cfg.ctrl_dt - 1e-9))
@@ -781,6 +788,7 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
         rec.log_event(0.0, f"patrol start: {cfg.n_task} task + {cfg.n_relay} relay robots, {cfg.power_dbm:g} dBm, "
                            f"planner {cfg.planner}, filter {'on' if cfg.motion.enabled else 'off'}")
         loop.timing.setup = time.perf_counter() - t_setup
+        cpu0 = time.process_time(), {name: h.cpu_seconds() for name, h in helpers.items()}
         wall0 = time.perf_counter()
         interrupted = ""
         try:
@@ -804,6 +812,11 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
             rec.log_event(t_end, f"interrupted by {interrupted}")
         signals.finishing()
         wall = time.perf_counter() - wall0
+        loop.timing.loop_cpu = time.process_time() - cpu0[0]
+        for name, h in helpers.items():
+            now, then = h.cpu_seconds(), cpu0[1][name]
+            if now is not None and then is not None:
+                loop.timing.helper_cpu[name] = now - then
         paths = dict(rec.paths)
     progress.close()
     res = loop.result(wall, paths)
@@ -1168,7 +1181,7 @@ def summary(res: PatrolResult) -> str:
         f"real-time factor {res.real_time_factor:.1f}x ({res.wall:.1f} s wall for "
         f"{res.sim_time if res.interrupted else cfg.duration:g} s); "
         f"physics {tm.physics:.1f} s, planning {tm.planning:.1f} s, recording {tm.recording:.1f} s, "
-        f"control {tm.control:.1f} s; setup {tm.setup:.1f} s",
+        f"control {tm.control:.1f} s; setup {tm.setup:.1f} s" + _cpu_note(tm),
     ]
     lines.append(f"physics: max lateral acceleration {res.max_lateral:.2f} m/s^2 (cap {cfg.drive.max_lat_accel:g}), "
                  f"min uprightness {res.min_upright:.3f}, MuJoCo warnings {int(np.sum(res.warnings))}")
@@ -1192,6 +1205,14 @@ def summary(res: PatrolResult) -> str:
     if len(res.events) > MAX_EVENT_LINES:
         lines.append(f"... {len(res.events) - MAX_EVENT_LINES} more events in the recordings")
     return "\n".join(lines)
+
+
+def _cpu_note(tm: Timing) -> str:
+    """"; CPU in the loop: ..." where helper processes ran (they share the cores with the loop)."""
+    if not tm.helper_cpu:
+        return ""
+    return (f"; CPU in the loop: this process {tm.loop_cpu:.1f} s, "
+            + ", ".join(f"{name} process {sec:.1f} s" for name, sec in tm.helper_cpu.items()))
 
 
 def _one_line(exc: BaseException) -> str:
@@ -1229,7 +1250,9 @@ def summary_record(res: PatrolResult) -> dict:
         "reinforced_ticks": int(res.reinforced_ticks), "robust_ticks": int(res.robust_ticks),
         "task_delay_s": {"max": res.max_task_lag, "end": float(np.max(res.final_task_lag, initial=0.0))},
         "real_time_factor": res.real_time_factor, "wall_s": res.wall,
-        "timing_s": {k: getattr(res.timing, k) for k in ("physics", "control", "planning", "recording", "setup")},
+        "timing_s": {**{k: getattr(res.timing, k) for k in ("physics", "control", "planning", "recording", "setup",
+                                                            "loop_cpu")},
+                     "helper_cpu": dict(res.timing.helper_cpu)},
         "robot_contacts": int(res.robot_contacts), "building_contacts": int(res.building_contacts),
         "mujoco_warnings": int(np.sum(res.warnings)), "min_upright": res.min_upright,
         "failure_breaks": [{**asdict(fb), "nearest_m": None if math.isnan(fb.nearest_m) else fb.nearest_m}

@@ -127,6 +127,10 @@ class PlanWorker:
         kind, value = self._child.get(JOB_TIMEOUT_S)
         self._pending.popleft()._set(kind == "ok", value)
 
+    def cpu_seconds(self) -> float | None:
+        """CPU seconds the child has used so far (None where the OS does not say)."""
+        return self._child.cpu_seconds()
+
     def close(self) -> None:
         """End the child (jobs still running there are dropped). Idempotent."""
         if self._closed:

@@ -32,6 +32,11 @@ from sim.frames import Buildings, PlanFrame, PoseFrame
 START_TIMEOUT_S = 60.0  # importing rerun on a cold disk can take seconds
 CLOSE_TIMEOUT_S = 120.0  # finishing the files: the rerun footer and the MCAP index
 
+# Pose frames (10 Hz) go to the child this many at a time, or sooner with a plan or an event: one
+# message and one wake-up of the child per planning tick instead of six. What a parent killed
+# outright leaves unsent is the last few poses of its run (0.4 s of simulated time, a few ms of wall).
+POSE_BATCH = 5
+
 # exceptions `open` re-raises by name, so that callers tell them apart as they do in process
 _ERRORS: dict[str, type[Exception]] = {e.__name__: e for e in (
     OSError, FileExistsError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, ValueError)}
@@ -45,6 +50,7 @@ class BackgroundRecorders:
         self.paths: dict[str, Path] = {}
         self._opened = False
         self._closed = False
+        self._poses: list[tuple] = []  # packed pose frames not sent yet (at most POSE_BATCH - 1)
 
     @classmethod
     def spawn(cls) -> BackgroundRecorders:
@@ -66,8 +72,12 @@ class BackgroundRecorders:
         return self
 
     def log_poses(self, frame: PoseFrame) -> None:
-        """One control step's poses, to every recorder."""
-        self._log(("poses", *frame.packed()))
+        """One control step's poses, to every recorder: sent with the next plan or event, or
+        `POSE_BATCH` at a time, whichever comes first (packed, `PoseFrame.packed`)."""
+        self._check_usable()
+        self._poses.append(frame.packed())
+        if len(self._poses) >= POSE_BATCH:
+            self._log(None)
 
     def log_plan(self, frame: PlanFrame) -> None:
         """One planning tick, to every recorder."""
@@ -77,13 +87,19 @@ class BackgroundRecorders:
         """An event line, to every recorder."""
         self._log(("log_event", t, text))
 
-    def _log(self, msg: tuple) -> None:
+    def _check_usable(self) -> None:
         if self._closed or not self._opened:
             raise ValueError("the recorders are closed" if self._closed else "open the recorders first")
+
+    def _log(self, msg: tuple | None) -> None:
+        """Send the pose frames held back, then `msg` (if any), in one message, in the order logged."""
+        self._check_usable()
         if self._child.recv.poll():  # the child reports a failed write once, then drops what follows
             reply = self._reply(0.0)
+            self._poses.clear()
             raise OSError(reply[2] if reply[0] == "error" else f"unexpected reply from the recorder process: {reply}")
-        self._request(msg)
+        poses, self._poses = self._poses, []
+        self._request(("batch", poses, msg))
 
     def close(self) -> None:
         """Finish every file and end the child; raises the first write failure, if any. Idempotent."""
@@ -92,6 +108,9 @@ class BackgroundRecorders:
         self._closed = True
         error: BaseException | None = None
         try:
+            if self._opened and self._poses:  # the pose frames held back
+                poses, self._poses = self._poses, []
+                self._request(("batch", poses, None))
             self._request(("close",))
             while True:  # a write failure reported before the close's own answer
                 reply = self._reply(CLOSE_TIMEOUT_S)
@@ -104,6 +123,10 @@ class BackgroundRecorders:
             self._stop()
         if error is not None:
             raise error
+
+    def cpu_seconds(self) -> float | None:
+        """CPU seconds the child has used so far (None where the OS does not say)."""
+        return self._child.cpu_seconds()
 
     def _request(self, msg: tuple) -> None:
         try:
@@ -166,10 +189,12 @@ def serve(recv: Connection, send: Connection) -> int:
             elif kind == "close":
                 break
             elif rec is not None and not failed:
-                if kind == "poses":  # a PoseFrame, packed (`PoseFrame.packed`)
-                    kind, msg = "log_poses", ("log_poses", PoseFrame.unpacked(*msg[1:]))
+                # ("batch", packed pose frames, then a call or None) or a call (kind, *args)
+                calls = ([("log_poses", PoseFrame.unpacked(*p)) for p in msg[1]] + ([msg[2]] if msg[2] else [])
+                         if kind == "batch" else [msg])
                 try:
-                    getattr(rec, kind)(*msg[1:])
+                    for call in calls:
+                        getattr(rec, call[0])(*call[1:])
                 except OSError as exc:
                     failed = True  # reported once; the frames that follow are dropped
                     send.send(("error", type(exc).__name__, str(exc)))
