@@ -8,9 +8,10 @@ Runtime (this code) and on PyTorch eager (the code before), and in bf16, on one 
   `benchmarks/bench_planner.py`);
 - the default patrol (5 + 5 robots, 21 dBm, both recorders) on this code's fp32 and bf16 paths,
   with the pipelined plan in a child process (the default) and in line, and on the code before (fp32 on PyTorch, the pipelined plan in a background thread, the full
-  model in fp32): the loop's wall time, its `mj_step` time, and `mj_step` alone on the same world
-  for the same simulated time; the CPU time of the loop's process and of its helper processes
-  (planner, recorder), and the floor they set where cores are fewer than processes.
+  model in fp32), each a fresh `python -m sim.patrol` as a user runs it: the loop's wall time,
+  its `mj_step` time, and `mj_step` alone on the same world for the same simulated time; the CPU
+  time of the loop's process and of its helper processes (planner, recorder), and the floor they
+  set where cores are fewer than processes.
 
     .venv/bin/python benchmarks/bench_cpu.py                  # ~5 min on 2 cores
     .venv/bin/python benchmarks/bench_cpu.py --teams 10 --duration 30
@@ -23,24 +24,26 @@ CPU features ran and how much CPU time the hypervisor took.
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 import tempfile
 import time
 import warnings
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(ROOT))
 
 from bench_patrol import cpu_features, cpu_times, steal_share  # noqa: E402
 from bench_planner import bench_model, teams_with_total  # noqa: E402
 from controllers.convae.model import cpu_has_bf16  # noqa: E402
 from controllers.planner import DEFAULT_WEIGHTS, FAST_WEIGHTS  # noqa: E402
-from sim.patrol import PatrolConfig, run_patrol, usable_cpus  # noqa: E402
+from sim.patrol import PatrolConfig, usable_cpus  # noqa: E402
 from sim.world.scene import SceneConfig, build_world  # noqa: E402
 
 
@@ -87,23 +90,33 @@ PATROLS = (("fp32", "onnx", FAST_WEIGHTS, "process"), ("fp32", "onnx", FAST_WEIG
 WHERE = {"line": "in line", "thread": "thread", "process": "child process"}
 
 
+def patrol_once(args: list[str], out: Path) -> dict:
+    """One `python -m sim.patrol ARGS` in a fresh process (what a user runs); its summary JSON."""
+    summary = out / "summary.json"
+    cmd = [sys.executable, "-m", "sim.patrol", *args, "--out", str(out), "--overwrite", "--no-progress",
+           "--summary-json", str(summary)]
+    subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+    return json.loads(summary.read_text())
+
+
 def patrol_rows(duration: float) -> list[str]:
-    """One row per patrol of `PATROLS`."""
+    """One row per patrol of `PATROLS`, each a fresh process; `mj_step` alone in this one."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        base = PatrolConfig(duration=duration, progress=False, out_dir=Path(tmp), name="bench", overwrite=True)
-        alone = mj_step_alone(base)
+        alone = mj_step_alone(PatrolConfig(duration=duration))
         for precision, runtime, weights, where in PATROLS:
-            r = run_patrol(replace(base, precision=precision, runtime=runtime, weights=weights,
-                                   plan_thread=where == "thread", plan_process=where == "process"))
-            t = r.timing
-            helpers = t.helper_cpu.get("planner", 0.0), t.helper_cpu.get("recorder", 0.0)
+            s = patrol_once(["--duration", str(duration), "--precision", precision, "--runtime", runtime,
+                             "--weights", str(weights), "--plan-thread" if where == "thread" else "--no-plan-thread",
+                             "--plan-process" if where == "process" else "--no-plan-process"], Path(tmp))
+            t = s["timing_s"]
+            loop = sum(t[k] for k in ("physics", "control", "planning", "recording"))
+            helpers = t["helper_cpu"].get("planner", 0.0), t["helper_cpu"].get("recorder", 0.0)
             rows.append(f"| {precision} | {runtime} | {weights.name} | {WHERE[where]} | "
-                        f"{r.real_time_factor:.1f}x | {r.wall:.2f} s | {t.physics:.2f} s | {alone:.2f} s | "
-                        f"{r.wall / alone:.2f}x | {t.control:.2f} / {t.planning:.2f} / {t.recording:.2f} s | "
-                        f"{t.loop_cpu:.2f} / {helpers[0]:.2f} / {helpers[1]:.2f} s | "
-                        f"{cpu_floor(t.loop_cpu, sum(helpers)) / alone:.2f}x | "
-                        f"{100 * r.feasible_connected_share:.1f} % |")
+                        f"{s['real_time_factor']:.1f}x | {loop:.2f} s | {t['physics']:.2f} s | {alone:.2f} s | "
+                        f"{loop / alone:.2f}x | {t['control']:.2f} / {t['planning']:.2f} / {t['recording']:.2f} s | "
+                        f"{t['loop_cpu']:.2f} / {helpers[0]:.2f} / {helpers[1]:.2f} s | "
+                        f"{cpu_floor(t['loop_cpu'], sum(helpers)) / alone:.2f}x | "
+                        f"{100 * s['connected_share_feasible']:.1f} % |")
     return rows
 
 
