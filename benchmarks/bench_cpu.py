@@ -109,7 +109,7 @@ def patrol_rows(duration: float) -> list[str]:
                              "--weights", str(weights), "--plan-thread" if where == "thread" else "--no-plan-thread",
                              "--plan-process" if where == "process" else "--no-plan-process"], Path(tmp))
             t = s["timing_s"]
-            loop = sum(t[k] for k in ("physics", "control", "planning", "recording"))
+            loop = s["wall_s"]  # the loop's own clock (tick 0's plan and the set-up are outside it)
             helpers = t["helper_cpu"].get("planner", 0.0), t["helper_cpu"].get("recorder", 0.0)
             rows.append(f"| {precision} | {runtime} | {weights.name} | {WHERE[where]} | "
                         f"{s['real_time_factor']:.1f}x | {loop:.2f} s | {t['physics']:.2f} s | {alone:.2f} s | "

@@ -141,7 +141,7 @@ def patrol_rows(duration: float, repeat: int, ref: str | None) -> list[str]:
                 for label, tree, numpy_paths in variants:
                     s = patrol_once(tree, numpy_paths, duration, Path(tmp))
                     t = s["timing_s"]
-                    loop = sum(t[x] for x in STAGES)
+                    loop = s["wall_s"]  # the loop's own clock (tick 0's plan and the set-up are outside it)
                     rows.append(f"| {k + 1} | {label} | {loop:.2f} | " + " | ".join(f"{t[x]:.2f}" for x in STAGES)
                                 + f" | {loop / t['physics']:.1f}x | {s['real_time_factor']:.1f}x | "
                                 f"{100 * s['connected_share_feasible']:.1f} % |")

@@ -440,9 +440,8 @@ class _PatrolLoop:
         n, m = self.cfg.n_task, self.cfg.n_relay
         xy0, yaw0 = due_positions(self.progress.routes, 0.0)
         self.world.set_poses(xy0, yaw0, robots=np.arange(n))
-        t0 = time.perf_counter()
+        # setup's time, not the loop's: the loop's clock (and its stages) start after it
         self.first, relay_start = self.hl.start(self.world.task_xy())
-        self.timing.planning += time.perf_counter() - t0
         self.world.set_poses(relay_start, np.zeros(m), robots=n + np.arange(m))
 
     def fail(self, t: float, relay: int, rec: Recorders | BackgroundRecorders) -> None:
