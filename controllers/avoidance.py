@@ -214,7 +214,7 @@ def _avoid_loops(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, oth
             cand[1 + 2 * a, 0], cand[1 + 2 * a, 1] = dx * full, dy * full
             cand[2 + 2 * a, 0], cand[2 + 2 * a, 1] = dx * 0.5 * full, dy * 0.5 * full
         cand[n_cand - 1, 0], cand[n_cand - 1, 1] = 0.0, 0.0
-        best, best_cost = 0, np.inf
+        best_cost = np.inf
         for c in range(n_cand):
             norm = math.sqrt(cand[c, 0] * cand[c, 0] + cand[c, 1] * cand[c, 1])
             cap = min(1.0, max_speed / max(norm, 1e-9))
@@ -222,7 +222,7 @@ def _avoid_loops(relay_xy: np.ndarray, u: np.ndarray, relay_vel: np.ndarray, oth
             cost = _pass_cost(relay_xy[r], vx, vy, xy, vel, near, o, radius, horizon, weight, wide_weight)
             cost += (vx - u[r, 0]) ** 2 + (vy - u[r, 1]) ** 2
             if cost < best_cost:
-                best, best_cost = c, cost
+                best_cost = cost
                 out[r, 0], out[r, 1] = vx, vy
     return out
 

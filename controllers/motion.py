@@ -732,7 +732,6 @@ def _filter_loops(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.ndarra
         moves = moves or a[i, 0] != 0.0 or a[i, 1] != 0.0
     g_task = grad[:n]
     coast = _np_sum((g_task * (along if v_meas.shape[0] == 0 else v_meas)).ravel()) + _np_sum((a * relay_vel).ravel())
-    drift = _np_sum((g_task * along).ravel())
     h_ahead = min(h, h + momentum_s * coast)
     b = -alpha * (h_ahead - h_min)
     if lam2 <= 0.1 * CONNECTED_TOL or not moves:
@@ -740,7 +739,7 @@ def _filter_loops(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.ndarra
         return u_ball, s_nom, effect, h, lam2, False, False
     c = effect.copy() if task_yield else np.zeros(n)
     if not task_yield:  # the task robots' motion is a fixed drift
-        b -= drift
+        b -= _np_sum((g_task * along).ravel())
     w = np.empty(n)
     for j in range(n):
         w[j] = task_weight * (task_vel[j, 0] * task_vel[j, 0] + task_vel[j, 1] * task_vel[j, 1]) + 1e-12

@@ -189,7 +189,8 @@ def batch_scheduling() -> None:
     Why: a helper woken by the loop's message otherwise preempts the loop on its own core, so
     on a machine with fewer free cores than processes every hand-over costs the loop the
     helper's turn; a batch task waits for the next tick of the scheduler instead and takes
-    the same share of the CPU (docs/DESIGN.md "Helpers under SCHED_BATCH")."""
+    the same share of the CPU (docs/DESIGN.md, "The loop against `mj_step`, and the CPU floor of a
+    2-core machine")."""
     policy = getattr(os, "SCHED_BATCH", None)
     if policy is None:
         return

@@ -405,7 +405,6 @@ class _PatrolLoop:
     def __init__(self, cfg: PatrolConfig, world: World, hl: HighLevelController, progress: RouteProgress) -> None:
         self.cfg, self.world, self.hl, self.progress = cfg, world, hl, progress
         self.channel = cfg.channel
-        n, m = cfg.n_task, cfg.n_relay
         self.per_ctrl = _ratio(cfg.ctrl_dt, cfg.sim_dt, "ctrl_dt")
         self.timing = Timing()
         self.ticks: list[float] = []

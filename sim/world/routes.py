@@ -39,6 +39,7 @@ LANE = 3.0  # m, drive right of the centreline so opposite directions pass
 KEEP_CLEAR_M = LANE + 3.0  # m from a street's centreline where a stopped robot leaves the lanes free
 CROSSING_CLEAR_M = 10.0  # m from both centrelines near a crossing: clear of the turning arcs
 CORNER_RADIUS = 12.0  # m; at 4 m/s the lateral acceleration is 1.3 m/s^2
+_GRID = np.array(GRID)  # GRID as the compiled `off_street` takes it
 PATROL_SPEED = 4.0  # m/s
 SAMPLE_STEP = 0.5  # m between polyline vertices along arcs
 
@@ -335,7 +336,7 @@ def off_street(xy: np.ndarray, keep_m: float = KEEP_CLEAR_M, crossing_m: float =
     """
     out = np.array(check_positions(xy, "xy"), dtype=float).reshape(-1, 2)
     if jit.ENABLED:
-        _off_street_into(out, np.array(GRID), float(keep_m), float(crossing_m), LANE + CORNER_RADIUS, RING)
+        _off_street_into(out, _GRID, float(keep_m), float(crossing_m), LANE + CORNER_RADIUS, RING)
         return out
     grid = np.array(GRID)
     near = np.abs(out[:, :, None] - grid).min(axis=2) < LANE + CORNER_RADIUS  # (K, 2) within a turn's reach

@@ -156,8 +156,8 @@ class World:
         self._act = np.array([[model.actuator(n + "left_wheel").id, model.actuator(n + "right_wheel").id]
                               for n in names], dtype=int).reshape(-1, 2)  # (R, 2)
         self._base = np.array([model.body(n + "base").id for n in names], dtype=int)  # (R,)
-        self._is_robot_body = np.zeros(model.nbody, dtype=bool)  # (B,) a robot's root body
-        self._is_robot_body[self._base] = True
+        is_robot_body = np.zeros(model.nbody, dtype=bool)  # (B,) a robot's root body
+        is_robot_body[self._base] = True
         self._z0 = float(model.body(names[0] + "base").pos[2]) if names else 0.15
         self._building_mask = np.array([model.geom(g).name.startswith(BUILDING_PREFIX)
                                         for g in range(model.ngeom)], dtype=bool)  # (G,)
@@ -166,7 +166,7 @@ class World:
         self._vadr1 = self._vadr + 1
         # (G,) the robot-root body of each geom, -1 for a geom of no robot (ground, buildings)
         root = model.body_rootid[model.geom_bodyid]
-        self._geom_robot = np.where(self._is_robot_body[root], root, -1).astype(np.int64)
+        self._geom_robot = np.where(is_robot_body[root], root, -1).astype(np.int64)
         wheel = model.geom(names[0] + "left_wheel") if names else None
         self.wheel_radius = float(wheel.size[0]) if wheel is not None else 0.15
         self.track_width = (2.0 * abs(float(model.body(names[0] + "left_wheel").pos[1]))
