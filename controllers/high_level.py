@@ -33,6 +33,7 @@ import numpy as np
 
 from controllers.assignment import AssignRule, assign_relays, check_assign_rule
 from controllers.expert import ExpertConfig, mst_seed, optimize
+from controllers.repair import reconnect
 from controllers.robust import ROBUST_FLOOR, TWIN_M, removal_lambda2, robust_targets, worst_loss_lambda2
 from controllers.transition import staging_goals, transition_certificate
 from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, algebraic_connectivity,
@@ -98,6 +99,10 @@ class HighLevelConfig:
     reinforce_after_s: float = 10.0  # s
     transit_m: float = 10.0  # m
     transit_progress_m: float = 1.0  # m per planning tick (2 m/s at 2 Hz)
+    # While the team as it stands is broken, the working relays close the gap by the shortest moves
+    # (`controllers.repair.reconnect` from where they stand) instead of driving to the plan, where
+    # the longest of those moves is shorter than the longest drive to the plan's waypoints.
+    repair: bool = True
 
     @cached_property
     def channel(self) -> ChannelModel:
@@ -331,6 +336,7 @@ class HighLevelController:
         self.staging = False  # this tick's waypoints are a staging configuration (relays move in step)
         self.staged_ticks = 0  # ticks whose waypoints were replaced by a staging configuration
         self.reinforced_ticks = 0  # ticks whose spares went to the weakest links of the team as it stood
+        self.repaired_ticks = 0  # ticks whose waypoints closed a broken team's gap by the shortest moves
         self._transit_stuck = False  # a relay the team cannot lose was found stuck on its way (latched)
         self._stalled_s = 0.0  # s the task robots have waited in a row, at planning ticks
         self._reinforcing = False  # the spares reinforce the measured team (latched with _transit_stuck)
@@ -543,6 +549,8 @@ class HighLevelController:
         self._stalled_s = self._stalled_s + self.cfg.plan_dt if stalled else 0.0
         if self.cfg.reinforce and self._deadlocked(task_xy, relay_xy) and not self.staging:
             res = self._reinforce(res, task_xy, relay_xy)
+        if self.cfg.repair:
+            res = self._repair(res, task_xy, relay_xy)
         self._last_relay_xy = relay_xy.copy()
         self._carry_ahead()
         return res
@@ -603,6 +611,36 @@ class HighLevelController:
                                                   "cannot lose is stuck on its way (counted in reinforced_ticks)"]
         self.reinforced_ticks += 1
         return replace(res, spare_xy=posts, events=res.events + first)
+
+    def _repair(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray) -> TickResult:
+        """Where the team as it stands (task `(N, 2)`, working relays of `relay_xy` `(M, 2)`) is
+        broken, send the working relays to the configuration near them that reconnects it
+        (`controllers.repair.reconnect`), if its longest move is shorter than the longest drive to
+        this tick's waypoints.
+
+        Why: after a relay the team could not lose fails, the plan for the team without it can
+        post the others 100 m and more away, while closing the gap it left takes a fraction of a
+        hop for the relays beside it (docs/DESIGN.md, "Closing the gap after a failure").
+        """
+        w = np.flatnonzero(self.available)
+        if not len(w) or algebraic_connectivity(np.vstack([task_xy, relay_xy[w]]), self._channel) > CONNECTED_TOL:
+            return res
+        fixed = reconnect(task_xy, relay_xy[w], self._channel, toward_xy=self.goal_xy[w])
+        if fixed is None:
+            return res
+        cleared = self._clear(fixed)  # off the lanes where that still connects: the task robots drive on
+        if algebraic_connectivity(np.vstack([task_xy, cleared]), self._channel) > 2 * CONNECTED_TOL:
+            fixed = cleared
+        move = np.hypot(*(fixed - relay_xy[w]).T)  # (W,)
+        drive = np.hypot(*(self.goal_xy[w] - relay_xy[w]).T)  # (W,)
+        if move.max() >= drive.max():
+            return res
+        self.goal_xy[w] = fixed
+        first = [] if self.repaired_ticks else ["team broken: the relays close the gap by the shortest moves "
+                                                "(counted in repaired_ticks)"]
+        self.repaired_ticks += 1
+        return replace(res, target_xy=fixed, target_relay=w, spare_xy=np.zeros((0, 2)),
+                       spare_relay=np.zeros(0, dtype=int), events=res.events + first)
 
     def _certify(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray, planned_for: np.ndarray
                  ) -> TickResult:

@@ -15,7 +15,7 @@ the project's own acceptance battery); each `[[scenario]]` table names a patrol:
 Optional too: `planner` ("convae" / "expert"), `plan_margin` (dB), `filter` (false: no motion
 layer), `max_wait`, `forgive_rate` and `reinforce_after` (as `--max-wait`, `--forgive-rate` and
 `--reinforce-after` of `sim.patrol`), `reinforce` (false: as `--no-reinforce`), `robust` (false: as
-`--no-robust`), `precision` ("auto" / "fp32" / "bf16").
+`--no-robust`), `repair` (false: as `--no-repair`), `precision` ("auto" / "fp32" / "bf16").
 
 Scenarios run in parallel in local processes (`--workers`, default the core count) or on a
 Ray cluster (`--ray`, `--ray-address`). Each finished scenario is written at once to
@@ -87,6 +87,7 @@ class Scenario:
     reinforce: bool = True
     reinforce_after: float = 10.0  # s
     robust: bool = True  # 1-robust targets while the working relays allow (`--no-robust`)
+    repair: bool = True  # a broken team's relays close the gap by the shortest moves (`--no-repair`)
     # ConvAE inference: "auto" (bf16 and the full model where the CPU has bf16 units), "fp32" (the
     # distilled model on ONNX Runtime: what other CPUs run) or "bf16"
     precision: str = "auto"
@@ -141,7 +142,7 @@ _KEY_TYPES: dict[str, tuple[type, ...]] = {
     "name": (str,), "agents": (int,), "power": (int, float), "relays": (int,), "seed": (int,),
     "duration": (int, float), "failures": (list,), "planner": (str,), "plan_margin": (int, float),
     "filter": (bool,), "max_wait": (int, float), "forgive_rate": (int, float), "precision": (str,),
-    "reinforce": (bool,), "reinforce_after": (int, float), "robust": (bool,),
+    "reinforce": (bool,), "reinforce_after": (int, float), "robust": (bool,), "repair": (bool,),
 }
 _TYPE_WORDS = {str: "a string", int: "a whole number", float: "a number", bool: "true or false", list: "a list"}
 
@@ -249,6 +250,7 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
         cfg = PatrolConfig(n_task=sc.agents, n_relay=sc.relays, power_dbm=sc.power, duration=sc.duration,
                            seed=sc.seed, planner=sc.planner, plan_margin_db=sc.plan_margin, failures=failures,
                            reinforce=sc.reinforce, reinforce_after_s=float(sc.reinforce_after), robust=sc.robust,
+                           repair=sc.repair,
                            motion=MotionConfig(enabled=sc.filter, task_yield=sc.max_wait > 0, max_lag_s=sc.max_wait,
                                                forgive_rate=sc.forgive_rate), progress=False, precision=sc.precision,
                            out_dir=Path(record_dir or scratch), name=sc.name,

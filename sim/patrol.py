@@ -92,6 +92,8 @@ class PatrolConfig:
     reinforce: bool = HighLevelConfig.reinforce
     # while the working relays allow, targets that survive the loss of any one relay (HighLevelConfig.robust)
     robust: bool = HighLevelConfig.robust
+    # while the team is broken, relays close the gap by the shortest moves (HighLevelConfig.repair)
+    repair: bool = HighLevelConfig.repair
     reinforce_after_s: float = HighLevelConfig.reinforce_after_s
     motion: MotionConfig = MotionConfig()  # the connectivity filter between plan and wheels
     weights: Path | None = None  # ConvAE weights; None: by precision (patrol_weights)
@@ -206,6 +208,7 @@ class PatrolResult:
     max_task_lag: float = 0.0  # s, the most any task robot ran behind its timetable (it yields to its relays)
     staged_ticks: int = 0  # planning ticks whose waypoints were a certified staging configuration
     reinforced_ticks: int = 0  # planning ticks whose spares reinforced the weakest links of the team as it stood
+    repaired_ticks: int = 0  # planning ticks whose relays closed a broken team's gap by the shortest moves
     robust_ticks: int = 0  # planning ticks whose targets survive the loss of any one relay (1-robust plans)
     # (T,) relays the plan itself used at each tick, without the relays 1-robust targets add (empty: relays_in_use)
     relays_planned: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
@@ -563,6 +566,7 @@ class _PatrolLoop:
             min_upright=self.min_up, robot_contacts=self.hits[0], building_contacts=self.hits[1],
             max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag(),
             staged_ticks=self.hl.staged_ticks, reinforced_ticks=self.hl.reinforced_ticks,
+            repaired_ticks=self.hl.repaired_ticks,
             robust_ticks=self.hl.robust_ticks, relays_planned=np.array(self.planned[:p], dtype=int))
 
 
@@ -655,7 +659,8 @@ def high_level_config(cfg: PatrolConfig) -> HighLevelConfig:
     return HighLevelConfig(power_dbm=cfg.power_dbm, plan_dt=cfg.plan_dt, target_box=DRIVABLE_BOX,
                            pipelined=cfg.pipelined, plan_thread=cfg.plan_thread,
                            plan_margin_db=cfg.plan_margin_db, keep_clear=off_street, plan_lead_s=cfg.plan_lead_s,
-                           reinforce=cfg.reinforce, reinforce_after_s=cfg.reinforce_after_s, robust=cfg.robust)
+                           reinforce=cfg.reinforce, reinforce_after_s=cfg.reinforce_after_s, robust=cfg.robust,
+                           repair=cfg.repair)
 
 
 def usable_cpus() -> int:
@@ -1027,6 +1032,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-robust", action="store_true",
                    help="plan only what the planner asks for, spares at shadow posts and weak links, even where "
                         "the working relays could make every relay's loss harmless (for comparison)")
+    p.add_argument("--no-repair", action="store_true",
+                   help="on a broken team, relays drive to the plan's posts instead of closing the gap by the "
+                        "shortest moves from where they stand (for comparison)")
     p.add_argument("--no-reinforce", action="store_true",
                    help="spares always wait at their posts beside the plan's critical relays (for comparison)")
     p.add_argument("--no-filter", action="store_true",
@@ -1115,7 +1123,7 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
                         plan_process=a.plan_process,
                         plan_margin_db=a.plan_margin,
                         plan_lead_s=a.plan_lead, reinforce=not a.no_reinforce, reinforce_after_s=a.reinforce_after,
-                        robust=not a.no_robust,
+                        robust=not a.no_robust, repair=not a.no_repair,
                         motion=MotionConfig(enabled=not a.no_filter, task_yield=a.max_wait > 0,
                                                                      max_lag_s=a.max_wait,
                                                                      forgive_rate=a.forgive_rate,
@@ -1170,7 +1178,9 @@ def summary(res: PatrolResult) -> str:
         f"{float(np.max(res.final_task_lag, initial=0.0)):.1f} s at the end; while they waited, relays staged "
         f"through a certified configuration at {res.staged_ticks} planning ticks"
         + (f"; spares reinforced the team's weakest links at {res.reinforced_ticks} planning ticks"
-           if res.reinforced_ticks else ""),
+           if res.reinforced_ticks else "")
+        + (f"; relays closed a broken team's gap by the shortest moves at {res.repaired_ticks} planning ticks"
+           if res.repaired_ticks else ""),
         f"targets survived the loss of any one relay (1-robust) at {res.robust_ticks} of {len(res.lambda2)} "
         f"planning ticks" + ("" if cfg.robust else " (--no-robust)"),
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
@@ -1233,7 +1243,7 @@ def summary_record(res: PatrolResult) -> dict:
             ("max_wait_s", cfg.motion.max_lag_s if math.isfinite(cfg.motion.max_lag_s) else None),  # None: no limit
             ("forgive_rate", cfg.motion.forgive_rate), ("filter", cfg.motion.enabled),
             ("reinforce_after_s", cfg.reinforce_after_s if cfg.reinforce else None), ("robust", cfg.robust),
-            ("precision", cfg.precision), ("runtime", cfg.runtime), ("name", cfg.run_name()))},
+            ("repair", cfg.repair), ("precision", cfg.precision), ("runtime", cfg.runtime), ("name", cfg.run_name()))},
         "simulated_s": res.sim_time, "interrupted": res.interrupted or None,
         "control_steps": int(len(res.ctrl_times)), "feasible_steps": int(res.counted.sum()),
         "connected_share_feasible": res.feasible_connected_share, "infeasible_share": res.infeasible_share,
@@ -1245,7 +1255,8 @@ def summary_record(res: PatrolResult) -> dict:
                            "mean": float(res.relays_in_use.mean())} if len(res.relays_in_use)
                           else {"min": 0, "max": 0, "mean": 0.0}),
         "relay_km": res.relay_distance / 1e3, "staged_ticks": int(res.staged_ticks),
-        "reinforced_ticks": int(res.reinforced_ticks), "robust_ticks": int(res.robust_ticks),
+        "reinforced_ticks": int(res.reinforced_ticks), "repaired_ticks": int(res.repaired_ticks),
+        "robust_ticks": int(res.robust_ticks),
         "task_delay_s": {"max": res.max_task_lag, "end": float(np.max(res.final_task_lag, initial=0.0))},
         "real_time_factor": res.real_time_factor, "wall_s": res.wall,
         "timing_s": {**{k: getattr(res.timing, k) for k in ("physics", "control", "planning", "recording", "setup",

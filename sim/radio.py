@@ -302,18 +302,27 @@ def power_to_connect(xy: np.ndarray, channel: ChannelModel | None = None, step_d
 
 
 def mst_edges(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Euclidean minimum spanning tree of `xy` `(N, 2)`: (i `(N-1,)`, j `(N-1,)`, length `(N-1,)`).
-
-    Prim's algorithm on the dense distance matrix, one vectorized pass per added node: for the
-    team sizes here (N <= ~100) it is ~20x faster than SciPy's sparse csgraph, which the patrol
-    would call at every control step, and coincident points (distance 0) stay edges.
-    """
+    """Euclidean minimum spanning tree of `xy` `(N, 2)`: (i `(N-1,)`, j `(N-1,)`, length `(N-1,)`)."""
     xy = check_positions(xy)
-    n = len(xy)
-    if n < 2:
+    if len(xy) < 2:
         return np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0)
     _, dist = pairwise_distances(xy)
-    best = dist[0].copy()  # (N,) distance of each node to the tree
+    i, j = dense_mst(dist)
+    return i, j, dist[i, j]
+
+
+def dense_mst(weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum spanning tree of the complete graph with symmetric link weights `weight` `(N, N)`:
+    its links (i `(N-1,)`, j `(N-1,)`).
+
+    Prim's algorithm on the dense matrix, one vectorized pass per added node: for the team sizes
+    here (N <= ~100) it is ~20x faster than SciPy's sparse csgraph, which the patrol would call at
+    every control step, and zero weights (coincident points) stay links.
+    """
+    n = len(weight)
+    if n < 2:
+        return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+    best = np.array(weight[0], dtype=float)  # (N,) weight of each node's cheapest link to the tree
     parent = np.zeros(n, dtype=int)
     best[0] = np.inf
     inside = np.zeros(n, dtype=bool)
@@ -324,10 +333,10 @@ def mst_edges(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         child[k] = j
         inside[j] = True
         best[j] = np.inf
-        closer = ~inside & (dist[j] < best)
-        best[closer] = dist[j][closer]
+        closer = ~inside & (weight[j] < best)
+        best[closer] = weight[j][closer]
         parent[closer] = j
-    return parent[child], child, dist[parent[child], child]
+    return parent[child], child
 
 
 def relays_per_edge(length: np.ndarray, hop_m: float) -> np.ndarray:

@@ -100,6 +100,7 @@ def test_a_resumed_battery_reruns_edited_and_failed_scenarios(tmp_path: Path, mo
     ("[[scenario]]\nname = 'a'\nreinforce_after = -1\n", "reinforce_after must be within"),
     ("[[scenario]]\nname = 'a'\nreinforce = 1\n", "reinforce must be true or false"),
     ("[[scenario]]\nname = 'a'\nrobust = 'yes'\n", "robust must be true or false"),
+    ("[[scenario]]\nname = 'a'\nrepair = 0\n", "repair must be true or false"),
 ])
 def test_bad_scenario_files_get_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
                                          message: str) -> None:
@@ -238,7 +239,7 @@ def test_a_scenario_left_at_its_defaults_is_the_patrol_at_its_defaults() -> None
     assert (sc.plan_margin, sc.max_wait, sc.forgive_rate, sc.filter) == (cfg.plan_margin_db, cfg.motion.max_lag_s,
                                                                          cfg.motion.forgive_rate, cfg.motion.enabled)
     assert (sc.reinforce, sc.reinforce_after, sc.precision) == (cfg.reinforce, cfg.reinforce_after_s, cfg.precision)
-    assert sc.robust == cfg.robust
+    assert (sc.robust, sc.repair) == (cfg.robust, cfg.repair)
 
 
 def test_reinforce_settings_reach_the_patrol(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -251,9 +252,11 @@ def test_reinforce_settings_reach_the_patrol(monkeypatch: pytest.MonkeyPatch) ->
         raise RuntimeError("captured")
 
     monkeypatch.setattr(sim.patrol, "run_patrol", capture)
-    row = battery.run_scenario(battery.Scenario(name="a", reinforce=False, reinforce_after=3.0, robust=False))
+    row = battery.run_scenario(battery.Scenario(name="a", reinforce=False, reinforce_after=3.0, robust=False,
+                                                repair=False))
     assert "captured" in row.extra["error"]
     assert seen[0].reinforce is False and seen[0].reinforce_after_s == 3.0 and seen[0].robust is False
+    assert seen[0].repair is False
 
 
 def test_max_wait_inf_in_a_scenario_file_waits_without_limit(tmp_path: Path) -> None:

@@ -1,0 +1,139 @@
+"""Closing a broken team's gap by the shortest relay moves (`controllers.repair`).
+
+Properties: a chain that lost a relay closes up with moves near the least the geometry allows
+(half the gap's overshoot, from both sides), where a plan spread over the whole chain moves
+relays a whole hop; the result does not depend on the relays' order or where the team stands;
+a gap between two task robots pulls a relay in; too few relays give no configuration rather
+than a broken one; the high-level controller takes the short moves on a broken team only, and
+only where they are shorter than the plan's; and in a patrol a failure's break ends sooner.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from controllers.high_level import HighLevelConfig, HighLevelController
+from controllers.repair import RepairConfig, reconnect
+from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity
+
+
+def _chain_without_middle(channel: ChannelModel, length_dc: float = 3.2, k: int = 4
+                          ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Two task robots `length_dc` d_c apart, `k` relays evenly between them, the middle one gone:
+    (task `(2, 2)`, relays `(k - 1, 2)`, the gap's length m)."""
+    d_c = channel.cutoff_distance
+    length = length_dc * d_c
+    task = np.array([[0.0, 0.0], [length, 0.0]])
+    xs = length * np.arange(1, k + 1) / (k + 1)
+    relay = np.stack([np.delete(xs, k // 2), np.zeros(k - 1)], axis=1)
+    return task, relay, 2 * length / (k + 1)
+
+
+@pytest.mark.parametrize("power", [9.0, 15.0, 21.0])
+def test_a_chain_that_lost_a_relay_closes_up_by_short_moves(power: float) -> None:
+    ch = ChannelModel(power)
+    task, relay, gap = _chain_without_middle(ch)
+    assert gap > ch.cutoff_distance
+    assert algebraic_connectivity(np.vstack([task, relay]), ch) <= CONNECTED_TOL
+    fixed = reconnect(task, relay, ch)
+    assert fixed is not None
+    assert algebraic_connectivity(np.vstack([task, fixed]), ch) >= RepairConfig().floor
+    move = np.hypot(*(fixed - relay).T)
+    least = (gap - RepairConfig().reach * ch.cutoff_distance) / 2  # the two relays beside the gap close it
+    assert 0.99 * least <= move.max() <= 1.25 * least
+    # the plan for three relays (even spacing) would move the relay beside the gap half a hop or more
+    even = np.stack([task[1, 0] * np.arange(1, 4) / 4, np.zeros(3)], axis=1)
+    assert move.max() < np.hypot(*(even - relay).T).max()
+
+
+def test_the_result_does_not_depend_on_order_or_position() -> None:
+    ch = ChannelModel(15.0)
+    rng = np.random.default_rng(3)
+    task, relay, _ = _chain_without_middle(ch)
+    relay = relay + rng.normal(0.0, 3.0, relay.shape)  # no ties for the tree to break
+    base = reconnect(task, relay, ch)
+    assert base is not None
+    perm = rng.permutation(len(relay))
+    np.testing.assert_allclose(reconnect(task[::-1], relay[perm], ch), base[perm], atol=1e-6)
+    shift = np.array([1234.5, -678.9])
+    np.testing.assert_allclose(reconnect(task + shift, relay + shift, ch), base + shift, atol=1e-6)
+
+
+def test_a_gap_between_task_robots_pulls_a_relay_in() -> None:
+    ch = ChannelModel(15.0)
+    d_c = ch.cutoff_distance
+    task = np.array([[0.0, 0.0], [1.6 * d_c, 0.0]])  # out of range of each other
+    relay = np.array([[0.8 * d_c, 0.6 * d_c]])  # off to the side, in range of neither
+    fixed = reconnect(task, relay, ch)
+    assert fixed is not None
+    assert algebraic_connectivity(np.vstack([task, fixed]), ch) > 2 * CONNECTED_TOL
+    assert np.hypot(*(fixed[0] - relay[0])) < 0.6 * d_c  # it came toward the gap, no further than needed
+
+
+def test_too_few_relays_give_no_configuration() -> None:
+    ch = ChannelModel(15.0)
+    d_c = ch.cutoff_distance
+    task = np.array([[0.0, 0.0], [2.5 * d_c, 0.0]])  # needs two relays
+    assert reconnect(task, np.array([[1.25 * d_c, 0.0]]), ch) is None
+    assert reconnect(task, np.zeros((0, 2)), ch) is None
+
+
+class _Fixed:
+    """A planner stand-in that always answers the same relay positions."""
+
+    def __init__(self, relay_xy: np.ndarray) -> None:
+        self.relay_xy = relay_xy
+
+    def plan_detailed(self, task_xy, power_dbm=15.0, max_relays=None):  # noqa: ANN001, ANN201
+        return SimpleNamespace(relay_xy=self.relay_xy[:max_relays], relays_needed=len(self.relay_xy),
+                               input_image=None, output_image=None, image_extent=None)
+
+
+@pytest.mark.parametrize("repair", [True, False])
+def test_the_controller_closes_a_broken_team_by_short_moves_only(repair: bool) -> None:
+    """After the middle relay of a chain fails, the plan (even spacing for the relays left) moves
+    the relays beside the gap by ~0.2 d_c and the far ones too; the repair moves only what the
+    gap asks. While the team is connected the plan's posts stand."""
+    ch = ChannelModel(15.0)
+    task, relay, _ = _chain_without_middle(ch)
+    full = np.vstack([relay[:2], [[task[1, 0] / 2, 0.0]], relay[2:]])  # (4, 2) the chain before the failure
+    plan = np.stack([task[1, 0] * np.arange(1, 4) / 4, np.zeros(3)], axis=1)  # for three relays
+    hl = HighLevelController(_Fixed(plan), 4, HighLevelConfig(power_dbm=15.0, plan_margin_db=0.0, robust=False,
+                                                             keep_ratio=0.0, repair=repair))
+    hl.start(task)
+    hl.fail(2)
+    res = hl.tick(0.5, task, full)
+    working = np.flatnonzero(hl.available)
+    move = np.hypot(*(hl.goal_xy[working] - full[working]).T)
+    assert hl.repaired_ticks == int(repair)
+    if repair:
+        assert any("shortest moves" in e for e in res.events)
+        np.testing.assert_array_equal(np.sort(res.target_relay), working)
+        assert algebraic_connectivity(np.vstack([task, hl.goal_xy[working]]), ch) > 2 * CONNECTED_TOL
+        assert move.max() < 0.2 * ch.cutoff_distance
+    else:
+        assert move.max() > 0.2 * ch.cutoff_distance
+    at_posts = np.insert(plan, 2, full[2], axis=0)  # (4, 2) the working relays at the plan's posts: connected
+    hl.tick(1.0, task, at_posts)
+    assert hl.repaired_ticks == int(repair)
+
+
+def test_a_failure_break_ends_sooner_with_the_repair(tmp_path) -> None:  # noqa: ANN001
+    """The Fig. 8 patrol, 4 task robots at 15 dBm with 11 relays, relay 4 failing at 26 s: its
+    break with a spare left lasted 14.5 s with the relays driving to the new plan and 3.2 s
+    closing the gap by the shortest moves (docs/DESIGN.md, "Closing the gap after a failure")."""
+    from sim.patrol import PatrolConfig, run_patrol
+
+    breaks = {}
+    for repair in (True, False):
+        cfg = PatrolConfig(n_task=4, n_relay=11, power_dbm=15.0, duration=45.0, failures=((4, 26.0),),
+                           repair=repair, precision="fp32", progress=False, out_dir=tmp_path, overwrite=True, name="r")
+        res = run_patrol(cfg)
+        fb = res.failure_breaks[0]
+        assert fb.spare_left
+        breaks[repair] = fb.break_s
+        assert (res.repaired_ticks > 0) is repair
+    assert breaks[True] <= 0.5 * breaks[False], breaks
