@@ -33,50 +33,84 @@ class AvoidConfig:
     wide_weight: float = 1.0
     min_speed: float = 2.0  # m/s; a relay that wants less (or is parked) may still step aside this fast
     turns_deg: tuple[float, ...] = (30.0, 60.0, 90.0, 120.0, 150.0, 180.0)  # candidate turns, both ways
+    # m/s²: a relay driving at a robot closer than 2 m + c² / (2 stop_decel), c their closing speed,
+    # brakes and only turns (`heading_into`); the guard's braking rate. 0: 2 m alone
+    stop_decel: float = 1.6
 
 
 def heading_into(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, gap_m: float = 2.0,
-                 cos_min: float = 0.1) -> np.ndarray:
+                 cos_min: float = 0.1, speed: np.ndarray | None = None, others_xy: np.ndarray | None = None,
+                 others_vel: np.ndarray | None = None, decel: float = 0.0) -> np.ndarray:
     """(M,) bool: relays at `relay_xy` `(M, 2)` with headings `yaw` `(M,)` driving forward (`v` `(M,)`
-    m/s > 0) towards another relay closer than `gap_m`: one within acos(`cos_min`) of straight
-    ahead, i.e. anywhere but abeam or behind (two relays side by side close in at a shallow angle).
+    m/s > 0) towards another robot within its stopping gap: one within acos(`cos_min`) of straight
+    ahead, i.e. anywhere but abeam or behind (two relays side by side close in at a shallow angle),
+    closer than `gap_m` + c² / (2 `decel`), c the speed at which the two close along the line
+    between them (relays at their measured `speed` `(M,)` along their headings, default `v`; the
+    `others_xy` `(K, 2)` robots, task robots and failed relays, at `others_vel` `(K, 2)`). With
+    `decel` 0 the gap is `gap_m` alone.
 
     Why: the connectivity filter and the guard's slide correct velocities after the clearance push
     and the avoidance, and where two relays bridge the same links they pull them onto one spot (two
     relays there raise λ2); a unicycle steering for a velocity that no longer closes the pair
-    still drives into its neighbour while it turns. Such a relay brakes and only turns, before the
-    braking guard checks the commands.
+    still drives into its neighbour while it turns, and one at speed carries on for its braking
+    distance. Such a relay brakes and only turns, before the braking guard checks the commands.
     """
     m = len(relay_xy)
-    if m < 2:
+    speed = np.asarray(v if speed is None else speed, dtype=float)
+    others_xy = np.zeros((0, 2)) if others_xy is None else np.asarray(others_xy, dtype=float).reshape(-1, 2)
+    others_vel = np.zeros_like(others_xy) if others_vel is None else np.asarray(others_vel, dtype=float).reshape(-1, 2)
+    if m == 0 or m + len(others_xy) < 2:
         return np.zeros(m, dtype=bool)
     if jit.ENABLED:
         f = np.ascontiguousarray
-        return _heading_into_loops(f(relay_xy, float), f(yaw, float), f(v, float), float(gap_m), float(cos_min))
-    d = relay_xy[None, :, :] - relay_xy[:, None, :]  # (M, M, 2) from i to j
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (M, M)
-    close = (dist < gap_m) & ~np.eye(m, dtype=bool)
+        return _heading_into_loops(f(relay_xy, float), f(yaw, float), f(v, float), float(gap_m), float(cos_min),
+                                   f(speed), f(others_xy), f(others_vel), float(decel))
+    heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (M, 2)
+    xy = np.vstack([relay_xy, others_xy])  # (M + K, 2)
+    vel = np.vstack([speed[:, None] * heading, others_vel])  # (M + K, 2)
+    d = xy[None, :, :] - relay_xy[:, None, :]  # (M, M + K, 2) from i to j
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))  # (M, M + K)
+    gap = np.full(dist.shape, gap_m)
+    if decel > 0:
+        rel = vel[:m, None, :] - vel[None, :, :]  # (M, M + K, 2) i's velocity relative to j's
+        closing = np.maximum(np.einsum("ijk,ijk->ij", rel, d) / np.maximum(dist, 1e-9), 0.0)
+        gap = gap + closing * closing / (2.0 * decel)
+    close = dist < gap
+    close[np.arange(m), np.arange(m)] = False
     if not close.any():
         return np.zeros(m, dtype=bool)
-    heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (M, 2)
-    ahead = np.einsum("ijk,ik->ij", d, heading) > cos_min * dist  # (M, M) j in front of i
+    ahead = np.einsum("ijk,ik->ij", d, heading) > cos_min * dist  # (M, M + K) j in front of i
     return (close & ahead).any(axis=1) & (np.asarray(v) > 0.0)
 
 
 @jit.compiled
-def _heading_into_loops(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, gap_m: float, cos_min: float
+def _heading_into_loops(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, gap_m: float, cos_min: float,
+                        speed: np.ndarray, others_xy: np.ndarray, others_vel: np.ndarray, decel: float
                         ) -> np.ndarray:
-    """`heading_into`, pair by pair (M >= 2)."""
-    m = relay_xy.shape[0]
+    """`heading_into`, pair by pair."""
+    m, k = relay_xy.shape[0], others_xy.shape[0]
     out = np.zeros(m, dtype=np.bool_)
     for i in range(m):
         if not v[i] > 0.0:
             continue
         hx, hy = math.cos(yaw[i]), math.sin(yaw[i])
-        for j in range(m):
-            dx, dy = relay_xy[j, 0] - relay_xy[i, 0], relay_xy[j, 1] - relay_xy[i, 1]
+        for j in range(m + k):
+            if j == i:
+                continue
+            if j < m:
+                ox, oy = relay_xy[j, 0], relay_xy[j, 1]
+                vx, vy = speed[j] * math.cos(yaw[j]), speed[j] * math.sin(yaw[j])
+            else:
+                ox, oy = others_xy[j - m, 0], others_xy[j - m, 1]
+                vx, vy = others_vel[j - m, 0], others_vel[j - m, 1]
+            dx, dy = ox - relay_xy[i, 0], oy - relay_xy[i, 1]
             dist = math.sqrt(dx * dx + dy * dy)
-            if j != i and dist < gap_m and dx * hx + dy * hy > cos_min * dist:
+            gap = gap_m
+            if decel > 0.0:
+                rx, ry = speed[i] * hx - vx, speed[i] * hy - vy
+                closing = max((rx * dx + ry * dy) / max(dist, 1e-9), 0.0)
+                gap = gap + closing * closing / (2.0 * decel)
+            if dist < gap and dx * hx + dy * hy > cos_min * dist:
                 out[i] = True
     return out
 

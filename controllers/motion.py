@@ -34,6 +34,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from controllers import separation
 from controllers.avoidance import AvoidConfig
 from controllers.drive import DriveCommand, DriveConfig, brake
 from sim import jit, radio_kernels
@@ -85,6 +86,13 @@ class MotionConfig:
     guard_margin_m: float = 0.75
     guard_decel: float = 1.6  # m/s^2 assumed when braking: below the drive's 2.0, for wheel slip
     guard_samples: int = 8
+    # Robots kept apart inside the projection (`controllers.separation`): where the filtered command
+    # closes on a robot within `sep_range_m` faster than sep_gamma (d - sep_min_m), the projection is
+    # solved again with those pairs as constraints (the avoidance acts before it).
+    separation: bool = True
+    sep_range_m: float = 6.0  # m
+    sep_min_m: float = 1.5  # m between robot centres (a robot is ~0.9 m long)
+    sep_gamma: float = 1.0  # 1/s
     enabled: bool = True  # False: relays drive their nominal velocities (no connectivity guarantee)
     # relays pass every robot at a distance (`controllers.avoidance`; with `enabled` only)
     avoid: AvoidConfig = AvoidConfig()
@@ -600,6 +608,42 @@ def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.nd
                       relay_vel: np.ndarray | None = None, task_vel_meas: np.ndarray | None = None,
                       task_lag: np.ndarray | None = None, task_scale_max: np.ndarray | None = None
                       ) -> FilterResult:
+    """`barrier_velocities`, then, where its result drives a relay at another robot closer than
+    `cfg.sep_range_m` faster than `sep_gamma` (d - `sep_min_m`), the same projection with those pairs
+    as constraints (`controllers.separation`, with `cfg.separation`)."""
+    res = barrier_velocities(task_xy, task_vel, relay_xy, u_nom, channel, cfg, relay_vel, task_vel_meas,
+                             task_lag, task_scale_max)
+    if not (cfg.enabled and cfg.separation and len(relay_xy)):
+        return res
+    task_xy, relay_xy = np.asarray(task_xy, float).reshape(-1, 2), np.asarray(relay_xy, float).reshape(-1, 2)
+    task_vel = np.asarray(task_vel, float).reshape(-1, 2)
+    if not separation.violated(res.u, res.task_scale, relay_xy, task_xy, task_vel, cfg.sep_range_m, cfg.sep_min_m,
+                               cfg.sep_gamma):
+        return res
+    n = len(task_xy)
+    s_nom, s_lo, s_hi = task_scale_bounds(task_lag, n, cfg)
+    if task_scale_max is not None:
+        s_hi = np.minimum(s_hi, task_scale_max)
+        s_lo, s_nom = np.minimum(s_lo, s_hi), np.minimum(s_nom, s_hi)
+    if not cfg.task_yield:  # the task robots keep their scales: pinned in the QP
+        s_lo = s_hi = s_nom
+    u_nom = np.asarray(u_nom, dtype=float).reshape(-1, 2)
+    bar = _barrier(task_xy, task_vel, relay_xy, channel, cfg, relay_vel, task_vel_meas, s_nom)
+    norm = math.sqrt(float(np.sum(bar.a * bar.a) + bar.c @ bar.c))  # the row in m/s, so that its slack is too
+    constraint = (bar.a / norm, bar.c / norm, bar.b / norm) if bar.connected and norm > 0 else None
+    apart = separation.project_apart(u_nom, relay_xy, task_xy, task_vel, constraint, cfg.max_speed, bar.w, s_nom,
+                                     s_lo, s_hi, cfg.sep_range_m, cfg.sep_min_m, cfg.sep_gamma)
+    if apart is None:
+        return res
+    u, sc, met = apart
+    return FilterResult(u, sc, res.task_effect, res.h, res.lambda2, True, res.feasible and met)
+
+
+def barrier_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.ndarray, u_nom: np.ndarray,
+                       channel: ChannelModel, cfg: MotionConfig = MotionConfig(),
+                       relay_vel: np.ndarray | None = None, task_vel_meas: np.ndarray | None = None,
+                       task_lag: np.ndarray | None = None, task_scale_max: np.ndarray | None = None
+                       ) -> FilterResult:
     """Minimally corrected relay velocities `(M, 2)` and task speed scales `(N,)` that keep
     h(task ∪ relays) >= h_min.
 
@@ -633,6 +677,36 @@ def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.nd
     passthrough = FilterResult(_ball(u_nom, cfg.max_speed), s_nom, np.zeros(n), 1.0, 1.0, False, True)
     if not cfg.enabled or n + len(relay_xy) < 2 or (len(relay_xy) == 0 and not cfg.task_yield):
         return passthrough
+    bar = _barrier(task_xy, task_vel, relay_xy, channel, cfg, relay_vel, task_vel_meas, s_nom)
+    if not bar.connected:
+        # disconnected: λ2 carries no direction that reconnects; the plan's waypoints do
+        return FilterResult(passthrough.u, s_nom, bar.effect, bar.h, bar.lam2, False, False)
+    p = project_halfspace_balls(u_nom, bar.a, bar.b, cfg.max_speed, c=bar.c, w=bar.w, s_nom=s_nom, s_lo=s_lo,
+                                s_hi=s_hi)
+    changed = bool(np.max(np.abs(p.u - _ball(u_nom, cfg.max_speed)), initial=0.0) > 1e-9
+                   or np.max(np.abs(p.s - s_nom), initial=0.0) > 1e-9)
+    return FilterResult(p.u, p.s, bar.effect, bar.h, bar.lam2, changed, p.feasible)
+
+
+@dataclass(frozen=True)
+class _Barrier:
+    """The λ2 barrier's constraint Σ a_i·u_i + Σ c_j s_j >= b at one step, and what it came from."""
+
+    h: float  # smooth lower bound of λ2
+    lam2: float
+    a: np.ndarray  # (M, 2)
+    c: np.ndarray  # (N,)
+    b: float
+    effect: np.ndarray  # (N,) dh/dt of each task robot's route motion at full speed
+    w: np.ndarray  # (N,) cost of a task robot's scale deviation
+    connected: bool  # λ2 carries a direction (else the nominal command passes)
+
+
+def _barrier(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel,
+             cfg: MotionConfig, relay_vel: np.ndarray | None, task_vel_meas: np.ndarray | None,
+             s_nom: np.ndarray) -> _Barrier:
+    """The barrier constraint of `filter_velocities` (its arguments; `s_nom` `(N,)` the nominal scales)."""
+    n = len(task_xy)
     xy = np.vstack([task_xy, relay_xy])
     h, lam2, grad = smooth_lambda2(xy, channel, cfg.beta)
     a = grad[n:]  # (M, 2)
@@ -642,16 +716,11 @@ def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.nd
     coast = float(np.sum(grad[:n] * v_meas)) + (float(np.sum(a * relay_vel)) if relay_vel is not None else 0.0)
     h_ahead = min(h, h + cfg.momentum_s * coast)
     b = -cfg.alpha * (h_ahead - cfg.h_min)
-    if lam2 <= 0.1 * CONNECTED_TOL or not (np.any(a) or np.any(c)):
-        # disconnected: λ2 carries no direction that reconnects; the plan's waypoints do
-        return FilterResult(passthrough.u, s_nom, effect, h, lam2, False, False)
-    if not cfg.task_yield:  # the task robots' motion is a fixed drift
+    connected = not (lam2 <= 0.1 * CONNECTED_TOL or not (np.any(a) or np.any(c)))
+    if connected and not cfg.task_yield:  # the task robots' motion is a fixed drift
         b -= float(np.sum(grad[:n] * (s_nom[:, None] * task_vel)))
     w = cfg.task_weight * np.einsum("nk,nk->n", task_vel, task_vel) + 1e-12
-    p = project_halfspace_balls(u_nom, a, b, cfg.max_speed, c=c, w=w, s_nom=s_nom, s_lo=s_lo, s_hi=s_hi)
-    changed = bool(np.max(np.abs(p.u - _ball(u_nom, cfg.max_speed)), initial=0.0) > 1e-9
-                   or np.max(np.abs(p.s - s_nom), initial=0.0) > 1e-9)
-    return FilterResult(p.u, p.s, effect, h, lam2, changed, p.feasible)
+    return _Barrier(h, lam2, a, c, b, effect, w, connected)
 
 
 @functools.lru_cache(maxsize=16)

@@ -11,7 +11,7 @@ import threading
 import time
 from typing import TextIO
 
-from controllers import avoidance, drive, expert, motion, traffic
+from controllers import avoidance, drive, expert, motion, separation, traffic
 from controllers.convae import extract, lloyd
 from sim import jit, radio_kernels
 from sim.world import routes, scene
@@ -22,8 +22,9 @@ def precompile() -> bool:
 
     Where numba is installed but cannot compile here (a broken LLVM, an unsupported platform),
     every kernel is switched off (`sim.jit.ENABLED`) instead of failing at the first control step."""
-    steps = (radio_kernels.precompile, motion.precompile, avoidance.precompile, drive.precompile,
-             traffic.precompile, routes.precompile, scene.precompile, expert.precompile, extract.precompile)
+    steps = (radio_kernels.precompile, motion.precompile, separation.precompile, avoidance.precompile,
+             drive.precompile, traffic.precompile, routes.precompile, scene.precompile, expert.precompile,
+             extract.precompile)
     try:
         done = [step() for step in steps]
     except Exception as exc:  # noqa: BLE001 (any compiler failure: the NumPy paths give the same results)

@@ -66,10 +66,57 @@ def _headway_loops(task_xy: np.ndarray, heading: np.ndarray, gap_m: float, stop_
     return out
 
 
+def relay_gap_scale(task_xy: np.ndarray, route_vel: np.ndarray, relay_xy: np.ndarray, relay_vel: np.ndarray,
+                    range_m: float = 8.0, min_m: float = 1.5, gamma: float = 1.0) -> np.ndarray:
+    """Highest speed scale `(N,)` per task robot `(N, 2)` on its route (velocity at scale 1
+    `route_vel` `(N, 2)`) that closes on no relay `(M, 2)` within `range_m`, moving at its measured
+    `relay_vel` `(M, 2)`, faster than `gamma` (d - `min_m`): s (n·v) <= gamma (d - min_m) + n·u_relay,
+    n the unit vector from the task robot to the relay; 1 where nothing closes, 0 at the least.
+
+    Why the relay's *measured* velocity: a relay that turns in place toward a command that would
+    take it out of the lane does not move for a second or two, and a task robot that counted on
+    the command drove into it (docs/DESIGN.md, "Robots kept apart").
+    """
+    if jit.ENABLED:
+        f = np.ascontiguousarray
+        return _relay_gap_loops(f(task_xy, float).reshape(-1, 2), f(route_vel, float).reshape(-1, 2),
+                                f(relay_xy, float).reshape(-1, 2), f(relay_vel, float).reshape(-1, 2), float(range_m),
+                                float(min_m), float(gamma))
+    out = np.ones(len(task_xy))
+    if len(relay_xy) == 0 or len(task_xy) == 0:
+        return out
+    d = relay_xy[None, :, :] - task_xy[:, None, :]  # (N, M, 2) from task robot j to relay r
+    dist = np.maximum(np.sqrt(np.einsum("jrk,jrk->jr", d, d)), 1e-9)  # (N, M)
+    unit = d / dist[:, :, None]
+    toward = np.einsum("jrk,jk->jr", unit, route_vel)  # (N, M) m/s the route closes at scale 1
+    room = gamma * (dist - min_m) + np.einsum("jrk,rk->jr", unit, relay_vel)  # (N, M) m/s of closing allowed
+    cap = np.where((dist < range_m) & (toward > 1e-9), np.clip(room / np.maximum(toward, 1e-9), 0.0, 1.0), 1.0)
+    return cap.min(axis=1)
+
+
+@jit.compiled
+def _relay_gap_loops(task_xy: np.ndarray, route_vel: np.ndarray, relay_xy: np.ndarray, relay_vel: np.ndarray,
+                     range_m: float, min_m: float, gamma: float) -> np.ndarray:
+    """`relay_gap_scale`, pair by pair."""
+    n, m = task_xy.shape[0], relay_xy.shape[0]
+    out = np.ones(n)
+    for j in range(n):
+        for r in range(m):
+            dx, dy = relay_xy[r, 0] - task_xy[j, 0], relay_xy[r, 1] - task_xy[j, 1]
+            dist = max(math.sqrt(dx * dx + dy * dy), 1e-9)
+            ux, uy = dx / dist, dy / dist
+            toward = ux * route_vel[j, 0] + uy * route_vel[j, 1]
+            if dist < range_m and toward > 1e-9:
+                room = gamma * (dist - min_m) + (ux * relay_vel[r, 0] + uy * relay_vel[r, 1])
+                out[j] = min(out[j], min(max(room / max(toward, 1e-9), 0.0), 1.0))
+    return out
+
+
 def precompile() -> bool:
-    """Compile the headway rule now (or load it from numba's cache): True, or False where NumPy runs it."""
+    """Compile the headway rules now (or load them from numba's cache): True, or False where NumPy runs it."""
     if jit.ENABLED:
         headway_scale(np.array([[0.0, 0.0], [5.0, 0.0]]), np.array([[1.0, 0.0], [1.0, 0.0]]))
+        relay_gap_scale(np.zeros((1, 2)), np.array([[1.0, 0.0]]), np.array([[3.0, 0.0]]), np.zeros((1, 2)))
     return jit.ENABLED
 
 

@@ -48,7 +48,7 @@ from controllers.high_level import HighLevelConfig, HighLevelController, Planner
 from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands,
                                 nominal_velocity, slide_velocity, slides_on)
 from controllers.precompile import precompile_with_notice
-from controllers.traffic import crossing_scale, headway_scale, passing_offset
+from controllers.traffic import crossing_scale, headway_scale, passing_offset, relay_gap_scale
 from controllers.transition import in_step_velocity
 from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
 from sim.frames import PlanFrame, PoseFrame
@@ -878,18 +878,22 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
         u_nom = avoid(xy[relays], u_nom, vel[relays], xy[keep], vel[keep], cfg.motion.max_speed, cfg.motion.avoid)
     lag = progress.owed()
     carrots, pass_cap = _carrots(xy, n, n + np.flatnonzero(~working), progress, cfg.lookahead)
-    f = filter_velocities(xy[:n], progress.velocity(), xy[relays], u_nom, channel, motion,
+    route_vel = progress.velocity()  # (N, 2)
+    cap = cfg.motion.max_task_scale * headway_scale(xy[:n], heading[:n]) * crossing_scale(xy[:n], heading[:n], v[:n])
+    if cfg.motion.enabled and cfg.motion.separation:  # a task robot does not drive into a relay where it stands
+        cap = cap * relay_gap_scale(xy[:n], route_vel, xy[relays], vel[relays], cfg.motion.sep_range_m + 2.0,
+                                    cfg.motion.sep_min_m, cfg.motion.sep_gamma)
+    f = filter_velocities(xy[:n], route_vel, xy[relays], u_nom, channel, motion,
                           relay_vel=vel[relays], task_vel_meas=vel[:n],
-                          task_lag=lag,
-                          task_scale_max=cfg.motion.max_task_scale * headway_scale(xy[:n], heading[:n])
-                          * crossing_scale(xy[:n], heading[:n], v[:n]) * pass_cap)
+                          task_lag=lag, task_scale_max=cap * pass_cap)
     scale = f.task_scale
     go = track(xy[:n], yaw[:n], v[:n], carrots, cfg.drive, cfg.ctrl_dt,
                speed_ref=scale * progress.routes.speed, standoff=np.full(n, cfg.lookahead))
-    def apart(cmd: DriveCommand) -> DriveCommand:  # a relay that would drive into a touching one brakes
+    def apart(cmd: DriveCommand) -> DriveCommand:  # a relay driving at a robot within its stopping gap brakes
         if not (cfg.motion.enabled and cfg.motion.avoid.enabled):
             return cmd
-        into = heading_into(xy[relays], yaw[relays], cmd.v)  # (M,)
+        into = heading_into(xy[relays], yaw[relays], cmd.v, speed=v[relays], others_xy=xy[keep],
+                            others_vel=vel[keep], decel=cfg.motion.avoid.stop_decel)  # (M,)
         if not into.any():
             return cmd
         speed = np.where(into, brake(v[relays], cfg.drive, cfg.ctrl_dt).v, cmd.v)  # (M,) it still turns

@@ -151,3 +151,39 @@ def _converge(brake_into: bool) -> int:
 def test_relays_pulled_onto_one_spot_stop_short_of_each_other_instead_of_pressing_together() -> None:
     assert _converge(brake_into=False) > 0
     assert _converge(brake_into=True) == 0
+
+
+def test_a_relay_at_speed_brakes_for_a_robot_within_its_stopping_gap() -> None:
+    """A relay at 3.5 m/s with a waiting task robot 4 m ahead: beyond the 2 m touching gap, inside
+    2 m + 3.5² / (2 · 1.6); a relay following another at its speed closes on nothing."""
+    relay, yaw = np.array([[0.0, 0.0], [30.0, 0.0], [33.0, 0.0]]), np.zeros(3)
+    task = np.array([[4.0, 0.3]])
+    speed = np.array([3.5, 4.0, 4.0])  # relay 1 follows relay 2 at its speed, 3 m behind
+    kw = dict(speed=speed, others_xy=task, others_vel=np.zeros((1, 2)))
+    np.testing.assert_array_equal(heading_into(relay, yaw, speed, decel=1.6, **kw), [True, False, False])
+    np.testing.assert_array_equal(heading_into(relay, yaw, speed, decel=0.0, **kw), [False, False, False])
+    slow = dict(kw, speed=np.array([1.0, 4.0, 4.0]))  # 1 m/s: a 2.3 m gap, the robot 4 m off
+    np.testing.assert_array_equal(heading_into(relay, yaw, speed, decel=1.6, **slow), [False, False, False])
+    coming = dict(kw, others_vel=np.array([[-4.0, 0.0]]))  # the task robot drives at it: 7.5 m/s closing
+    far = dict(coming, others_xy=np.array([[15.0, 0.3]]))
+    np.testing.assert_array_equal(heading_into(relay, yaw, speed, decel=1.6, **far), [True, False, False])
+
+
+def test_the_compiled_stopping_gap_check_is_the_numpy_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    from sim import jit
+
+    if not jit.ENABLED:
+        pytest.skip("numba off")
+    rng = np.random.default_rng(6)
+    seen = set()
+    for _ in range(300):
+        m, k = int(rng.integers(1, 6)), int(rng.integers(0, 4))
+        args = (rng.uniform(0, 15, (m, 2)), rng.uniform(-np.pi, np.pi, m), rng.normal(1, 2, m))
+        kw = dict(speed=rng.uniform(0, 5, m), others_xy=rng.uniform(0, 15, (k, 2)), others_vel=rng.normal(0, 3, (k, 2)),
+                  decel=float(rng.choice([0.0, 1.6])))
+        fast = heading_into(*args, **kw)
+        with monkeypatch.context() as mp:
+            mp.setattr(jit, "ENABLED", False)
+            np.testing.assert_array_equal(heading_into(*args, **kw), fast)
+        seen.update(fast.tolist())
+    assert seen == {True, False}

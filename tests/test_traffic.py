@@ -171,3 +171,35 @@ def test_a_task_robot_goes_round_a_failed_relay_in_its_lane_instead_of_pressing_
         assert end[1] > -60.0 + 60.0 and abs(end[0] - -100.5) < 1.0  # past it, and back on its lane
     else:
         assert contacts > 0
+
+
+def test_a_task_robot_slows_for_a_relay_standing_in_its_lane_and_not_for_one_leaving_it() -> None:
+    """A task robot at 4 m/s with a relay 4 m ahead: standing (turning in place), the robot may
+    close at 1 m/s per metre beyond 1.5 m; the same relay driving on ahead at 4 m/s or off to the
+    side, or behind the robot, asks nothing."""
+    from controllers.traffic import relay_gap_scale
+
+    task, route = np.array([[0.0, 0.0]]), np.array([[4.0, 0.0]])
+    ahead = np.array([[4.0, 0.0]])
+    assert relay_gap_scale(task, route, ahead, np.zeros((1, 2)))[0] == pytest.approx((4.0 - 1.5) / 4.0)
+    assert relay_gap_scale(task, route, ahead, np.array([[4.0, 0.0]]))[0] == 1.0
+    assert relay_gap_scale(task, route, np.array([[-4.0, 0.0]]), np.zeros((1, 2)))[0] == 1.0
+    assert relay_gap_scale(task, route, np.array([[0.0, 4.0]]), np.zeros((1, 2)))[0] == 1.0
+    assert relay_gap_scale(task, route, np.array([[1.0, 0.0]]), np.zeros((1, 2)))[0] == 0.0
+    assert relay_gap_scale(task, route, np.zeros((0, 2)), np.zeros((0, 2)))[0] == 1.0
+
+
+def test_the_compiled_relay_gap_is_the_numpy_arithmetic_to_the_bit(monkeypatch: pytest.MonkeyPatch) -> None:
+    from controllers.traffic import relay_gap_scale
+    from sim import jit
+
+    if not jit.ENABLED:
+        pytest.skip("numba off")
+    rng = np.random.default_rng(9)
+    for _ in range(200):
+        n, m = int(rng.integers(1, 6)), int(rng.integers(0, 6))
+        args = (rng.uniform(0, 12, (n, 2)), rng.normal(0, 4, (n, 2)), rng.uniform(0, 12, (m, 2)), rng.normal(0, 2, (m, 2)))
+        fast = relay_gap_scale(*args)
+        with monkeypatch.context() as mp:
+            mp.setattr(jit, "ENABLED", False)
+            np.testing.assert_array_equal(relay_gap_scale(*args), fast)
