@@ -529,9 +529,12 @@ class HighLevelController:
             self._carry_ahead()
         return res, self.goal_xy.copy()
 
-    def tick(self, t: float, task_xy: np.ndarray, relay_xy: np.ndarray, stalled: bool = False) -> TickResult:
+    def tick(self, t: float, task_xy: np.ndarray, relay_xy: np.ndarray, stalled: bool = False,
+             team_lambda2: float | None = None) -> TickResult:
         """A planning tick at time t (s) from measured task `(N, 2)` and relay `(M, 2)` positions;
-        `stalled`: the task robots have been waiting for the relays since the last tick."""
+        `stalled`: the task robots have been waiting for the relays since the last tick;
+        `team_lambda2`: λ2 of the task robots and working relays as they stand, where the caller
+        has it already (else computed here when needed)."""
         task_xy = check_positions(task_xy, "task_xy")
         plan, targets, ms, planned_for = self._planned(t, task_xy)
         relay_xy = check_positions(relay_xy, "relay_xy")
@@ -550,7 +553,7 @@ class HighLevelController:
         if self.cfg.reinforce and self._deadlocked(task_xy, relay_xy) and not self.staging:
             res = self._reinforce(res, task_xy, relay_xy)
         if self.cfg.repair:
-            res = self._repair(res, task_xy, relay_xy)
+            res = self._repair(res, task_xy, relay_xy, team_lambda2)
         self._last_relay_xy = relay_xy.copy()
         self._carry_ahead()
         return res
@@ -612,7 +615,8 @@ class HighLevelController:
         self.reinforced_ticks += 1
         return replace(res, spare_xy=posts, events=res.events + first)
 
-    def _repair(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray) -> TickResult:
+    def _repair(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray,
+                team_lambda2: float | None = None) -> TickResult:
         """Where the team as it stands (task `(N, 2)`, working relays of `relay_xy` `(M, 2)`) is
         broken, send the working relays to the configuration near them that reconnects it
         (`controllers.repair.reconnect`), if its longest move is shorter than the longest drive to
@@ -623,7 +627,11 @@ class HighLevelController:
         hop for the relays beside it (docs/DESIGN.md, "Closing the gap after a failure").
         """
         w = np.flatnonzero(self.available)
-        if not len(w) or algebraic_connectivity(np.vstack([task_xy, relay_xy[w]]), self._channel) > CONNECTED_TOL:
+        if not len(w):
+            return res
+        if team_lambda2 is None:
+            team_lambda2 = algebraic_connectivity(np.vstack([task_xy, relay_xy[w]]), self._channel)
+        if team_lambda2 > CONNECTED_TOL:
             return res
         fixed = reconnect(task_xy, relay_xy[w], self._channel, toward_xy=self.goal_xy[w])
         if fixed is None:

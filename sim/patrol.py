@@ -467,7 +467,8 @@ class _PatrolLoop:
         lag = float(np.max(self.progress.lag(), initial=0.0))
         stalled = lag - self._tick_lag > 0.5 * self.cfg.plan_dt  # the task robots waited most of the last tick
         self._tick_lag = lag
-        result = self.first if self.first is not None else self.hl.tick(t, task_xy, relay_xy, stalled=stalled)
+        result = (self.first if self.first is not None
+                  else self.hl.tick(t, task_xy, relay_xy, stalled=stalled, team_lambda2=lam))
         self.first = None
         self.timing.planner_compute += result.planner_ms / 1e3
         self.timing.planning += time.perf_counter() - tp
