@@ -44,3 +44,15 @@ def job_gone(pgid: int, within_s: float = 5.0) -> bool:
         time.sleep(0.2)
     os.killpg(pgid, signal.SIGKILL)
     return False
+
+
+def compiled_and_numpy(monkeypatch: pytest.MonkeyPatch, fn: Callable, *args: object, **kwargs: object
+                       ) -> tuple[object, object]:
+    """fn(*args, **kwargs) with the compiled kernels, then with the NumPy paths (`sim.jit.ENABLED` off):
+    what a test holding a compiled twin to its NumPy reference compares."""
+    from sim import jit
+
+    fast = fn(*args, **kwargs)
+    with monkeypatch.context() as mp:
+        mp.setattr(jit, "ENABLED", False)
+        return fast, fn(*args, **kwargs)

@@ -170,6 +170,8 @@ def test_a_relay_at_speed_brakes_for_a_robot_within_its_stopping_gap() -> None:
 
 
 def test_the_compiled_stopping_gap_check_is_the_numpy_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    from conftest import compiled_and_numpy
+
     from sim import jit
 
     if not jit.ENABLED:
@@ -181,9 +183,7 @@ def test_the_compiled_stopping_gap_check_is_the_numpy_one(monkeypatch: pytest.Mo
         args = (rng.uniform(0, 15, (m, 2)), rng.uniform(-np.pi, np.pi, m), rng.normal(1, 2, m))
         kw = dict(speed=rng.uniform(0, 5, m), others_xy=rng.uniform(0, 15, (k, 2)), others_vel=rng.normal(0, 3, (k, 2)),
                   decel=float(rng.choice([0.0, 1.6])))
-        fast = heading_into(*args, **kw)
-        with monkeypatch.context() as mp:
-            mp.setattr(jit, "ENABLED", False)
-            np.testing.assert_array_equal(heading_into(*args, **kw), fast)
+        fast, ref = compiled_and_numpy(monkeypatch, heading_into, *args, **kw)
+        np.testing.assert_array_equal(ref, fast)
         seen.update(fast.tolist())
     assert seen == {True, False}

@@ -86,6 +86,8 @@ def test_the_filter_keeps_every_pair_apart_on_crowded_teams() -> None:
 
 
 def test_the_compiled_pair_check_is_the_numpy_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    from conftest import compiled_and_numpy
+
     if not jit.ENABLED:
         pytest.skip("numba off")
     rng = np.random.default_rng(4)
@@ -94,9 +96,7 @@ def test_the_compiled_pair_check_is_the_numpy_one(monkeypatch: pytest.MonkeyPatc
         n, m = int(rng.integers(0, 5)), int(rng.integers(1, 6))
         args = (rng.normal(0, 4, (m, 2)), rng.uniform(0, 1, n), rng.uniform(0, 12, (m, 2)), rng.uniform(0, 12, (n, 2)),
                 rng.normal(0, 4, (n, 2)), 6.0, 1.5, 1.0)
-        fast = separation.violated(*args)
-        with monkeypatch.context() as mp:
-            mp.setattr(jit, "ENABLED", False)
-            assert separation.violated(*args) == fast
+        fast, ref = compiled_and_numpy(monkeypatch, separation.violated, *args)
+        assert ref == fast
         seen.add(fast)
     assert seen == {True, False}

@@ -190,6 +190,8 @@ def test_a_task_robot_slows_for_a_relay_standing_in_its_lane_and_not_for_one_lea
 
 
 def test_the_compiled_relay_gap_is_the_numpy_arithmetic_to_the_bit(monkeypatch: pytest.MonkeyPatch) -> None:
+    from conftest import compiled_and_numpy
+
     from controllers.traffic import relay_gap_scale
     from sim import jit
 
@@ -199,7 +201,5 @@ def test_the_compiled_relay_gap_is_the_numpy_arithmetic_to_the_bit(monkeypatch: 
     for _ in range(200):
         n, m = int(rng.integers(1, 6)), int(rng.integers(0, 6))
         args = (rng.uniform(0, 12, (n, 2)), rng.normal(0, 4, (n, 2)), rng.uniform(0, 12, (m, 2)), rng.normal(0, 2, (m, 2)))
-        fast = relay_gap_scale(*args)
-        with monkeypatch.context() as mp:
-            mp.setattr(jit, "ENABLED", False)
-            np.testing.assert_array_equal(relay_gap_scale(*args), fast)
+        fast, ref = compiled_and_numpy(monkeypatch, relay_gap_scale, *args)
+        np.testing.assert_array_equal(ref, fast)
