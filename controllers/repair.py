@@ -11,7 +11,8 @@ Method: a penalty on every link of a spanning tree that is longer than `reach` Â
 being the minimum spanning tree of the team weighted by those overshoots (so that it runs
 through the relays that can close a gap), and gradient steps on the relays alone, the tree
 recomputed at every step. Links between two task robots cannot be shortened by moving relays:
-past `reach` they weigh more than any relay route, so the tree bridges them with relays.
+within d_c they ask nothing, past it they weigh more than any relay route, so the tree bridges
+them with relays.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from sim.radio import (CONNECTED_TOL, ChannelModel, algebraic_connectivity, check_positions, dense_mst,
                        mst_relays)
 
@@ -37,7 +39,7 @@ class RepairConfig:
     partway: tuple[float, ...] = (0.25, 0.5)  # shares of the way to `toward_xy` the steps also start from
 
 
-def _overshoot_tree(xy: np.ndarray, n_task: int, limit: float, comm_range: float
+def _overshoot_tree(xy: np.ndarray, n_task: int, limit: float, d_c: float
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The spanning tree of the team `xy` `(P, 2)` (task robots first) with the least squared
     overshoot past `limit` m: its links as (i `(E,)`, j `(E,)`, overshoot m `(E,)`, 0 where short
@@ -48,7 +50,7 @@ def _overshoot_tree(xy: np.ndarray, n_task: int, limit: float, comm_range: float
     # task-task links: nothing to pull within range, and only relays can bridge one beyond it
     over[:n_task, :n_task] = 0.0
     weight = over**2 + 1e-6 * dist  # the length breaks ties
-    weight[:n_task, :n_task] = np.where(dist[:n_task, :n_task] > comm_range, FIXED_GAP_WEIGHT, weight[:n_task, :n_task])
+    weight[:n_task, :n_task] = np.where(dist[:n_task, :n_task] > d_c, FIXED_GAP_WEIGHT, weight[:n_task, :n_task])
     i, j = dense_mst(weight)
     return i, j, over[i, j]
 
