@@ -620,11 +620,7 @@ def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.nd
     if not separation.violated(res.u, res.task_scale, relay_xy, task_xy, task_vel, cfg.sep_range_m, cfg.sep_min_m,
                                cfg.sep_gamma):
         return res
-    n = len(task_xy)
-    s_nom, s_lo, s_hi = task_scale_bounds(task_lag, n, cfg)
-    if task_scale_max is not None:
-        s_hi = np.minimum(s_hi, task_scale_max)
-        s_lo, s_nom = np.minimum(s_lo, s_hi), np.minimum(s_nom, s_hi)
+    s_nom, s_lo, s_hi = _capped_scale_bounds(task_lag, len(task_xy), cfg, task_scale_max)
     if not cfg.task_yield:  # the task robots keep their scales: pinned in the QP
         s_lo = s_hi = s_nom
     u_nom = np.asarray(u_nom, dtype=float).reshape(-1, 2)
@@ -635,8 +631,19 @@ def filter_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.nd
                                      s_lo, s_hi, cfg.sep_range_m, cfg.sep_min_m, cfg.sep_gamma)
     if apart is None:
         return res
-    u, sc, met = apart
+    u, sc = _ball(apart[0], cfg.max_speed), apart[1]
+    met = constraint is None or float(np.sum(constraint[0] * u) + constraint[1] @ sc) >= constraint[2] - 1e-4  # m/s
     return FilterResult(u, sc, res.task_effect, res.h, res.lambda2, True, res.feasible and met)
+
+
+def _capped_scale_bounds(task_lag: np.ndarray | None, n: int, cfg: MotionConfig,
+                         task_scale_max: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`task_scale_bounds` with the upper bounds `task_scale_max` `(N,)` from elsewhere applied."""
+    s_nom, s_lo, s_hi = task_scale_bounds(task_lag, n, cfg)
+    if task_scale_max is not None:
+        s_hi = np.minimum(s_hi, task_scale_max)
+        s_lo, s_nom = np.minimum(s_lo, s_hi), np.minimum(s_nom, s_hi)
+    return s_nom, s_lo, s_hi
 
 
 def barrier_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.ndarray, u_nom: np.ndarray,
@@ -670,10 +677,7 @@ def barrier_velocities(task_xy: np.ndarray, task_vel: np.ndarray, relay_xy: np.n
             np.zeros(n) if task_lag is None else f(task_lag, float),
             np.full(n, np.inf) if task_scale_max is None else f(task_scale_max, float), _filter_constants(cfg))
         return FilterResult(u, sc, effect, float(h), float(lam2), bool(changed), bool(ok))
-    s_nom, s_lo, s_hi = task_scale_bounds(task_lag, n, cfg)
-    if task_scale_max is not None:
-        s_hi = np.minimum(s_hi, task_scale_max)
-        s_lo, s_nom = np.minimum(s_lo, s_hi), np.minimum(s_nom, s_hi)
+    s_nom, s_lo, s_hi = _capped_scale_bounds(task_lag, n, cfg, task_scale_max)
     passthrough = FilterResult(_ball(u_nom, cfg.max_speed), s_nom, np.zeros(n), 1.0, 1.0, False, True)
     if not cfg.enabled or n + len(relay_xy) < 2 or (len(relay_xy) == 0 and not cfg.task_yield):
         return passthrough

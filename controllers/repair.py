@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.radio import (CONNECTED_TOL, ChannelModel, algebraic_connectivity, check_positions, dense_mst,
-                       mst_relays)
+                       mst_relays, pairwise_distances)
 
 FIXED_GAP_WEIGHT = 1e9  # tree weight of an overlong task-task link: bridged by relays wherever they can
 
@@ -44,8 +44,7 @@ def _overshoot_tree(xy: np.ndarray, n_task: int, limit: float, d_c: float
     """The spanning tree of the team `xy` `(P, 2)` (task robots first) with the least squared
     overshoot past `limit` m: its links as (i `(E,)`, j `(E,)`, overshoot m `(E,)`, 0 where short
     or where both ends are task robots, which no step moves)."""
-    diff = xy[:, None, :] - xy[None, :, :]  # (P, P, 2)
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))  # (P, P)
+    _, dist = pairwise_distances(xy)  # (P, P)
     over = np.maximum(dist - limit, 0.0)  # (P, P)
     # task-task links: nothing to pull within range, and only relays can bridge one beyond it
     over[:n_task, :n_task] = 0.0

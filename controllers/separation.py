@@ -120,9 +120,9 @@ def precompile() -> bool:
 def project_apart(u_nom: np.ndarray, relay_xy: np.ndarray, task_xy: np.ndarray, task_vel: np.ndarray,
                   barrier: tuple[np.ndarray, np.ndarray, float] | None, r: float, w: np.ndarray,
                   s_nom: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray, range_m: float, d_min: float,
-                  gamma: float) -> tuple[np.ndarray, np.ndarray, bool] | None:
-    """The QP of the module docstring: (u `(M, 2)`, s `(N,)`, λ2 barrier met) or None where
-    Clarabel finds no solution (the caller keeps its own).
+                  gamma: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The QP of the module docstring: (u `(M, 2)`, s `(N,)`; u within the solver's tolerance of
+    the speed discs) or None where Clarabel finds no solution (the caller keeps its own).
 
     `barrier` is the λ2 constraint's (a `(M, 2)`, c `(N,)`, b) or None where the team is
     disconnected (only the pairs and the bounds then); `task_vel` `(N, 2)` the routes' velocities
@@ -143,13 +143,11 @@ def project_apart(u_nom: np.ndarray, relay_xy: np.ndarray, task_xy: np.ndarray, 
     sigma[-1] = -1.0
     lin_rows.append(sigma)
     lin_rhs.append(0.0)
-    for g in range(len(rhs)):
-        lin_rows.append(np.concatenate([-g_u[g].ravel(), -g_s[g], [0.0]]))
-        lin_rhs.append(-rhs[g])
+    pair_rows = np.hstack([-g_u.reshape(len(rhs), 2 * m), -g_s, np.zeros((len(rhs), 1))])  # (K, nv)
     eye_s = np.zeros((n, nv))
     eye_s[np.arange(n), 2 * m + np.arange(n)] = 1.0
-    lin = np.vstack(lin_rows + [eye_s, -eye_s]) if n else np.vstack(lin_rows)
-    lin_b = np.concatenate([lin_rhs, s_hi, -s_lo]) if n else np.asarray(lin_rhs)
+    lin = np.vstack([np.array(lin_rows), pair_rows, eye_s, -eye_s])
+    lin_b = np.concatenate([lin_rhs, -rhs, s_hi, -s_lo])
     soc = np.zeros((3 * m, nv))  # |u_i| <= r: (r, u_i) in the second-order cone
     soc[3 * np.arange(m) + 1, 2 * np.arange(m)] = -1.0
     soc[3 * np.arange(m) + 2, 2 * np.arange(m) + 1] = -1.0
@@ -163,13 +161,4 @@ def project_apart(u_nom: np.ndarray, relay_xy: np.ndarray, task_xy: np.ndarray, 
     if str(sol.status) not in ("Solved", "AlmostSolved"):
         return None
     x = np.asarray(sol.x)
-    u = _ball(x[: 2 * m].reshape(m, 2), r)
-    s = np.clip(x[2 * m: 2 * m + n], s_lo, s_hi)
-    met = barrier is None or float(np.sum(barrier[0] * u) + barrier[1] @ s) >= barrier[2] - 1e-4  # m/s
-    return u, s, met
-
-
-def _ball(u: np.ndarray, r: float) -> np.ndarray:
-    """Rows of `u` `(M, 2)` clipped onto the disc of radius r (the solver's tolerance)."""
-    norm = np.hypot(u[:, 0], u[:, 1])
-    return u * np.minimum(1.0, r / np.maximum(norm, 1e-12))[:, None]
+    return x[: 2 * m].reshape(m, 2), np.clip(x[2 * m: 2 * m + n], s_lo, s_hi)

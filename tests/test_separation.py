@@ -57,9 +57,9 @@ def test_the_qp_is_the_closed_form_projection_where_no_pair_is_close() -> None:
         out = separation.project_apart(u_nom, relay, task, rng.normal(0, 4, (n, 2)), (a, c, b), 5.0, w, s_nom,
                                        s_lo, s_hi, 6.0, 1.5, 1.0)
         assert out is not None
-        u, s, met = out
+        u, s = out
         if ref.feasible:
-            assert met
+            assert float(np.sum(a * u) + c @ s) >= b - 1e-4  # the λ2 row met
             np.testing.assert_allclose(u, ref.u, atol=2e-4)
             np.testing.assert_allclose(s, ref.s, atol=2e-4)
 
