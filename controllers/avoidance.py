@@ -41,9 +41,10 @@ class AvoidConfig:
 def heading_into(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, gap_m: float = 2.0,
                  cos_min: float = 0.1, speed: np.ndarray | None = None, others_xy: np.ndarray | None = None,
                  others_vel: np.ndarray | None = None, decel: float = 0.0) -> np.ndarray:
-    """(M,) bool: relays at `relay_xy` `(M, 2)` with headings `yaw` `(M,)` driving forward (`v` `(M,)`
-    m/s > 0) towards another robot within its stopping gap: one within acos(`cos_min`) of straight
-    ahead, i.e. anywhere but abeam or behind (two relays side by side close in at a shallow angle),
+    """(M,) bool: relays at `relay_xy` `(M, 2)` with headings `yaw` `(M,)` driving (`v` `(M,)` m/s,
+    forward where > 0, in reverse where < 0) towards another robot within its stopping gap: one
+    within acos(`cos_min`) of straight ahead in the direction of travel, i.e. anywhere but abeam
+    or behind (two relays side by side close in at a shallow angle),
     closer than `gap_m` + c² / (2 `decel`), c the speed at which the two close along the line
     between them (relays at their measured `speed` `(M,)` along their headings, default `v`; the
     `others_xy` `(K, 2)` robots, task robots and failed relays, at `others_vel` `(K, 2)`). With
@@ -79,8 +80,9 @@ def heading_into(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, gap_m: fl
     close[np.arange(m), np.arange(m)] = False
     if not close.any():
         return np.zeros(m, dtype=bool)
-    ahead = np.einsum("ijk,ik->ij", d, heading) > cos_min * dist  # (M, M + K) j in front of i
-    return (close & ahead).any(axis=1) & (np.asarray(v) > 0.0)
+    travel = np.sign(np.asarray(v, dtype=float))[:, None] * heading  # (M, 2) the way the wheels drive
+    ahead = np.einsum("ijk,ik->ij", d, travel) > cos_min * dist  # (M, M + K) j in i's way
+    return (close & ahead).any(axis=1) & (np.asarray(v) != 0.0)
 
 
 @jit.compiled
@@ -91,8 +93,9 @@ def _heading_into_loops(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, ga
     m, k = relay_xy.shape[0], others_xy.shape[0]
     out = np.zeros(m, dtype=np.bool_)
     for i in range(m):
-        if not v[i] > 0.0:
+        if v[i] == 0.0 or math.isnan(v[i]):
             continue
+        sgn = 1.0 if v[i] > 0.0 else -1.0
         hx, hy = math.cos(yaw[i]), math.sin(yaw[i])
         for j in range(m + k):
             if j == i:
@@ -110,7 +113,7 @@ def _heading_into_loops(relay_xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, ga
                 rx, ry = speed[i] * hx - vx, speed[i] * hy - vy
                 closing = max((rx * dx + ry * dy) / max(dist, 1e-9), 0.0)
                 gap = gap + closing * closing / (2.0 * decel)
-            if dist < gap and dx * hx + dy * hy > cos_min * dist:
+            if dist < gap and sgn * (dx * hx + dy * hy) > cos_min * dist:
                 out[i] = True
     return out
 

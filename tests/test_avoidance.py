@@ -122,6 +122,9 @@ def test_a_relay_heading_into_a_touching_one_is_found_in_any_order() -> None:
     into = heading_into(xy, yaw, np.full(4, 3.0))
     np.testing.assert_array_equal(into, [True, False, False, False])
     np.testing.assert_array_equal(heading_into(xy, yaw, np.array([-1.0, 3.0, 3.0, 3.0])), [False] * 4)  # reversing
+    back = yaw + np.array([np.pi, 0.0, 0.0, 0.0])  # 0 faces away from 1 and reverses into it
+    np.testing.assert_array_equal(heading_into(xy, back, np.array([-1.0, 3.0, 3.0, 3.0])), [True, False, False, False])
+    np.testing.assert_array_equal(heading_into(xy, back, np.array([0.0, 3.0, 3.0, 3.0])), [False] * 4)  # standing
     perm = [3, 1, 0, 2]
     np.testing.assert_array_equal(heading_into(xy[perm] + 100.0, yaw[perm], np.full(4, 3.0)), into[perm])
     assert not heading_into(xy[:1], yaw[:1], np.ones(1)).any()
