@@ -67,16 +67,25 @@ def _headway_loops(task_xy: np.ndarray, heading: np.ndarray, gap_m: float, stop_
 
 
 def relay_gap_scale(task_xy: np.ndarray, route_vel: np.ndarray, relay_xy: np.ndarray, relay_vel: np.ndarray,
-                    range_m: float = 8.0, min_m: float = 1.5, gamma: float = 1.0) -> np.ndarray:
+                    range_m: float = 8.0, min_m: float = 1.5, gamma: float = 1.0,
+                    heading: np.ndarray | None = None) -> np.ndarray:
     """Highest speed scale `(N,)` per task robot `(N, 2)` on its route (velocity at scale 1
     `route_vel` `(N, 2)`) that closes on no relay `(M, 2)` within `range_m`, moving at its measured
     `relay_vel` `(M, 2)`, faster than `gamma` (d - `min_m`): s (n·v) <= gamma (d - min_m) + n·u_relay,
     n the unit vector from the task robot to the relay; 1 where nothing closes, 0 at the least.
+    With `heading` `(N, 2)` (unit vectors), v is also taken along the heading at the route's speed,
+    and the lower scale holds.
 
     Why the relay's *measured* velocity: a relay that turns in place toward a command that would
     take it out of the lane does not move for a second or two, and a task robot that counted on
-    the command drove into it (docs/DESIGN.md, "Robots kept apart").
+    the command drove into it (docs/DESIGN.md, "Robots kept apart"). Why the heading: a task robot
+    turning for a carrot off its route's direction drives where it faces, and one whose route
+    bent away from a relay straight ahead drove into it.
     """
+    if heading is not None:
+        ahead = np.asarray(heading, dtype=float) * np.hypot(route_vel[:, 0], route_vel[:, 1])[:, None]  # (N, 2)
+        return np.minimum(relay_gap_scale(task_xy, route_vel, relay_xy, relay_vel, range_m, min_m, gamma),
+                          relay_gap_scale(task_xy, ahead, relay_xy, relay_vel, range_m, min_m, gamma))
     if jit.ENABLED:
         f = np.ascontiguousarray
         return _relay_gap_loops(f(task_xy, float).reshape(-1, 2), f(route_vel, float).reshape(-1, 2),

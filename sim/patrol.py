@@ -883,7 +883,7 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     cap = cfg.motion.max_task_scale * headway_scale(xy[:n], heading[:n]) * crossing_scale(xy[:n], heading[:n], v[:n])
     if cfg.motion.enabled and cfg.motion.separation:  # a task robot does not drive into a relay where it stands
         cap = cap * relay_gap_scale(xy[:n], route_vel, xy[relays], vel[relays], min_m=cfg.motion.sep_min_m,
-                                    gamma=cfg.motion.sep_gamma)
+                                    gamma=cfg.motion.sep_gamma, heading=heading[:n])
     f = filter_velocities(xy[:n], route_vel, xy[relays], u_nom, channel, motion,
                           relay_vel=vel[relays], task_vel_meas=vel[:n],
                           task_lag=lag, task_scale_max=cap * pass_cap)

@@ -189,6 +189,19 @@ def test_a_task_robot_slows_for_a_relay_standing_in_its_lane_and_not_for_one_lea
     assert relay_gap_scale(task, route, np.zeros((0, 2)), np.zeros((0, 2)))[0] == 1.0
 
 
+def test_a_task_robot_facing_a_relay_slows_for_it_where_its_route_bends_away() -> None:
+    """The route leads north at 4 m/s while the robot still faces east, at a relay standing 4 m
+    ahead (it turns for its carrot as it drives): the cap along the heading holds; facing north
+    too, nothing closes."""
+    from controllers.traffic import relay_gap_scale
+
+    task, route, relay, still = np.array([[0.0, 0.0]]), np.array([[0.0, 4.0]]), np.array([[4.0, 0.0]]), np.zeros((1, 2))
+    assert relay_gap_scale(task, route, relay, still)[0] == 1.0  # the route alone sees nothing
+    east, north = np.array([[1.0, 0.0]]), np.array([[0.0, 1.0]])
+    assert relay_gap_scale(task, route, relay, still, heading=east)[0] == pytest.approx((4.0 - 1.5) / 4.0)
+    assert relay_gap_scale(task, route, relay, still, heading=north)[0] == 1.0
+
+
 def test_the_compiled_relay_gap_is_the_numpy_arithmetic_to_the_bit(monkeypatch: pytest.MonkeyPatch) -> None:
     from conftest import compiled_and_numpy
 
