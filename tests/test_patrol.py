@@ -65,6 +65,26 @@ def test_seeded_routes_are_deterministic_and_on_streets() -> None:
         assert np.all(to_line.min(axis=1) <= 10.0)  # on some street (half-width 10 m)
 
 
+def test_no_task_robot_starts_on_top_of_another() -> None:
+    """Route seed 4027 drew two of 12 robots onto one spot of one lane (0.08 m apart: they locked
+    together and the team never moved); such a robot's phase is drawn again, from its own stream,
+    so that every other robot's route stays as drawn."""
+    from sim.world.routes import MIN_START_M
+
+    for seed in range(4000, 4100):
+        xy, _ = due_positions(seeded_routes(12, seed), 0.0)
+        gap = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1)) + np.eye(12) * 1e9
+        assert gap.min() >= MIN_START_M, seed
+    fixed = seeded_routes(12, 4027)
+    rng = np.random.default_rng(4027)  # the draw as made before the check: robot 9's phase alone moved
+    drawn = []
+    for _ in range(12):
+        rng.choice(GRID, size=2, replace=False), rng.choice(GRID, size=2, replace=False), rng.integers(0, 2)
+        drawn.append(rng.uniform(0.0, 1.0))
+    moved = np.flatnonzero(~np.isclose(fixed.phase / fixed.length, drawn))
+    np.testing.assert_array_equal(moved, [9])
+
+
 def test_off_street_keeps_points_out_of_the_lanes_and_the_turns() -> None:
     rng = np.random.default_rng(7)
     xy = rng.uniform(-205.0, 205.0, (4000, 2))

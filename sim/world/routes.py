@@ -36,6 +36,7 @@ from sim.radio import ChannelModel, check_positions, mst_relays
 RING = 195.0  # m, ring road centreline half-size (assets/city/make_city.py)
 GRID = (-195.0, -97.5, 0.0, 97.5, 195.0)  # m, district street and avenue centrelines, both axes
 LANE = 3.0  # m, drive right of the centreline so opposite directions pass
+MIN_START_M = 1.0  # m; no task robot starts closer than a robot's length (~0.9 m) to another
 KEEP_CLEAR_M = LANE + 3.0  # m from a street's centreline where a stopped robot leaves the lanes free
 CROSSING_CLEAR_M = 10.0  # m from both centrelines near a crossing: clear of the turning arcs
 CORNER_RADIUS = 12.0  # m; at 4 m/s the lateral acceleration is 1.3 m/s^2
@@ -261,7 +262,26 @@ def seeded_routes(n_task: int, seed: int, speed: float = PATROL_SPEED) -> RouteS
         loop = street_loop(xs[0], xs[1], ys[0], ys[1], clockwise)
         route = make_route(loop, speed, 0.0)
         routes.append(Route(route.points, route.arc, speed, float(rng.uniform(0.0, route.length))))
-    return RouteSet.of(routes)
+    return RouteSet.of(_apart_at_start(routes, seed))
+
+
+def _apart_at_start(routes: list[Route], seed: int, min_m: float = MIN_START_M) -> list[Route]:
+    """`routes` with the phase of each robot that would start within `min_m` of an earlier one
+    drawn again (from its own stream, so that the other robots' routes stay as they were).
+
+    Why: two robots spawned into each other lock together, and two on one lane at one phase
+    stay on top of each other at the same speed (route seed 4027 at 12 robots: never moved).
+    """
+    out: list[Route] = []
+    for k, r in enumerate(routes):
+        redraw = np.random.default_rng((seed, k))
+        for _ in range(100):
+            start = r.point_at(r.phase)
+            if not out or np.hypot(*(np.array([o.point_at(o.phase)[0] for o in out]) - start).T).min() >= min_m:
+                break
+            r = Route(r.points, r.arc, r.speed, float(redraw.uniform(0.0, r.length)))
+        out.append(r)
+    return out
 
 
 def routes_for(n_task: int, seed: int | None = None, speed: float = PATROL_SPEED) -> RouteSet:
