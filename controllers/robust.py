@@ -10,7 +10,11 @@ with the relays there are:
   relay beside it (the pair straddles the target, `twin_m` apart);
 - *a robust chain*: the MST seed with every task-task edge split either into twin pairs at the
   usual hops or into hops of at most half the range (then each relay's two neighbours reach
-  each other without it), whichever takes fewer relays on that edge.
+  each other without it), whichever takes fewer relays on that edge;
+- *a ring*, where it takes fewer relays than the chain: a closed tour through the task robots
+  with every edge split into single hops. A cycle survives the loss of any one of its relays
+  (the rest is a path), and a tour costs the MST plus about one edge where the chain costs
+  about twice the MST.
 
 Task robots do not fail, so only relays are removed. Why constructions and not the ConvAE
 planning for half the range: that plan asks for far more relays than the paired chain needs
@@ -25,7 +29,8 @@ import numpy as np
 
 from controllers.limits import MAX_AGENTS
 from sim.radio import (CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_positions,
-                       lambda2_of_adjacencies, mst_edges, relays_per_edge, split_edges)
+                       lambda2_of_adjacencies, mst_edges, pairwise_distances, relays_per_edge,
+                       split_edges)
 
 ROBUST_FLOOR = 4 * CONNECTED_TOL  # λ2 the team keeps without any one relay for a plan to count as 1-robust
 TWIN_M = 5.4  # m between the two relays of a pair: just over the relays' 5 m clearance, which would push them apart
@@ -133,12 +138,55 @@ def robust_chain(task_xy: np.ndarray, channel: ChannelModel, twin_m: float = TWI
     return np.concatenate([chain, _pairs(spots, ends, twin_m)])
 
 
+def _short_tour(weight: np.ndarray) -> np.ndarray:
+    """A closed tour `(N,)` through all nodes of the complete graph with symmetric weights `weight`
+    `(N, N)`, short by nearest-neighbour construction and 2-opt (exact is NP-hard; N <= ~12 here)."""
+    n = len(weight)
+    tour = np.zeros(n, dtype=int)
+    free = np.ones(n, dtype=bool)
+    free[0] = False
+    for k in range(1, n):
+        row = np.where(free, weight[tour[k - 1]], np.inf)
+        tour[k] = int(np.argmin(row))
+        free[tour[k]] = False
+    a, b = np.triu_indices(n, 2)  # (P,) candidate 2-opt moves: reverse tour[a+1 .. b]
+    keep = ~((a == 0) & (b == n - 1))  # those two edges touch: reversing changes nothing
+    a, b = a[keep], b[keep]
+    for _ in range(4 * n * n if len(a) else 0):
+        ta, ta1, tb, tb1 = tour[a], tour[a + 1], tour[b], tour[(b + 1) % n]
+        gain = weight[ta, ta1] + weight[tb, tb1] - weight[ta, tb] - weight[ta1, tb1]  # (P,)
+        k = int(np.argmax(gain))
+        if gain[k] <= 1e-9:
+            break
+        tour[a[k] + 1:b[k] + 1] = tour[a[k] + 1:b[k] + 1][::-1].copy()
+    return tour
+
+
+def robust_ring(task_xy: np.ndarray, channel: ChannelModel, max_relays: int | None = None) -> np.ndarray | None:
+    """Relays `(R, 2)` on a closed tour through the task team `(N, 2)`, each tour edge split into hops
+    of at most the comm range: the tour with the fewest such relays that this search finds (the
+    shorter on ties). Losing any one relay cuts one edge of the cycle and leaves a path. None for
+    fewer than three task robots (a tour of two is the twin chain) or where it takes more than
+    `max_relays`."""
+    task_xy = check_positions(task_xy, "task_xy")
+    if len(task_xy) < 3:
+        return None
+    _, dist = pairwise_distances(task_xy)
+    count = relays_per_edge(dist, channel.comm_range)  # (N, N) relays each edge would take
+    tour = _short_tour(count + dist / (len(task_xy) * (dist.max() + 1e-9)))  # lengths only break ties
+    i, j = tour, np.roll(tour, -1)
+    size = int(count[i, j].sum())
+    if size == 0 or (max_relays is not None and size > max_relays) or len(task_xy) + size > MAX_AGENTS:
+        return None  # no relay: the task robots need none; the plan stands
+    return split_edges(task_xy, i, j, count[i, j])
+
+
 def robust_targets(task_xy: np.ndarray, relay_xy: np.ndarray, n_avail: int, channel: ChannelModel,
                    floor: float = ROBUST_FLOOR, settle: Callable[[np.ndarray], np.ndarray] | None = None
                    ) -> np.ndarray | None:
     """A 1-robust set of targets `(R, 2)`, R <= `n_avail`, for the task team `(N, 2)` given the
-    plan's `relay_xy` `(K, 2)`: the plan itself, the plan with its critical targets twinned, or the
-    robust chain, whichever survives the loss of any relay best (at least `floor`) once moved
+    plan's `relay_xy` `(K, 2)`: the plan itself, the plan with its critical targets twinned, the
+    robust chain or the ring, whichever survives the loss of any relay best (at least `floor`) once moved
     where relays may stop (`settle`, e.g. off the lanes and apart); None where none does with the
     relays there are."""
     task_xy, relay_xy = check_positions(task_xy, "task_xy"), check_positions(relay_xy, "relay_xy")
@@ -149,8 +197,9 @@ def robust_targets(task_xy: np.ndarray, relay_xy: np.ndarray, n_avail: int, chan
     if removal is not None and len(relay_xy) + int(np.sum(removal < floor)) <= n_avail:
         cands.append(twin_critical(task_xy, relay_xy, channel, floor, removal=removal))
     chain = robust_chain(task_xy, channel, max_relays=n_avail)
-    if chain is not None:
-        cands.append(chain)
+    # the ring only where it saves relays: where the chain fits, its pairs and short hops are stiffer
+    ring = robust_ring(task_xy, channel, max_relays=n_avail if chain is None else len(chain) - 1)
+    cands += [c for c in (chain, ring) if c is not None]
     best, best_lam = None, 0.0
     for cand in cands:
         if settle is not None and len(cand):

@@ -122,15 +122,17 @@ def test_the_controller_closes_a_broken_team_by_short_moves_only(repair: bool) -
 
 
 def test_a_failure_break_ends_sooner_with_the_repair(tmp_path) -> None:  # noqa: ANN001
-    """The Fig. 8 patrol, 4 task robots at 15 dBm with 11 relays, relay 4 failing at 26 s: its
-    break with a spare left lasted 14.5 s with the relays driving to the new plan and 3.2 s
-    closing the gap by the shortest moves (docs/DESIGN.md, "Closing the gap after a failure")."""
+    """The Fig. 8 patrol, 4 task robots at 15 dBm with 11 relays, relay 4 failing at 26 s, without
+    1-robust targets (with them the failure tests the placement, not the repair): its break with a
+    spare left lasted 14.5 s with the relays driving to the new plan and 3.2 s closing the gap by
+    the shortest moves (docs/DESIGN.md, "Closing the gap after a failure")."""
     from sim.patrol import PatrolConfig, run_patrol
 
     breaks = {}
     for repair in (True, False):
         cfg = PatrolConfig(n_task=4, n_relay=11, power_dbm=15.0, duration=45.0, failures=((4, 26.0),),
-                           repair=repair, precision="fp32", progress=False, out_dir=tmp_path, overwrite=True, name="r")
+                           repair=repair, robust=False, precision="fp32", progress=False, out_dir=tmp_path,
+                           overwrite=True, name="r")
         res = run_patrol(cfg)
         fb = res.failure_breaks[0]
         assert fb.spare_left

@@ -3,7 +3,8 @@
 Properties: a chain whose relays are cut vertices is not 1-robust and its twinned version is;
 the robust chain survives every single loss on random teams at several powers, moves with the
 team and does not depend on the robots' order; too few relays give no robust plan rather than
-a broken one; the high-level controller takes robust targets only while the working relays
+a broken one; a ring through the task robots survives every single loss too and takes the MST's
+relays plus about one edge where the chain takes twice the MST; the high-level controller takes robust targets only while the working relays
 allow them, and keeps them apart by the relays' clearance.
 """
 
@@ -15,8 +16,8 @@ import numpy as np
 import pytest
 
 from controllers.high_level import HighLevelConfig, HighLevelController
-from controllers.robust import (TWIN_M, removal_lambda2, robust_chain, robust_targets, survives_any_loss,
-                                twin_critical, worst_loss_lambda2)
+from controllers.robust import (TWIN_M, _short_tour, removal_lambda2, robust_chain, robust_ring, robust_targets,
+                                survives_any_loss, twin_critical, worst_loss_lambda2)
 from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity, mst_relays
 
 
@@ -87,6 +88,60 @@ def test_a_team_that_needs_no_relay_is_robust_as_it_is() -> None:
     got = robust_targets(task, np.zeros((0, 2)), 3, ch)
     assert got is not None and len(got) == 0
     assert robust_targets(np.array([[0.0, 0.0], [600.0, 0.0]]), np.zeros((0, 2)), 0, ch) is None  # too far
+
+
+def _ring_team(n: int, radius: float) -> np.ndarray:
+    """`n` task robots evenly on a circle of `radius` m (the Fig. 8 ring road's kind of team)."""
+    th = 2.0 * np.pi * np.arange(n) / n
+    return radius * np.stack([np.cos(th), np.sin(th)], axis=1)
+
+
+def test_a_tour_through_points_in_convex_position_is_their_hull() -> None:
+    rng = np.random.default_rng(5)
+    th = np.sort(rng.uniform(0.0, 2.0 * np.pi, 9))
+    xy = np.stack([np.cos(th), np.sin(th)], axis=1) * rng.uniform(50.0, 60.0, (9, 1))
+    perm = rng.permutation(9)
+    dist = np.hypot(*(xy[perm][:, None] - xy[perm][None]).transpose(2, 0, 1))
+    tour = perm[_short_tour(dist)]
+    length = np.hypot(*(xy[tour] - xy[np.roll(tour, -1)]).T).sum()
+    hull = np.hypot(*(xy - np.roll(xy, -1, axis=0)).T).sum()  # the angular order is the hull here
+    assert length == pytest.approx(hull, rel=1e-9)
+
+
+@pytest.mark.parametrize("power", [9.0, 15.0, 21.0])
+def test_the_ring_survives_any_single_loss_and_costs_about_one_edge_more_than_the_mst(power: float) -> None:
+    ch = ChannelModel(power)
+    rng = np.random.default_rng(11)
+    for n in (3, 4, 6, 9):
+        task = _ring_team(n, 1.5 * ch.comm_range / (2.0 * np.sin(np.pi / n)))  # edges of 1.5 comm ranges
+        task += rng.normal(0.0, 0.02 * ch.comm_range, task.shape)
+        ring, chain, mst = robust_ring(task, ch), robust_chain(task, ch), mst_relays(task, ch.comm_range)
+        assert ring is not None and survives_any_loss(task, ring, ch), (n, power)
+        # the MST leaves out one of the n near-equal edges; the ring closes it with as many relays again
+        assert len(ring) <= mst + int(np.ceil(mst / (n - 1))) < len(chain)
+
+
+def test_the_ring_moves_with_the_team_and_ignores_the_robots_order() -> None:
+    ch = ChannelModel(12.0)
+    task = _ring_team(5, 160.0)
+    base = robust_ring(task, ch)
+    np.testing.assert_allclose(robust_ring(task + [37.0, -12.0], ch), base + [37.0, -12.0], atol=1e-9)
+    shuffled = robust_ring(task[[3, 0, 4, 1, 2]], ch)
+    assert len(shuffled) == len(base)
+    assert worst_loss_lambda2(task, shuffled, ch) == pytest.approx(worst_loss_lambda2(task, base, ch), rel=1e-6)
+
+
+def test_the_ring_is_the_robust_targets_where_the_chain_does_not_fit() -> None:
+    ch = ChannelModel(15.0)
+    task = _ring_team(4, 1.6 * ch.comm_range)  # edges of 2.26 comm ranges: 2 relays each
+    ring, chain = robust_ring(task, ch), robust_chain(task, ch)
+    assert len(ring) == 8 and len(chain) == 12
+    assert robust_ring(task, ch, max_relays=7) is None
+    plan = np.zeros((0, 2))  # a plan that is not robust (none at all): the constructions decide
+    got = robust_targets(task, plan, 8, ch)
+    assert got is not None and len(got) == 8 and survives_any_loss(task, got, ch)
+    assert robust_targets(task, plan, 7, ch) is None
+    assert robust_ring(task[:2], ch) is None  # a tour of two is the twin chain
 
 
 @pytest.mark.parametrize("bad, message", [
