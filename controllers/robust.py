@@ -166,8 +166,8 @@ def robust_ring(task_xy: np.ndarray, channel: ChannelModel, max_relays: int | No
     """Relays `(R, 2)` on a closed tour through the task team `(N, 2)`, each tour edge split into hops
     of at most the comm range: the tour with the fewest such relays that this search finds (the
     shorter on ties). Losing any one relay cuts one edge of the cycle and leaves a path. None for
-    fewer than three task robots (a tour of two is the twin chain) or where it takes more than
-    `max_relays`."""
+    fewer than three task robots (a tour of two is the twin chain), where the task robots need no
+    relay, or where it takes more than `max_relays` or the team would pass `MAX_AGENTS` robots."""
     task_xy = check_positions(task_xy, "task_xy")
     if len(task_xy) < 3:
         return None
