@@ -197,6 +197,22 @@ def test_the_controller_takes_robust_targets_while_the_relays_allow(n_relay: int
     assert not off.robust and len(off.tick(0.5, task, start).target_xy) == 1
 
 
+@pytest.mark.parametrize("relay", [1, 3])
+def test_the_default_patrol_is_a_ring_that_survives_a_failure(tmp_path, relay: int) -> None:  # noqa: ANN001
+    """The Fig. 8 patrol (5 task robots, 5 relays, 21 dBm): its targets are the ring through the task
+    robots at every tick, and a relay failing at 20 s breaks nothing (before the ring, 9 of 15 such
+    runs broke for 14-30 s: docs/DESIGN.md, "A ring through the task robots")."""
+    from sim.patrol import PatrolConfig, run_patrol
+
+    cfg = PatrolConfig(duration=40.0, failures=((relay, 20.0),), precision="fp32", progress=False,
+                       out_dir=tmp_path, overwrite=True, name="ring")
+    res = run_patrol(cfg)
+    assert res.robust_ticks >= 40  # every tick up to the failure (4 relays left cannot make a ring)
+    fb = res.failure_breaks[0]
+    assert fb.spare_left and fb.break_s == 0.0
+    assert res.feasible_connected_share == 1.0
+
+
 @pytest.mark.slow
 def test_failures_with_a_spare_left_break_the_team_less_often_with_robust_targets(tmp_path) -> None:  # noqa: ANN001
     """On routes nothing was tuned on (seeds 901-912, 3 and 4 task robots at 15 dBm, the MST's need
