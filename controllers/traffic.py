@@ -82,42 +82,44 @@ def relay_gap_scale(task_xy: np.ndarray, route_vel: np.ndarray, relay_xy: np.nda
     turning for a carrot off its route's direction drives where it faces, and one whose route
     bent away from a relay straight ahead drove into it.
     """
+    ways = np.asarray(route_vel, dtype=float).reshape(1, -1, 2)  # (W, N, 2) velocities at scale 1
     if heading is not None:
-        ahead = np.asarray(heading, dtype=float) * np.hypot(route_vel[:, 0], route_vel[:, 1])[:, None]  # (N, 2)
-        return np.minimum(relay_gap_scale(task_xy, route_vel, relay_xy, relay_vel, range_m, min_m, gamma),
-                          relay_gap_scale(task_xy, ahead, relay_xy, relay_vel, range_m, min_m, gamma))
+        ahead = np.asarray(heading, dtype=float) * np.hypot(ways[0, :, 0], ways[0, :, 1])[:, None]  # (N, 2)
+        ways = np.stack([ways[0], ahead])
     if jit.ENABLED:
         f = np.ascontiguousarray
-        return _relay_gap_loops(f(task_xy, float).reshape(-1, 2), f(route_vel, float).reshape(-1, 2),
-                                f(relay_xy, float).reshape(-1, 2), f(relay_vel, float).reshape(-1, 2), float(range_m),
-                                float(min_m), float(gamma))
+        return _relay_gap_loops(f(task_xy, float).reshape(-1, 2), f(ways), f(relay_xy, float).reshape(-1, 2),
+                                f(relay_vel, float).reshape(-1, 2), float(range_m), float(min_m), float(gamma))
     out = np.ones(len(task_xy))
     if len(relay_xy) == 0 or len(task_xy) == 0:
         return out
     d = relay_xy[None, :, :] - task_xy[:, None, :]  # (N, M, 2) from task robot j to relay r
     dist = np.maximum(np.sqrt(np.einsum("jrk,jrk->jr", d, d)), 1e-9)  # (N, M)
     unit = d / dist[:, :, None]
-    toward = np.einsum("jrk,jk->jr", unit, route_vel)  # (N, M) m/s the route closes at scale 1
+    toward = np.einsum("jrk,wjk->wjr", unit, ways)  # (W, N, M) m/s each way closes at scale 1
     room = gamma * (dist - min_m) + np.einsum("jrk,rk->jr", unit, relay_vel)  # (N, M) m/s of closing allowed
     cap = np.where((dist < range_m) & (toward > 1e-9), np.clip(room / np.maximum(toward, 1e-9), 0.0, 1.0), 1.0)
-    return cap.min(axis=1)
+    return cap.min(axis=(0, 2))
 
 
 @jit.compiled
-def _relay_gap_loops(task_xy: np.ndarray, route_vel: np.ndarray, relay_xy: np.ndarray, relay_vel: np.ndarray,
+def _relay_gap_loops(task_xy: np.ndarray, ways: np.ndarray, relay_xy: np.ndarray, relay_vel: np.ndarray,
                      range_m: float, min_m: float, gamma: float) -> np.ndarray:
-    """`relay_gap_scale`, pair by pair."""
+    """`relay_gap_scale`, pair by pair, each pair's distance once for all `ways` `(W, N, 2)`."""
     n, m = task_xy.shape[0], relay_xy.shape[0]
     out = np.ones(n)
     for j in range(n):
         for r in range(m):
             dx, dy = relay_xy[r, 0] - task_xy[j, 0], relay_xy[r, 1] - task_xy[j, 1]
             dist = max(math.sqrt(dx * dx + dy * dy), 1e-9)
+            if not dist < range_m:
+                continue
             ux, uy = dx / dist, dy / dist
-            toward = ux * route_vel[j, 0] + uy * route_vel[j, 1]
-            if dist < range_m and toward > 1e-9:
-                room = gamma * (dist - min_m) + (ux * relay_vel[r, 0] + uy * relay_vel[r, 1])
-                out[j] = min(out[j], min(max(room / max(toward, 1e-9), 0.0), 1.0))
+            room = gamma * (dist - min_m) + (ux * relay_vel[r, 0] + uy * relay_vel[r, 1])
+            for w in range(ways.shape[0]):
+                toward = ux * ways[w, j, 0] + uy * ways[w, j, 1]
+                if toward > 1e-9:
+                    out[j] = min(out[j], min(max(room / max(toward, 1e-9), 0.0), 1.0))
     return out
 
 

@@ -56,3 +56,24 @@ def compiled_and_numpy(monkeypatch: pytest.MonkeyPatch, fn: Callable, *args: obj
     with monkeypatch.context() as mp:
         mp.setattr(jit, "ENABLED", False)
         return fast, fn(*args, **kwargs)
+
+
+def twins_agree(monkeypatch: pytest.MonkeyPatch, fn: Callable, draw: Callable, seed: int, trials: int = 300
+                ) -> list[object]:
+    """Hold `fn`'s compiled twin to its NumPy reference, bit for bit, on `trials` random inputs:
+    `draw(rng)` gives (args, kwargs). Returns the outputs, for a test to check it saw each kind
+    of answer; skips where numba is off."""
+    import numpy as np
+
+    from sim import jit
+
+    if not jit.ENABLED:
+        pytest.skip("numba off")
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(trials):
+        args, kwargs = draw(rng)
+        fast, ref = compiled_and_numpy(monkeypatch, fn, *args, **kwargs)
+        np.testing.assert_array_equal(ref, fast)
+        out.append(fast)
+    return out

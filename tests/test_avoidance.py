@@ -173,20 +173,12 @@ def test_a_relay_at_speed_brakes_for_a_robot_within_its_stopping_gap() -> None:
 
 
 def test_the_compiled_stopping_gap_check_is_the_numpy_one(monkeypatch: pytest.MonkeyPatch) -> None:
-    from conftest import compiled_and_numpy
+    from conftest import twins_agree
 
-    from sim import jit
-
-    if not jit.ENABLED:
-        pytest.skip("numba off")
-    rng = np.random.default_rng(6)
-    seen = set()
-    for _ in range(300):
+    def draw(rng: np.random.Generator) -> tuple[tuple, dict]:
         m, k = int(rng.integers(1, 6)), int(rng.integers(0, 4))
-        args = (rng.uniform(0, 15, (m, 2)), rng.uniform(-np.pi, np.pi, m), rng.normal(1, 2, m))
-        kw = dict(speed=rng.uniform(0, 5, m), others_xy=rng.uniform(0, 15, (k, 2)), others_vel=rng.normal(0, 3, (k, 2)),
-                  decel=float(rng.choice([0.0, 1.6])))
-        fast, ref = compiled_and_numpy(monkeypatch, heading_into, *args, **kw)
-        np.testing.assert_array_equal(ref, fast)
-        seen.update(fast.tolist())
-    assert seen == {True, False}
+        args = (rng.uniform(0, 15, (m, 2)), rng.uniform(-np.pi, np.pi, m), rng.normal(1, 2, m))  # reversing too
+        return args, dict(speed=rng.uniform(0, 5, m), others_xy=rng.uniform(0, 15, (k, 2)),
+                          others_vel=rng.normal(0, 3, (k, 2)), decel=float(rng.choice([0.0, 1.6])))
+
+    assert set(np.concatenate(twins_agree(monkeypatch, heading_into, draw, seed=6)).tolist()) == {True, False}

@@ -13,7 +13,6 @@ import pytest
 
 from controllers import separation
 from controllers.motion import MotionConfig, filter_velocities, project_halfspace_balls
-from sim import jit
 from sim.radio import ChannelModel
 
 CH = ChannelModel(15.0)
@@ -86,17 +85,11 @@ def test_the_filter_keeps_every_pair_apart_on_crowded_teams() -> None:
 
 
 def test_the_compiled_pair_check_is_the_numpy_one(monkeypatch: pytest.MonkeyPatch) -> None:
-    from conftest import compiled_and_numpy
+    from conftest import twins_agree
 
-    if not jit.ENABLED:
-        pytest.skip("numba off")
-    rng = np.random.default_rng(4)
-    seen = set()
-    for _ in range(300):
+    def draw(rng: np.random.Generator) -> tuple[tuple, dict]:
         n, m = int(rng.integers(0, 5)), int(rng.integers(1, 6))
-        args = (rng.normal(0, 4, (m, 2)), rng.uniform(0, 1, n), rng.uniform(0, 12, (m, 2)), rng.uniform(0, 12, (n, 2)),
-                rng.normal(0, 4, (n, 2)), 6.0, 1.5, 1.0)
-        fast, ref = compiled_and_numpy(monkeypatch, separation.violated, *args)
-        assert ref == fast
-        seen.add(fast)
-    assert seen == {True, False}
+        return (rng.normal(0, 4, (m, 2)), rng.uniform(0, 1, n), rng.uniform(0, 12, (m, 2)), rng.uniform(0, 12, (n, 2)),
+                rng.normal(0, 4, (n, 2)), 6.0, 1.5, 1.0), {}
+
+    assert set(twins_agree(monkeypatch, separation.violated, draw, seed=4)) == {True, False}

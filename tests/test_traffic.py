@@ -203,16 +203,15 @@ def test_a_task_robot_facing_a_relay_slows_for_it_where_its_route_bends_away() -
 
 
 def test_the_compiled_relay_gap_is_the_numpy_arithmetic_to_the_bit(monkeypatch: pytest.MonkeyPatch) -> None:
-    from conftest import compiled_and_numpy
+    from conftest import twins_agree
 
     from controllers.traffic import relay_gap_scale
-    from sim import jit
 
-    if not jit.ENABLED:
-        pytest.skip("numba off")
-    rng = np.random.default_rng(9)
-    for _ in range(200):
+    def draw(rng: np.random.Generator) -> tuple[tuple, dict]:
         n, m = int(rng.integers(1, 6)), int(rng.integers(0, 6))
         args = (rng.uniform(0, 12, (n, 2)), rng.normal(0, 4, (n, 2)), rng.uniform(0, 12, (m, 2)), rng.normal(0, 2, (m, 2)))
-        fast, ref = compiled_and_numpy(monkeypatch, relay_gap_scale, *args)
-        np.testing.assert_array_equal(ref, fast)
+        yaw = rng.uniform(-np.pi, np.pi, n)
+        return args, {"heading": np.stack([np.cos(yaw), np.sin(yaw)], axis=1)} if rng.random() < 0.5 else {}
+
+    caps = np.concatenate(twins_agree(monkeypatch, relay_gap_scale, draw, seed=9, trials=200))
+    assert (caps < 1.0).any() and (caps == 1.0).any()

@@ -273,14 +273,16 @@ def _apart_at_start(routes: list[Route], seed: int, min_m: float = MIN_START_M) 
     stay on top of each other at the same speed (route seed 4027 at 12 robots: never moved).
     """
     out: list[Route] = []
+    starts = np.zeros((0, 2))  # (k, 2) where the robots kept so far start
     for k, r in enumerate(routes):
         redraw = np.random.default_rng((seed, k))
         for _ in range(100):
-            start = r.point_at(r.phase)
-            if not out or np.hypot(*(np.array([o.point_at(o.phase)[0] for o in out]) - start).T).min() >= min_m:
+            start = r.point_at(r.phase)  # (1, 2)
+            if not len(starts) or np.hypot(*(starts - start).T).min() >= min_m:
                 break
             r = Route(r.points, r.arc, r.speed, float(redraw.uniform(0.0, r.length)))
         out.append(r)
+        starts = np.vstack([starts, r.point_at(r.phase)])
     return out
 
 
