@@ -19,8 +19,12 @@ terminal reaches the child too, and it leaves that to the parent.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from multiprocessing.connection import Connection
 from pathlib import Path
 from types import TracebackType
@@ -172,8 +176,9 @@ def serve(recv: Connection, send: Connection) -> int:
 
     rec = None
     failed = False
+    term = _DeferredTerm()
     try:
-        while True:
+        while not term.pending:
             try:
                 msg = recv.recv()
             except EOFError:  # the parent ended without closing: finish the files anyway
@@ -193,8 +198,9 @@ def serve(recv: Connection, send: Connection) -> int:
                 calls = ([("log_poses", PoseFrame.unpacked(*p)) for p in msg[1]] + ([msg[2]] if msg[2] else [])
                          if kind == "batch" else [msg])
                 try:
-                    for call in calls:
-                        getattr(rec, call[0])(*call[1:])
+                    with term.deferred():
+                        for call in calls:
+                            getattr(rec, call[0])(*call[1:])
                 except OSError as exc:
                     failed = True  # reported once; the frames that follow are dropped
                     send.send(("error", type(exc).__name__, str(exc)))
@@ -205,7 +211,35 @@ def serve(recv: Connection, send: Connection) -> int:
             except OSError as exc:
                 send_quietly(send, ("error", type(exc).__name__, str(exc)))
         send_quietly(send, ("closed", None))
-    return 0
+    return 128 + signal.SIGTERM if term.pending else 0
+
+
+class _DeferredTerm:
+    """SIGTERM in the child: at once (`SystemExit(143)`, the stack unwinds and the files are
+    finished) while it waits for a message, after the frame it is writing while it writes one
+    (`pending` then True). Why: raised in the middle of a plan frame, it left the rerun recorder's
+    per-plan columns of unequal length, and finishing the file failed (exit 1, no last chunk).
+    A no-op off the main thread (the tests' in-thread `serve`)."""
+
+    def __init__(self) -> None:
+        self.pending = False
+        self._busy = False
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self._on_term)  # before open_recorders, which leaves it in place
+
+    def _on_term(self, signum: int, frame: object) -> None:
+        if not self._busy:
+            raise SystemExit(128 + signum)
+        self.pending = True
+
+    @contextlib.contextmanager
+    def deferred(self) -> Iterator[None]:
+        """SIGTERM waits for the end of this block."""
+        self._busy = True
+        try:
+            yield
+        finally:
+            self._busy = False
 
 
 if __name__ == "__main__":
