@@ -317,6 +317,11 @@ COLUMNS = ("name", "agents", "power", "relays", "failures", "connected_pct", "in
            "min_lambda2", "relays_in_use", "relay_km", "real_time_factor", "robot_contacts")
 
 
+def _pct(r: Row) -> str:
+    """The table's connected cell: a percentage, or – where no control step was feasible (nothing to judge)."""
+    return "– (no feasible step)" if r.feasible_steps == 0 else f"{r.connected_pct:.2f} %"
+
+
 def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
     """battery.json (every field), battery.csv and battery.md (the table) under `out`."""
     rows = sorted(rows, key=lambda r: r.name)
@@ -328,7 +333,9 @@ def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
         for r in rows:
             w.writerow(asdict(r))
     held = sum(r.connected_pct >= 100.0 for r in rows)
-    lines = [f"{held} of {len(rows)} scenarios connected at 100 % of their feasible control steps (10 Hz).", "",
+    vacuous = sum(r.feasible_steps == 0 and "error" not in r.extra for r in rows)
+    lines = [f"{held} of {len(rows)} scenarios connected at 100 % of their feasible control steps (10 Hz)"
+             + (f"; {vacuous} of them had no feasible step to judge (–)" if vacuous else "") + ".", "",
              "| scenario | task | dBm | relays | failures | connected (feasible steps) | infeasible | longest break | "
              "min λ2 | relays in use | relay km | task delay (max / end) | real time | contacts | breaks after failures |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -338,8 +345,8 @@ def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
                          f"error: {r.extra['error']} | | | | | | | | | |")
             continue
         lines.append(f"| {r.name} | {r.agents} | {r.power:g} | {r.relays} | {r.failures or '–'} | "
-                     f"{r.connected_pct:.2f} % | {r.infeasible_pct:.1f} % | {r.longest_break_s:.1f} s | "
-                     f"{r.min_lambda2:.2g} | {r.relays_in_use:.2f} | {r.relay_km:.2f} | "
+                     f"{_pct(r)} | {r.infeasible_pct:.1f} % | {r.longest_break_s:.1f} s | "
+                     f"{'–' if math.isnan(r.min_lambda2) else f'{r.min_lambda2:.2g}'} | {r.relays_in_use:.2f} | {r.relay_km:.2f} | "
                      f"{r.max_task_lag_s:.1f} / {r.final_task_lag_s:.1f} s | {r.real_time_factor:.1f}x | {r.robot_contacts} | "
                      f"{r.failure_breaks or '–'} |")
     lines += ["", "Breaks after failures: `relay@t:s`, how long the team stayed disconnected after relay `relay` "

@@ -856,16 +856,19 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     safe command set (`controllers.motion.guard_commands`), the relays' slide among them.
     On a broken team that no placement of the working relays connects (`feasible` False, the
     MST count of `can_connect`) the task robots wait at most `infeasible_max_lag_s`: with no
-    budget on waiting they would stand for good for a reconnection that may never come.
+    budget on waiting they would stand for good for a reconnection that may never come. With no
+    relay working at all they do not wait there: no relay can come.
     """
     n = world.n_task
     motion = cfg.motion
-    if not feasible and progress.waiting and motion.infeasible_max_lag_s < motion.max_lag_s:
-        motion = replace(motion, max_lag_s=motion.infeasible_max_lag_s)
+    working = hl.available  # (M,)
+    if not feasible and progress.waiting:
+        limit = motion.infeasible_max_lag_s if working.any() else -1.0  # -1: below any lag, no robot waits
+        if limit < motion.max_lag_s:
+            motion = replace(motion, max_lag_s=limit)
     xy, yaw, v = state
     heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (N + M, 2)
     wheel = np.empty((world.n_robots, 2))
-    working = hl.available  # (M,)
     relays = n + np.flatnonzero(working)
     if hl.staging:  # the certificate holds for relays that arrive together
         u_nom = in_step_velocity(xy[relays], hl.goal_xy[working], cfg.motion.max_speed, cfg.motion.k_goal,
@@ -1172,9 +1175,12 @@ def summary(res: PatrolResult) -> str:
         f"{cfg.plan_margin_db:g} dB margin), "
         + (f"{res.sim_time:.1f} of {cfg.duration:g} s simulated (interrupted by {res.interrupted})"
            if res.interrupted else f"{cfg.duration:g} s simulated"),
-        f"connected at {100 * res.feasible_connected_share:.2f}% of {int(res.counted.sum())} feasible "
-        f"control steps ({1 / cfg.ctrl_dt:g} Hz; min λ2 {_min_feasible(res):.4g}); infeasible (the task team's MST "
-        f"needs more relays than work) at {100 * res.infeasible_share:.1f}% of {len(res.ctrl_times)} steps"
+        (f"connected at {100 * res.feasible_connected_share:.2f}% of {int(res.counted.sum())} feasible "
+         f"control steps ({1 / cfg.ctrl_dt:g} Hz; min λ2 {_min_feasible(res):.4g})" if res.counted.any() else
+         "no feasible control step to judge (the working relays could never connect the team, or every "
+         "break followed a failure that left no spare)")
+        + f"; infeasible (the task team's MST needs more relays than work) at {100 * res.infeasible_share:.1f}% "
+        f"of {len(res.ctrl_times)} steps"
         + (f"; {100 * res.excused_share:.1f}% in breaks after failures that left no spare (not counted)"
            if res.excused.any() else ""),
         f"planning ticks: min λ2 {res.lambda2.min():.4g} at t = {res.times[i]:.1f} s; connected at "

@@ -77,6 +77,24 @@ def test_a_resumed_battery_reruns_edited_and_failed_scenarios(tmp_path: Path, mo
     assert battery.main(args) == 0 and len(ran) == 4  # nothing left to run
 
 
+def test_a_scenario_with_no_feasible_step_reads_as_nothing_to_judge(tmp_path: Path) -> None:
+    """A row whose working relays could never connect the team has no step to judge: its table cell
+    says so instead of a vacuous 100 %, and the heading counts such rows."""
+    def row(name: str, steps: int, pct: float) -> battery.Row:
+        return battery.Row(name=name, agents=6, power=9.0, relays=2, seed=1, failures="", duration=10.0,
+                           connected_pct=pct, feasible_steps=steps, infeasible_pct=100.0 if steps == 0 else 0.0,
+                           break_steps=0, longest_break_s=0.0, min_lambda2=float("nan") if steps == 0 else 0.1,
+                           relays_in_use=2.0, relay_km=0.0, real_time_factor=1.0, robot_contacts=0)
+
+    paths = battery.write_tables([row("none", 0, 100.0), row("some", 101, 100.0)], tmp_path)
+    text = paths["md"].read_text()
+    assert "2 of 2 scenarios connected" in text and "1 of them had no feasible step to judge" in text
+    none = next(line for line in text.splitlines() if line.startswith("| none |"))
+    assert "– (no feasible step)" in none and "nan" not in none
+    some = next(line for line in text.splitlines() if line.startswith("| some |"))
+    assert "100.00 %" in some
+
+
 @pytest.mark.parametrize("text, message", [
     ("[[scenario]]\nagents = 3\n", "needs a name"),
     ("[[scenario]]\nname = 'a'\nrelays = 2\nfailures = ['5@3']\n", "failure '5@3'"),

@@ -620,6 +620,18 @@ def test_task_robots_wait_only_so_long_for_a_team_no_placement_connects(tmp_path
     assert 2.0 <= res.max_task_lag <= 0.6 * cfg.duration, res.max_task_lag
 
 
+def test_task_robots_do_not_wait_for_relays_where_none_works(tmp_path: Path) -> None:
+    """Five task robots on the Fig. 8 ring at 15 dBm cannot reach each other, and with no relay
+    (none at all, or the only one failed at 1 s) nothing can come to connect them: they drive their
+    routes on schedule instead of waiting `infeasible_max_lag_s`."""
+    for n_relay, failures in ((0, ()), (1, ((0, 1.0),))):
+        cfg = patrol.PatrolConfig(n_relay=n_relay, power_dbm=15.0, duration=8.0, failures=failures, progress=False,
+                                  out_dir=tmp_path, name=f"none-{n_relay}", motion=MotionConfig(infeasible_max_lag_s=30.0))
+        res = patrol.run_patrol(cfg)
+        assert res.infeasible_share > 0.8
+        assert res.max_task_lag < 1.5, (n_relay, res.max_task_lag)  # at most the second before the failure
+
+
 def test_parked_relays_keep_out_of_the_task_robots_way(tmp_path: Path) -> None:
     """Three task robots on seeded loops (seed 13) drive the avenues through the district's centre:
     relays wait and serve off the lanes and keep clear of passing task robots."""
