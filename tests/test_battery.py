@@ -77,6 +77,21 @@ def test_a_resumed_battery_reruns_edited_and_failed_scenarios(tmp_path: Path, mo
     assert battery.main(args) == 0 and len(ran) == 4  # nothing left to run
 
 
+def test_the_edge_case_set_runs_every_row(tmp_path: Path) -> None:
+    """`sim/scenarios/edge.toml` (two robots, no relay, every relay failing, failures at t = 0, ...):
+    every row finishes without an error and holds its feasible steps, and task robots with no
+    working relay left do not stand waiting for one (at most the 5 s before the last failure)."""
+    out = tmp_path / "edge"
+    spec = Path(battery.__file__).parent / "scenarios" / "edge.toml"
+    assert battery.main(["--scenarios", str(spec), "--out", str(out), "--duration", "20", "--no-progress",
+                         "--workers", "2", "--precision", "fp32"]) == 0
+    rows = {r["name"]: r for r in json.loads((out / "battery.json").read_text())}
+    assert len(rows) == len(battery.load_scenarios(spec)) and not any(r["extra"].get("error") for r in rows.values())
+    assert rows["fig8-24dBm-0relay"]["final_task_lag_s"] < 1.0
+    assert rows["all-relays-fail"]["final_task_lag_s"] < 10.5  # waited while relays 0 and 1 still worked
+    assert "– (no feasible step)" in (out / "battery.md").read_text()
+
+
 def test_a_scenario_with_no_feasible_step_reads_as_nothing_to_judge(tmp_path: Path) -> None:
     """A row whose working relays could never connect the team has no step to judge: its table cell
     says so instead of a vacuous 100 %, and the heading counts such rows."""
