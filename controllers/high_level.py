@@ -627,21 +627,8 @@ class HighLevelController:
         hop for the relays beside it (docs/DESIGN.md, "Closing the gap after a failure").
         """
         w = np.flatnonzero(self.available)
-        if not len(w):
-            return res
-        if team_lambda2 is None:
-            team_lambda2 = algebraic_connectivity(np.vstack([task_xy, relay_xy[w]]), self._channel)
-        if team_lambda2 > CONNECTED_TOL:
-            return res
-        fixed = reconnect(task_xy, relay_xy[w], self._channel, toward_xy=self.goal_xy[w])
+        fixed = self._repaired_goals(task_xy, relay_xy, team_lambda2)
         if fixed is None:
-            return res
-        cleared = self._clear(fixed)  # off the lanes where that still connects: the task robots drive on
-        if algebraic_connectivity(np.vstack([task_xy, cleared]), self._channel) > 2 * CONNECTED_TOL:
-            fixed = cleared
-        move = np.hypot(*(fixed - relay_xy[w]).T)  # (W,)
-        drive = np.hypot(*(self.goal_xy[w] - relay_xy[w]).T)  # (W,)
-        if move.max() >= drive.max():
             return res
         self.goal_xy[w] = fixed
         first = [] if self.repaired_ticks else ["team broken: the relays close the gap by the shortest moves "
@@ -649,6 +636,43 @@ class HighLevelController:
         self.repaired_ticks += 1
         return replace(res, target_xy=fixed, target_relay=w, spare_xy=np.zeros((0, 2)),
                        spare_relay=np.zeros(0, dtype=int), events=res.events + first)
+
+    def repair_now(self, task_xy: np.ndarray, relay_xy: np.ndarray, team_lambda2: float | None = None) -> bool:
+        """Between planning ticks, right after a relay failure: where the team as it stands (task
+        `(N, 2)`, relays `(M, 2)`) is broken, send the working relays to the gap-closing configuration
+        at once (as the next tick's `_repair` would); whether their waypoints changed.
+
+        Why not wait for the tick: a break after a failure lasts about as long as the relays take to
+        close the gap, and the tick may be up to `plan_dt` away."""
+        if not self.cfg.repair:
+            return False
+        task_xy, relay_xy = check_positions(task_xy, "task_xy"), check_positions(relay_xy, "relay_xy")
+        fixed = self._repaired_goals(task_xy, relay_xy, team_lambda2)
+        if fixed is not None:
+            self.goal_xy[np.flatnonzero(self.available)] = fixed
+        return fixed is not None
+
+    def _repaired_goals(self, task_xy: np.ndarray, relay_xy: np.ndarray, team_lambda2: float | None
+                        ) -> np.ndarray | None:
+        """Waypoints `(W, 2)` for the working relays that reconnect the broken team near where they
+        stand, where the longest move there is shorter than the longest drive to their waypoints now;
+        None where the team is connected or no such configuration is found."""
+        w = np.flatnonzero(self.available)
+        if not len(w):
+            return None
+        if team_lambda2 is None:
+            team_lambda2 = algebraic_connectivity(np.vstack([task_xy, relay_xy[w]]), self._channel)
+        if team_lambda2 > CONNECTED_TOL:
+            return None
+        fixed = reconnect(task_xy, relay_xy[w], self._channel, toward_xy=self.goal_xy[w])
+        if fixed is None:
+            return None
+        cleared = self._clear(fixed)  # off the lanes where that still connects: the task robots drive on
+        if algebraic_connectivity(np.vstack([task_xy, cleared]), self._channel) > 2 * CONNECTED_TOL:
+            fixed = cleared
+        move = np.hypot(*(fixed - relay_xy[w]).T)  # (W,)
+        drive = np.hypot(*(self.goal_xy[w] - relay_xy[w]).T)  # (W,)
+        return None if move.max() >= drive.max() else fixed
 
     def _certify(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray, planned_for: np.ndarray
                  ) -> TickResult:

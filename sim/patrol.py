@@ -455,6 +455,14 @@ class _PatrolLoop:
         rec.log_event(t, text)
         self.timing.recording += time.perf_counter() - tr
 
+    def repair_now(self) -> None:
+        """Right after a relay failure between planning ticks: close the gap it left at once, where it
+        broke the team (`HighLevelController.repair_now`), from this step's measured state."""
+        n = self.cfg.n_task
+        tc = time.perf_counter()
+        self.hl.repair_now(self.state[0][:n], self.state[0][n:], self.ctrl_lam[-1])
+        self.timing.control += time.perf_counter() - tc
+
     def plan_tick(self, t: float, rec: Recorders | BackgroundRecorders) -> None:
         """Measure the team (λ2 and links over task + active relays), replan, log a PlanFrame."""
         n = self.cfg.n_task
@@ -799,9 +807,12 @@ def _run(cfg: PatrolConfig, world: World, hl: HighLevelController, progress: Rou
             for k in range(n_ctrl + 1):
                 signals.check()
                 t = k * cfg.ctrl_dt
+                failed_now = bool(failures) and failures[0][0] <= k
                 while failures and failures[0][0] <= k:
                     loop.fail(t, failures.pop(0)[1], rec)
                 loop.measure(t)
+                if failed_now and k % per_plan:  # a planning tick repairs anyway
+                    loop.repair_now()
                 if k % per_plan == 0:
                     loop.plan_tick(t, rec)
                     progress.update(cfg.plan_dt if k > 0 else 0.0)

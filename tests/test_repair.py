@@ -121,6 +121,31 @@ def test_the_controller_closes_a_broken_team_by_short_moves_only(repair: bool) -
     assert hl.repaired_ticks == int(repair)
 
 
+@pytest.mark.parametrize("repair", [True, False])
+def test_a_failure_between_ticks_is_repaired_at_once(repair: bool) -> None:
+    """The chain of the test above, its middle relay failing between planning ticks: `repair_now`
+    sends the relays beside the gap to close it right away (the same short moves the next tick
+    would choose), and does nothing while the team is connected or with the repair off."""
+    ch = ChannelModel(15.0)
+    task, relay, _ = _chain_without_middle(ch)
+    full = np.vstack([relay[:2], [[task[1, 0] / 2, 0.0]], relay[2:]])  # (4, 2) the chain before the failure
+    plan = np.stack([task[1, 0] * np.arange(1, 4) / 4, np.zeros(3)], axis=1)
+    hl = HighLevelController(_Fixed(plan), 4, HighLevelConfig(power_dbm=15.0, plan_margin_db=0.0, robust=False,
+                                                             keep_ratio=0.0, repair=repair))
+    hl.start(task)
+    hl.tick(0.5, task, full)
+    before = hl.goal_xy.copy()
+    assert not hl.repair_now(task, full)  # connected: nothing to repair
+    hl.fail(2)
+    assert hl.repair_now(task, full) is repair
+    working = np.flatnonzero(hl.available)
+    if repair:
+        assert algebraic_connectivity(np.vstack([task, hl.goal_xy[working]]), ch) > 2 * CONNECTED_TOL
+        assert np.hypot(*(hl.goal_xy[working] - full[working]).T).max() < 0.2 * ch.cutoff_distance
+    else:
+        np.testing.assert_array_equal(hl.goal_xy, before)
+
+
 def test_a_failure_break_ends_sooner_with_the_repair(tmp_path) -> None:  # noqa: ANN001
     """The Fig. 8 patrol, 4 task robots at 15 dBm with 11 relays, relay 4 failing at 26 s, without
     1-robust targets (with them the failure tests the placement, not the repair): its break with a
