@@ -200,7 +200,8 @@ def test_the_failure_scenarios_are_routes_of_their_own_and_each_has_a_failure() 
     assert all(1 <= len(s.failures) <= 2 for s in tune)
 
 
-@pytest.mark.parametrize("name", ["mixed.toml", "mixed2.toml", "mixed3.toml", "mixed4.toml", "mixed5.toml", "fig8.toml"])
+@pytest.mark.parametrize("name", ["mixed.toml", "mixed2.toml", "mixed3.toml", "mixed4.toml", "mixed5.toml",
+                                  "mixed6.toml", "fig8.toml"])
 def test_the_fresh_sets_are_routes_of_their_own_and_remade_from_their_headers(tmp_path: Path, name: str) -> None:
     """The sets made by `benchmarks/make_scenarios.py` are on route seeds (or, Fig. 8, names) no
     other set uses, and the script with the arguments a file's header names makes it again."""
@@ -212,7 +213,7 @@ def test_the_fresh_sets_are_routes_of_their_own_and_remade_from_their_headers(tm
     fresh = battery.load_scenarios(path)
     others = []
     for other in ("battery.toml", "tuning.toml", "holdout.toml", "failures.toml", "failures-tuning.toml",
-                  "mixed.toml", "mixed2.toml", "mixed3.toml", "mixed4.toml", "mixed5.toml", "fig8.toml"):
+                  "mixed.toml", "mixed2.toml", "mixed3.toml", "mixed4.toml", "mixed5.toml", "mixed6.toml", "fig8.toml"):
         if other != name:
             others += battery.load_scenarios(battery.DEFAULT_SCENARIOS.with_name(other))
     assert len(fresh) >= 20 and {s.seed for s in fresh if s.seed is not None}.isdisjoint({s.seed for s in others})
