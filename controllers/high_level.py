@@ -626,11 +626,10 @@ class HighLevelController:
         post the others 100 m and more away, while closing the gap it left takes a fraction of a
         hop for the relays beside it (docs/DESIGN.md, "Closing the gap after a failure").
         """
-        w = np.flatnonzero(self.available)
-        fixed = self._repaired_goals(task_xy, relay_xy, team_lambda2)
-        if fixed is None:
+        if not self.repair_now(task_xy, relay_xy, team_lambda2):
             return res
-        self.goal_xy[w] = fixed
+        w = np.flatnonzero(self.available)
+        fixed = self.goal_xy[w].copy()
         first = [] if self.repaired_ticks else ["team broken: the relays close the gap by the shortest moves "
                                                 "(counted in repaired_ticks)"]
         self.repaired_ticks += 1

@@ -322,6 +322,11 @@ def _pct(r: Row) -> str:
     return "– (no feasible step)" if r.feasible_steps == 0 else f"{r.connected_pct:.2f} %"
 
 
+def _min_lambda2(r: Row) -> str:
+    """The table's min λ2 cell: – where no control step was counted."""
+    return "–" if math.isnan(r.min_lambda2) else f"{r.min_lambda2:.2g}"
+
+
 def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
     """battery.json (every field), battery.csv and battery.md (the table) under `out`."""
     rows = sorted(rows, key=lambda r: r.name)
@@ -345,8 +350,8 @@ def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
                          f"error: {r.extra['error']} | | | | | | | | | |")
             continue
         lines.append(f"| {r.name} | {r.agents} | {r.power:g} | {r.relays} | {r.failures or '–'} | "
-                     f"{_pct(r)} | {r.infeasible_pct:.1f} % | {r.longest_break_s:.1f} s | "
-                     f"{'–' if math.isnan(r.min_lambda2) else f'{r.min_lambda2:.2g}'} | {r.relays_in_use:.2f} | {r.relay_km:.2f} | "
+                     f"{_pct(r)} | {r.infeasible_pct:.1f} % | {r.longest_break_s:.1f} s | {_min_lambda2(r)} | "
+                     f"{r.relays_in_use:.2f} | {r.relay_km:.2f} | "
                      f"{r.max_task_lag_s:.1f} / {r.final_task_lag_s:.1f} s | {r.real_time_factor:.1f}x | {r.robot_contacts} | "
                      f"{r.failure_breaks or '–'} |")
     lines += ["", "Breaks after failures: `relay@t:s`, how long the team stayed disconnected after relay `relay` "
