@@ -33,6 +33,7 @@ import numpy as np
 
 from controllers.assignment import AssignRule, assign_relays, check_assign_rule
 from controllers.expert import ExpertConfig, mst_seed, optimize
+from controllers.planner import allocate_relays
 from controllers.repair import reconnect
 from controllers.robust import ROBUST_FLOOR, TWIN_M, removal_lambda2, robust_targets, worst_loss_lambda2
 from controllers.transition import staging_goals, transition_certificate
@@ -447,6 +448,10 @@ class HighLevelController:
         A plan that leaves the team it was made for (`task_xy` `(N, 2)`) disconnected is replaced
         by the MST seed (`controllers.expert.mst_seed`, connected by construction) where that fits
         the working relays and connects: the motion layer can only hold a team its plan connects.
+        Where the MST needs more relays than work, by the working relays spread over the MST's edges
+        (`controllers.planner.allocate_relays`, the longest hops shortened first): no placement the
+        MST count knows connects the team then, and the even split is what connects it first as
+        the task robots draw together (a capped plan's brightest peaks can stand anywhere).
         """
         targets = self._clear(check_positions(plan.relay_xy, "planner relay_xy")[:n_avail])
         if len(task_xy) + len(targets) < 2 or algebraic_connectivity(np.vstack([task_xy, targets]),
@@ -454,7 +459,9 @@ class HighLevelController:
             return targets
         seed = self._seed(task_xy, n_avail)
         if seed is None:
-            return targets
+            if len(mst_seed(task_xy, self._channel)) <= n_avail:
+                return targets
+            return self._clear(allocate_relays(task_xy, self._channel, n_avail))
         self.seed_fallbacks += 1
         if self.seed_fallbacks == 1:
             self._events.append("plan left the team disconnected: the MST seed's relays instead "
@@ -654,8 +661,9 @@ class HighLevelController:
     def _repaired_goals(self, task_xy: np.ndarray, relay_xy: np.ndarray, team_lambda2: float | None
                         ) -> np.ndarray | None:
         """Waypoints `(W, 2)` for the working relays that reconnect the broken team near where they
-        stand, where the longest move there is shorter than the longest drive to their waypoints now;
-        None where the team is connected or no such configuration is found."""
+        stand, where the longest move there is shorter than the longest drive to their waypoints now
+        or where those waypoints would not connect the team as it stands (its task robots wait
+        there); None where the team is connected or no such configuration is found."""
         w = np.flatnonzero(self.available)
         if not len(w):
             return None
@@ -671,7 +679,11 @@ class HighLevelController:
             fixed = cleared
         move = np.hypot(*(fixed - relay_xy[w]).T)  # (W,)
         drive = np.hypot(*(self.goal_xy[w] - relay_xy[w]).T)  # (W,)
-        return None if move.max() >= drive.max() else fixed
+        if move.max() < drive.max():
+            return fixed
+        # the waypoints win only where they would connect the team as it stands: it waits there
+        waypoints_connect = algebraic_connectivity(np.vstack([task_xy, self.goal_xy[w]]), self._channel) > CONNECTED_TOL
+        return None if waypoints_connect else fixed
 
     def _certify(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray, planned_for: np.ndarray
                  ) -> TickResult:

@@ -867,20 +867,23 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     safe command set (`controllers.motion.guard_commands`), the relays' slide among them.
     On a broken team that no placement of the working relays connects (`feasible` False, the
     MST count of `can_connect`) the task robots wait at most `infeasible_max_lag_s`: with no
-    budget on waiting they would stand for good for a reconnection that may never come. With no
-    relay working at all they do not wait there: no relay can come.
+    budget on waiting they would stand for good for a reconnection that may never come. Where the
+    working relays' waypoints would not connect the task robots where they stand either (no relay
+    works, or the plan has fewer relays than it needs) they do not wait there: what is coming
+    cannot connect them, and standing task robots would leave the plan where it is.
     """
     n = world.n_task
     motion = cfg.motion
     working = hl.available  # (M,)
+    xy, yaw, v = state
+    relays = n + np.flatnonzero(working)
     if not feasible and progress.waiting:
-        limit = motion.infeasible_max_lag_s if working.any() else -1.0  # -1: below any lag, no robot waits
+        coming = _waypoints_connect(xy[:n], hl.goal_xy[working], channel)
+        limit = motion.infeasible_max_lag_s if coming else -1.0  # -1: below any lag, no robot waits
         if limit < motion.max_lag_s:
             motion = replace(motion, max_lag_s=limit)
-    xy, yaw, v = state
     heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (N + M, 2)
     wheel = np.empty((world.n_robots, 2))
-    relays = n + np.flatnonzero(working)
     if hl.staging:  # the certificate holds for relays that arrive together
         u_nom = in_step_velocity(xy[relays], hl.goal_xy[working], cfg.motion.max_speed, cfg.motion.k_goal,
                                  cfg.motion.arrive_tol)
@@ -939,6 +942,12 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     if len(failed):
         wheel[failed] = brake(v[failed], cfg.drive, cfg.ctrl_dt).wheel
     return wheel, scale
+
+
+def _waypoints_connect(task_xy: np.ndarray, goal_xy: np.ndarray, channel: ChannelModel) -> bool:
+    """Whether the task robots `(N, 2)` where they stand and the working relays at their waypoints
+    `(M, 2)` form a connected team (λ2 > `CONNECTED_TOL`)."""
+    return algebraic_connectivity(np.vstack([task_xy, goal_xy]), channel) > CONNECTED_TOL
 
 
 class _Bar(Protocol):

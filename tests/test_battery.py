@@ -79,8 +79,9 @@ def test_a_resumed_battery_reruns_edited_and_failed_scenarios(tmp_path: Path, mo
 
 def test_the_edge_case_set_runs_every_row(tmp_path: Path) -> None:
     """`sim/scenarios/edge.toml` (two robots, no relay, every relay failing, failures at t = 0, ...):
-    every row finishes without an error and holds its feasible steps, and task robots with no
-    working relay left do not stand waiting for one (at most the 5 s before the last failure)."""
+    every row finishes without an error and holds its feasible steps, and task robots do not stand
+    waiting for relays that cannot connect them: none left (at most the 5 s before the last
+    failure), or twelve at 0 dBm where the team needs ~27."""
     out = tmp_path / "edge"
     spec = Path(battery.__file__).parent / "scenarios" / "edge.toml"
     assert battery.main(["--scenarios", str(spec), "--out", str(out), "--duration", "20", "--no-progress",
@@ -89,6 +90,7 @@ def test_the_edge_case_set_runs_every_row(tmp_path: Path) -> None:
     assert len(rows) == len(battery.load_scenarios(spec)) and not any(r["extra"].get("error") for r in rows.values())
     assert rows["fig8-24dBm-0relay"]["final_task_lag_s"] < 1.0
     assert rows["all-relays-fail"]["final_task_lag_s"] < 10.5  # waited while relays 0 and 1 still worked
+    assert rows["quiet-0dBm-12relay"]["max_task_lag_s"] < 1.0
     assert "– (no feasible step)" in (out / "battery.md").read_text()
 
 

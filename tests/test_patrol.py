@@ -608,16 +608,50 @@ def test_too_few_relays_are_reported_as_infeasible_not_failed(tmp_path: Path,
     assert not patrol.can_connect(np.array([[0.0, 0.0], [450.0, 0.0]]), 1, ChannelModel(21.0))
 
 
-def test_task_robots_wait_only_so_long_for_a_team_no_placement_connects(tmp_path: Path) -> None:
+def test_task_robots_wait_only_so_long_for_a_team_no_placement_connects(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     """With no limit on waiting (the default), a broken team the working relays cannot connect by any
-    placement must not stall the patrol for good: there the task robots wait `infeasible_max_lag_s`."""
+    placement the MST count knows must not stall the patrol for good: where the relays' waypoints
+    would connect it all the same (a Steiner placement can need fewer relays; forced here) the task
+    robots wait `infeasible_max_lag_s` at most."""
     assert math.isinf(MotionConfig().max_lag_s)
+    monkeypatch.setattr(patrol, "_waypoints_connect", lambda *_: True)
     cfg = patrol.PatrolConfig(n_relay=1, duration=8.0, progress=False, out_dir=tmp_path,
                               motion=MotionConfig(infeasible_max_lag_s=2.0))
     res = patrol.run_patrol(cfg)
     assert res.infeasible_share == 1.0
     # waiting for good would be 8 s; past the budget they drive on, and wait again by what driving forgave
     assert 2.0 <= res.max_task_lag <= 0.6 * cfg.duration, res.max_task_lag
+
+
+def test_task_robots_do_not_wait_for_waypoints_that_cannot_connect_them(tmp_path: Path) -> None:
+    """The Fig. 8 ring's five task robots at 21 dBm with one relay (the MST needs more), and four task
+    robots at 0 dBm with twelve relays (d_c 29 m, the MST needs ~27): the relays' waypoints cannot
+    connect the team where it stands, so nothing a wait brings connects it and the task robots drive
+    on schedule, while the relays still go where the team will need them."""
+    for kw in ({"n_relay": 1}, {"n_task": 4, "n_relay": 12, "power_dbm": 0.0, "seed": 9202}):
+        cfg = patrol.PatrolConfig(duration=8.0, progress=False, out_dir=tmp_path, name=f"short-{kw['n_relay']}",
+                                  motion=MotionConfig(infeasible_max_lag_s=30.0), **kw)
+        res = patrol.run_patrol(cfg)
+        assert res.infeasible_share == 1.0
+        assert res.max_task_lag < 0.5, (kw, res.max_task_lag)
+        assert np.hypot(*np.diff(res.relay_xy, axis=0).T).sum() > 10.0  # m driven, summed over the relays
+
+
+def test_too_few_relays_spread_over_the_msts_edges() -> None:
+    """Two task robots 4 d_c apart need three relays; with two working, whatever the planner's
+    capped answer, the relays' targets split the gap into three equal hops: no placement connects
+    the pair now, and that one connects it first as the robots draw together."""
+    ch = ChannelModel(21.0)
+    d = 4 * ch.cutoff_distance
+    tasks = np.array([[0.0, 0.0], [d, 0.0]])
+    peaks = np.array([[0.2 * d, 30.0], [0.25 * d, -30.0], [0.9 * d, 0.0]])  # the capped plan keeps the first two
+    hl = HighLevelController(_Scripted([peaks]), 2, HighLevelConfig(power_dbm=21.0, plan_margin_db=0.0, robust=False,
+                                                                   keep_ratio=0.0))
+    first, start = hl.start(tasks)
+    assert first.relays_needed == 3
+    np.testing.assert_allclose(np.sort(first.target_xy[:, 0]), [d / 3, 2 * d / 3], atol=1e-6)
+    np.testing.assert_allclose(first.target_xy[:, 1], 0.0, atol=1e-6)
 
 
 def test_task_robots_do_not_wait_for_relays_where_none_works(tmp_path: Path) -> None:

@@ -146,6 +146,26 @@ def test_a_failure_between_ticks_is_repaired_at_once(repair: bool) -> None:
         np.testing.assert_array_equal(hl.goal_xy, before)
 
 
+def test_relays_standing_at_waypoints_that_leave_a_gap_close_it() -> None:
+    """The chain of four at its posts loses its middle relay: the relays left stand at their
+    waypoints already (no drive at all), but those waypoints leave the standing team broken, so
+    the repair's short moves win over staying put (before, a repair had to beat the drive to the
+    waypoints, and none beats a drive of zero)."""
+    ch = ChannelModel(15.0)
+    task, _, _ = _chain_without_middle(ch)
+    full = np.stack([task[1, 0] * np.arange(1, 5) / 5, np.zeros(4)], axis=1)  # (4, 2) even chain
+    hl = HighLevelController(_Fixed(full), 4, HighLevelConfig(power_dbm=15.0, plan_margin_db=0.0, robust=False,
+                                                             keep_ratio=0.0))
+    _, start = hl.start(task)
+    np.testing.assert_allclose(start, full)
+    hl.fail(1)
+    working = np.flatnonzero(hl.available)
+    assert algebraic_connectivity(np.vstack([task, start[working]]), ch) <= CONNECTED_TOL
+    assert hl.repair_now(task, start)
+    assert algebraic_connectivity(np.vstack([task, hl.goal_xy[working]]), ch) > 2 * CONNECTED_TOL
+    assert np.hypot(*(hl.goal_xy[working] - start[working]).T).max() < 0.3 * ch.cutoff_distance
+
+
 def test_a_failure_break_ends_sooner_with_the_repair(tmp_path) -> None:  # noqa: ANN001
     """The Fig. 8 patrol, 4 task robots at 15 dBm with 11 relays, relay 4 failing at 26 s, without
     1-robust targets (with them the failure tests the placement, not the repair): its break with a
