@@ -7,6 +7,8 @@ the planner, a 10 s patrol and the line test from an empty folder.
 
 from __future__ import annotations
 
+import re
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -25,6 +27,19 @@ def test_wheel_carries_the_assets(tmp_path: Path) -> None:
                  "assets/models/convae_fast.md", "assets/models/convae.onnx", "assets/models/convae_fast.onnx", "assets/city/city.xml",
                  "assets/robots/diffbot/diffbot.xml", "sim/scenarios/battery.toml"):
         assert need in names, need
+
+
+def test_every_result_the_docs_cite_is_in_the_repository() -> None:
+    """Each `docs/results/...` path that README.md and docs/*.md cite is tracked by git, so a fresh
+    clone has the tables (a `battery/` ignore rule once kept every results folder of that name out)."""
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+    text = "\n".join(p.read_text() for p in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))])
+    cited = sorted({m.rstrip(".,)`") for m in re.findall(r"docs/results/[A-Za-z0-9_./-]+", text)})
+    tracked = subprocess.run(["git", "ls-files", "docs/results"], cwd=REPO, check=True, capture_output=True,
+                             text=True).stdout.splitlines()
+    missing = [c for c in cited if not any(t == c or t.startswith(c.rstrip("/") + "/") for t in tracked)]
+    assert cited and not missing, missing
 
 
 @pytest.mark.slow
