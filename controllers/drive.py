@@ -149,6 +149,21 @@ def brake(v_meas: np.ndarray, cfg: DriveConfig, dt: float) -> DriveCommand:
     return DriveCommand(v=v, omega=omega, wheel=unicycle_to_wheels(v, omega, cfg))
 
 
+def cap_speed(cmd: DriveCommand, v_meas: np.ndarray, limit: np.ndarray, cfg: DriveConfig, dt: float
+              ) -> DriveCommand:
+    """`cmd` with every forward speed at most `limit` `(R,)` m/s (inf: no limit), braking no
+    harder than the acceleration limit allows from the measured speeds `v_meas` `(R,)`.
+
+    Why: `track` closes a robot's gap to its carrot at any reference speed, so a cap on the
+    reference alone (a task robot giving way at a crossing, cap 0) let it creep on into the robot
+    it stopped for.
+    """
+    speed = np.minimum(cmd.v, np.maximum(limit, brake(v_meas, cfg, dt).v))  # (R,)
+    if np.array_equal(speed, cmd.v):
+        return cmd
+    return DriveCommand(v=speed, omega=cmd.omega, wheel=unicycle_to_wheels(speed, cmd.omega, cfg))
+
+
 def track_velocity(yaw: np.ndarray, v_meas: np.ndarray, vel_xy: np.ndarray, cfg: DriveConfig, dt: float,
                    max_reverse: float = 2.0) -> DriveCommand:
     """One control tick that makes each robot move with a planar velocity `vel_xy` `(R, 2)` m/s.

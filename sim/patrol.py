@@ -42,7 +42,7 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from controllers.avoidance import AvoidConfig, avoid, heading_into
-from controllers.drive import DriveCommand, DriveConfig, brake, track, track_velocity, unicycle_to_wheels
+from controllers.drive import DriveCommand, DriveConfig, brake, cap_speed, track, track_velocity, unicycle_to_wheels
 from controllers.expert import DisconnectedPlanWarning
 from controllers.high_level import HighLevelConfig, HighLevelController, Planner, TickResult
 from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands,
@@ -907,6 +907,9 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     scale = f.task_scale
     go = track(xy[:n], yaw[:n], v[:n], carrots, cfg.drive, cfg.ctrl_dt,
                speed_ref=scale * progress.routes.speed, standoff=np.full(n, cfg.lookahead))
+    # a traffic rule's cap binds the speed too (0 at its stop line), not only the timetable's rate
+    traffic = cap * pass_cap  # (N,)
+    go = cap_speed(go, v[:n], np.where(traffic < 1.0, traffic * cfg.drive.max_speed, np.inf), cfg.drive, cfg.ctrl_dt)
     def apart(cmd: DriveCommand) -> DriveCommand:  # a relay driving at a robot within its stopping gap brakes
         if not (cfg.motion.enabled and cfg.motion.avoid.enabled):
             return cmd

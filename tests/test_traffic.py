@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controllers.drive import DriveConfig, track
-from controllers.drive import brake
+from controllers.drive import DriveConfig, brake, cap_speed, track
 from controllers.traffic import crossing_scale, headway_scale, passing_offset
 from sim.world.scene import SceneConfig, build_world
 
@@ -121,6 +120,57 @@ def test_task_robots_due_at_one_crossing_pass_one_after_the_other(give_way: bool
         assert end[0, 1] > cross[1] + 5.0 and end[1, 0] < cross[0] - 5.0  # both went through
     else:
         assert contacts > 0  # without the rule they meet in the crossing
+
+
+def _behind_its_carrot_at_a_crossing(capped: bool) -> tuple[int, float]:
+    """Robot 0 stands 6 m short of a crossing, behind its timetable (its carrot 14 m ahead, where
+    the drive law closes the gap to 5 m at any reference speed); robot 1 starts 4 m short of it on
+    the crossing lane, so it arrives first and robot 0 gives way (`crossing_scale`). The patrol's carrot law for 8 s,
+    with or without the traffic cap on the commanded speed (`cap_speed`); (contact samples, robot
+    0's least distance short of the crossing while robot 1 had not passed it)."""
+    world = build_world(2, 0, SceneConfig())
+    cross = np.array([-94.5, -94.5])
+    path = np.array([NORTH, WEST])
+    start = cross - np.array([[6.0], [4.0]]) * path
+    world.set_poses(start, np.arctan2(path[:, 1], path[:, 0]))
+    drive, dt, speed, look = DriveConfig(), 0.1, 4.0, 5.0
+    due = np.array([14.0 - look, 0.0])  # m along each lane to the reference point
+    contacts, closest = 0, np.inf
+    for _ in range(80):
+        xy, yaw, v = world.state()
+        scale = crossing_scale(xy, np.stack([np.cos(yaw), np.sin(yaw)], axis=1), v)
+        due += scale * speed * dt
+        carrot = start + (due + look)[:, None] * path
+        cmd = track(xy, yaw, v, carrot, drive, dt, speed_ref=scale * speed, standoff=np.full(2, look))
+        if capped:
+            cmd = cap_speed(cmd, v, np.where(scale < 1.0, scale * drive.max_speed, np.inf), drive, dt)
+        world.set_wheel_speeds(cmd.wheel)
+        world.step(int(round(dt / world.model.opt.timestep)))
+        contacts += world.collisions()[0] > 0
+        xy = world.xy()
+        if (xy[1] - cross) @ path[1] < 1.0:  # robot 1 still short of the crossing or in it
+            closest = min(closest, float((cross - xy[0]) @ path[0]))
+    return contacts, closest
+
+
+@pytest.mark.parametrize("capped", [True, False])
+def test_a_robot_behind_its_carrot_stops_short_of_a_crossing_it_gives_way_at(capped: bool) -> None:
+    contacts, closest = _behind_its_carrot_at_a_crossing(capped)
+    if capped:
+        assert contacts == 0 and closest > 2.5  # held where the rule stops it (3 m short)
+    else:
+        assert closest < 1.5  # crept on to its carrot's standoff, into the other's path
+
+
+def test_a_speed_cap_brakes_no_harder_than_the_drive_allows() -> None:
+    drive, dt = DriveConfig(), 0.1
+    v_meas = np.array([4.0, 4.0, 1.0, 0.1])
+    cmd = track(np.zeros((4, 2)), np.zeros(4), v_meas, np.array([[30.0, 0.0]] * 4), drive, dt)
+    out = cap_speed(cmd, v_meas, np.array([np.inf, 0.0, 0.5, 0.0]), drive, dt)
+    step = drive.max_accel * dt
+    np.testing.assert_allclose(out.v, [cmd.v[0], 4.0 - step, 1.0 - step, 0.0])
+    np.testing.assert_array_equal(out.omega, cmd.omega)
+    assert cap_speed(cmd, v_meas, np.full(4, np.inf), drive, dt) is cmd
 
 
 def test_a_stopped_robot_in_the_lane_is_passed_on_the_side_away_from_it_and_any_order() -> None:
