@@ -1133,9 +1133,12 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
         raise InputError(f"--reinforce-after must be between 0 and 3600 s, got {a.reinforce_after:g}")
     if not math.isfinite(a.plan_margin) or not 0.0 <= a.plan_margin <= 10.0:
         raise InputError(f"--plan-margin must be between 0 and 10 dB, got {a.plan_margin:g}")
-    for rid, _ in a.fail_relay:
+    for rid, when in a.fail_relay:
         if rid >= a.relays:
             raise InputError(f"--fail-relay {rid}: there are only {a.relays} relays (ids 0..{a.relays - 1})")
+        if when >= a.duration:  # a typo more often than an intent, but not wrong: say so and go on
+            print(f"sim.patrol: note: --fail-relay {rid}@{when:g} falls after the run's end ({a.duration:g} s); "
+                  f"that relay does not fail", file=sys.stderr)
     if a.weights is not None and not a.weights.is_file():
         raise InputError(f"--weights {a.weights}: model file not found")
     if a.weights is not None and a.planner != "convae":

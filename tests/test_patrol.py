@@ -759,6 +759,15 @@ def test_bad_input_exits_2_with_one_line(args: list[str], tmp_path: Path,
     assert len(err) == 1 and "Traceback" not in err[0]
 
 
+def test_a_failure_after_the_end_is_noted_and_the_run_goes_on(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    assert patrol.main(["--duration", "1", "--fail-relay", "1@30", "--planner", "expert", "--out", str(tmp_path),
+                        "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert "--fail-relay 1@30 falls after the run's end (1 s)" in captured.err
+    assert "relay 1 failed" not in captured.out
+
+
 def test_unwritable_out_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     blocker = tmp_path / "a_file"
     blocker.write_text("")
