@@ -681,9 +681,12 @@ class HighLevelController:
         drive = np.hypot(*(self.goal_xy[w] - relay_xy[w]).T)  # (W,)
         if move.max() < drive.max():
             return fixed
-        # the waypoints win only where they would connect the team as it stands: it waits there
-        waypoints_connect = algebraic_connectivity(np.vstack([task_xy, self.goal_xy[w]]), self._channel) > CONNECTED_TOL
-        return None if waypoints_connect else fixed
+        return None if self.waypoints_connect(task_xy) else fixed  # the team waits where it stands
+
+    def waypoints_connect(self, task_xy: np.ndarray) -> bool:
+        """Whether the task robots `(N, 2)` where they stand and the working relays at their waypoints
+        form a connected team (λ2 > `CONNECTED_TOL`): what a team that waits there can hope for."""
+        return algebraic_connectivity(np.vstack([task_xy, self.goal_xy[self.available]]), self._channel) > CONNECTED_TOL
 
     def _certify(self, res: TickResult, task_xy: np.ndarray, relay_xy: np.ndarray, planned_for: np.ndarray
                  ) -> TickResult:

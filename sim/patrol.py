@@ -878,7 +878,7 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     xy, yaw, v = state
     relays = n + np.flatnonzero(working)
     if not feasible and progress.waiting:
-        coming = _waypoints_connect(xy[:n], hl.goal_xy[working], channel)
+        coming = hl.waypoints_connect(xy[:n])
         limit = motion.infeasible_max_lag_s if coming else -1.0  # -1: below any lag, no robot waits
         if limit < motion.max_lag_s:
             motion = replace(motion, max_lag_s=limit)
@@ -945,12 +945,6 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     if len(failed):
         wheel[failed] = brake(v[failed], cfg.drive, cfg.ctrl_dt).wheel
     return wheel, scale
-
-
-def _waypoints_connect(task_xy: np.ndarray, goal_xy: np.ndarray, channel: ChannelModel) -> bool:
-    """Whether the task robots `(N, 2)` where they stand and the working relays at their waypoints
-    `(M, 2)` form a connected team (λ2 > `CONNECTED_TOL`)."""
-    return algebraic_connectivity(np.vstack([task_xy, goal_xy]), channel) > CONNECTED_TOL
 
 
 class _Bar(Protocol):

@@ -615,7 +615,7 @@ def test_task_robots_wait_only_so_long_for_a_team_no_placement_connects(tmp_path
     would connect it all the same (a Steiner placement can need fewer relays; forced here) the task
     robots wait `infeasible_max_lag_s` at most."""
     assert math.isinf(MotionConfig().max_lag_s)
-    monkeypatch.setattr(patrol, "_waypoints_connect", lambda *_: True)
+    monkeypatch.setattr(HighLevelController, "waypoints_connect", lambda *_: True)
     cfg = patrol.PatrolConfig(n_relay=1, duration=8.0, progress=False, out_dir=tmp_path,
                               motion=MotionConfig(infeasible_max_lag_s=2.0))
     res = patrol.run_patrol(cfg)
