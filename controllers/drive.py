@@ -142,11 +142,16 @@ def brake(v_meas: np.ndarray, cfg: DriveConfig, dt: float) -> DriveCommand:
     A zero wheel command at speed is a wheel lock-up: the robot skids and pitches; ramping
     the speed down at `max_accel` stops it in v / a_max seconds instead.
     """
-    v_meas = np.asarray(v_meas, dtype=float)
+    v = _braked_speed(np.asarray(v_meas, dtype=float), cfg, dt)
+    wheel = np.empty((len(v), 2))
+    wheel[:, 0] = wheel[:, 1] = v / cfg.wheel_radius  # unicycle_to_wheels at ω = 0
+    return DriveCommand(v=v, omega=np.zeros(len(v)), wheel=wheel)
+
+
+def _braked_speed(v_meas: np.ndarray, cfg: DriveConfig, dt: float) -> np.ndarray:
+    """Forward speeds `(R,)` one braking step from `v_meas` `(R,)` (`brake`'s, without the wheels)."""
     step = cfg.max_accel * dt
-    v = np.where(np.abs(v_meas) <= step, 0.0, v_meas - np.sign(v_meas) * step)
-    omega = np.zeros_like(v)
-    return DriveCommand(v=v, omega=omega, wheel=unicycle_to_wheels(v, omega, cfg))
+    return np.where(np.abs(v_meas) <= step, 0.0, v_meas - np.sign(v_meas) * step)
 
 
 def cap_speed(cmd: DriveCommand, v_meas: np.ndarray, limit: np.ndarray, cfg: DriveConfig, dt: float
@@ -158,7 +163,9 @@ def cap_speed(cmd: DriveCommand, v_meas: np.ndarray, limit: np.ndarray, cfg: Dri
     reference alone (a task robot giving way at a crossing, cap 0) let it creep on into the robot
     it stopped for.
     """
-    speed = np.minimum(cmd.v, np.maximum(limit, brake(v_meas, cfg, dt).v))  # (R,)
+    if not np.isfinite(limit).any():  # no cap binds: the common case, at every control step
+        return cmd
+    speed = np.minimum(cmd.v, np.maximum(limit, _braked_speed(np.asarray(v_meas, dtype=float), cfg, dt)))  # (R,)
     if np.array_equal(speed, cmd.v):
         return cmd
     return DriveCommand(v=speed, omega=cmd.omega, wheel=unicycle_to_wheels(speed, cmd.omega, cfg))
