@@ -436,6 +436,7 @@ class _PatrolLoop:
         # stages and the records share these arrays and never write into them. (Not flagged
         # read-only: numba compiles each kernel again for read-only arrays, a few seconds per run.)
         self.state: tuple[np.ndarray, np.ndarray, np.ndarray] = world.state()
+        self.broken = False  # λ2 at or below the tolerance at this control step, the task robots yielding
 
     def start(self) -> None:
         """t = 0: task robots on their routes, first plan, relays teleported onto it."""
@@ -513,7 +514,11 @@ class _PatrolLoop:
         # a connected team is its own proof that the relays can connect it (the MST count, a Steiner
         # bound's stand-in, can call such a moment infeasible), and needs no spanning tree
         ok = bool(lam > CONNECTED_TOL) or can_connect(xy[:n], int(working.sum()), self.channel)
-        self.progress.waiting = bool(lam <= CONNECTED_TOL) and self.cfg.motion.enabled and self.cfg.motion.task_yield
+        self.broken = bool(lam <= CONNECTED_TOL) and self.cfg.motion.enabled and self.cfg.motion.task_yield
+        # the task robots wait for their relays where they stand, and the plan is for them there, unless no
+        # placement connects them and the relays' waypoints would not either: then they drive on (`_drive`)
+        # and the plan leads them on their routes, so that the relays are in place when they come within reach
+        self.progress.waiting = self.broken and (ok or self.hl.waypoints_connect(xy[:n]))
         self.ctrl_t.append(t)
         self.ctrl_lam.append(lam)
         self.ctrl_ok.append(ok)
@@ -546,7 +551,8 @@ class _PatrolLoop:
     def control_step(self, t: float) -> None:
         """Drive commands for every robot, then physics until the next control tick."""
         tc = time.perf_counter()
-        wheel, scale = _drive(self.world, self.state, self.hl, self.progress, self.cfg, self.channel, self.ctrl_ok[-1])
+        wheel, scale = _drive(self.world, self.state, self.hl, self.progress, self.cfg, self.channel, self.ctrl_ok[-1],
+                              self.broken)
         self.world.set_wheel_speeds(wheel)
         self.progress.advance(self.cfg.ctrl_dt, scale)
         self.max_lag = max(self.max_lag, float(np.max(self.progress.lag(), initial=0.0)))
@@ -854,8 +860,8 @@ def _carrots(xy: np.ndarray, n: int, failed: np.ndarray, progress: RouteProgress
 
 
 def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: HighLevelController,
-           progress: RouteProgress, cfg: PatrolConfig, channel: ChannelModel, feasible: bool = True
-           ) -> tuple[np.ndarray, np.ndarray]:
+           progress: RouteProgress, cfg: PatrolConfig, channel: ChannelModel, feasible: bool = True,
+           broken: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Wheel commands `(N + M, 2)` and the task robots' speed scales `(N,)` for one control step,
     from every robot's `state` (positions, headings, forward speeds: `World.state`).
 
@@ -866,20 +872,20 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     speed, failed relays brake. The braking guard then picks the first
     safe command set (`controllers.motion.guard_commands`), the relays' slide among them.
     On a broken team that no placement of the working relays connects (`feasible` False, the
-    MST count of `can_connect`) the task robots wait at most `infeasible_max_lag_s`: with no
-    budget on waiting they would stand for good for a reconnection that may never come. Where the
-    working relays' waypoints would not connect the task robots where they stand either (no relay
-    works, or the plan has fewer relays than it needs) they do not wait there: what is coming
-    cannot connect them, and standing task robots would leave the plan where it is.
+    MST count of `can_connect`; `broken`: λ2 at or below the tolerance, the task robots yielding) the
+    task robots wait at most `infeasible_max_lag_s`: with no budget on waiting they would stand for
+    good for a reconnection that may never come. Where the working relays' waypoints would not
+    connect the task robots where they stand either (no relay works, or the plan has fewer relays
+    than it needs; `progress.waiting` False, `_PatrolLoop.measure`) they do not wait there: what is
+    coming cannot connect them, and standing task robots would leave the plan where it is.
     """
     n = world.n_task
     motion = cfg.motion
     working = hl.available  # (M,)
     xy, yaw, v = state
     relays = n + np.flatnonzero(working)
-    if not feasible and progress.waiting:
-        coming = hl.waypoints_connect(xy[:n])
-        limit = motion.infeasible_max_lag_s if coming else -1.0  # -1: below any lag, no robot waits
+    if not feasible and broken:
+        limit = motion.infeasible_max_lag_s if progress.waiting else -1.0  # -1: below any lag, no robot waits
         if limit < motion.max_lag_s:
             motion = replace(motion, max_lag_s=limit)
     heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (N + M, 2)

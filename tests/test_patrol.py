@@ -638,6 +638,21 @@ def test_task_robots_do_not_wait_for_waypoints_that_cannot_connect_them(tmp_path
         assert np.hypot(*np.diff(res.relay_xy, axis=0).T).sum() > 10.0  # m driven, summed over the relays
 
 
+def test_relays_lead_a_team_that_drives_back_into_reach(tmp_path: Path) -> None:
+    """Two task robots at 9 dBm with two relays start 245 m apart (the MST needs three) and drive
+    back within reach of two at 30 s. Nothing coming connects them before that, so they drive on,
+    and the plan is for where their routes take them, not where they stand: the relays are at the
+    split points when the pair comes within reach. Planned for where the robots stood, the relays
+    trailed the moving split by ~5 m and the team stayed broken for 2.6 s of its first feasible
+    10 s (75 % of feasible steps connected)."""
+    cfg = patrol.PatrolConfig(n_task=2, n_relay=2, power_dbm=9.0, seed=9102, duration=40.0, progress=False,
+                              out_dir=tmp_path, name="lead")
+    res = patrol.run_patrol(cfg)
+    assert 0.6 < res.infeasible_share < 0.8
+    assert res.max_task_lag < 1.5
+    assert res.feasible_connected_share > 0.85, res.feasible_connected_share
+
+
 def test_too_few_relays_spread_over_the_msts_edges() -> None:
     """Two task robots 4 d_c apart need three relays; with two working, whatever the planner's
     capped answer, the relays' targets split the gap into three equal hops: no placement connects
