@@ -51,6 +51,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from controllers.drive import DriveConfig
 from controllers.limits import check_robot_count
 from controllers.motion import MotionConfig
 from controllers.planner import PRECISIONS
@@ -356,8 +357,8 @@ def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
                      f"{r.failure_breaks or '–'} |")
     lines += ["", "Breaks after failures: `relay@t:s`, how long the team stayed disconnected after relay `relay` "
               "failed at `t` s (0.0s: it stayed connected); `*`: as many relays worked after it as the plan used; "
-              f"`(Dm)`: the nearest working relay stood D m from the failed one (at {MotionConfig().max_speed:g} m/s, "
-              f"D / {MotionConfig().max_speed:g} s away). "
+              f"`(Dm)`: the nearest working relay stood D m from the failed one (at {DriveConfig().max_speed:g} m/s, "
+              f"the relays' top speed while the team is broken, D / {DriveConfig().max_speed:g} s away). "
               "The break after a failure without `*` (no spare was left) is not counted in the connected column; "
               "counted, it gives: " + (", ".join(f"{r.name} {r.connected_with_excused_pct:.2f} %" for r in rows
                                                   if r.excused_pct > 0) or "no change") + "."]

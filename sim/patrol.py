@@ -436,7 +436,7 @@ class _PatrolLoop:
         # stages and the records share these arrays and never write into them. (Not flagged
         # read-only: numba compiles each kernel again for read-only arrays, a few seconds per run.)
         self.state: tuple[np.ndarray, np.ndarray, np.ndarray] = world.state()
-        self.broken = False  # λ2 at or below the tolerance at this control step, the task robots yielding
+        self.broken = False  # λ2 at or below the tolerance at this control step
 
     def start(self) -> None:
         """t = 0: task robots on their routes, first plan, relays teleported onto it."""
@@ -514,11 +514,12 @@ class _PatrolLoop:
         # a connected team is its own proof that the relays can connect it (the MST count, a Steiner
         # bound's stand-in, can call such a moment infeasible), and needs no spanning tree
         ok = bool(lam > CONNECTED_TOL) or can_connect(xy[:n], int(working.sum()), self.channel)
-        self.broken = bool(lam <= CONNECTED_TOL) and self.cfg.motion.enabled and self.cfg.motion.task_yield
+        self.broken = bool(lam <= CONNECTED_TOL)
         # the task robots wait for their relays where they stand, and the plan is for them there, unless no
         # placement connects them and the relays' waypoints would not either: then they drive on (`_drive`)
         # and the plan leads them on their routes, so that the relays are in place when they come within reach
-        self.progress.waiting = self.broken and (ok or self.hl.waypoints_connect(xy[:n]))
+        self.progress.waiting = (self.broken and self.cfg.motion.enabled and self.cfg.motion.task_yield
+                                 and (ok or self.hl.waypoints_connect(xy[:n])))
         self.ctrl_t.append(t)
         self.ctrl_lam.append(lam)
         self.ctrl_ok.append(ok)
@@ -872,12 +873,14 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     speed, failed relays brake. The braking guard then picks the first
     safe command set (`controllers.motion.guard_commands`), the relays' slide among them.
     On a broken team that no placement of the working relays connects (`feasible` False, the
-    MST count of `can_connect`; `broken`: λ2 at or below the tolerance, the task robots yielding) the
-    task robots wait at most `infeasible_max_lag_s`: with no budget on waiting they would stand for
-    good for a reconnection that may never come. Where the working relays' waypoints would not
-    connect the task robots where they stand either (no relay works, or the plan has fewer relays
-    than it needs; `progress.waiting` False, `_PatrolLoop.measure`) they do not wait there: what is
-    coming cannot connect them, and standing task robots would leave the plan where it is.
+    MST count of `can_connect`; `broken`: λ2 at or below the tolerance) the task robots wait at most
+    `infeasible_max_lag_s`: with no budget on waiting they would stand for good for a reconnection
+    that may never come. Where the working relays' waypoints would not connect the task robots
+    where they stand either (no relay works, or the plan has fewer relays than it needs;
+    `progress.waiting` False, `_PatrolLoop.measure`) they do not wait there: what is coming cannot
+    connect them, and standing task robots would leave the plan where it is. On a broken team the
+    relays drive at the drive's top speed rather than the filter's `max_speed`: there is no link
+    left to hold, and a break lasts as long as the relays take to close the gap.
     """
     n = world.n_task
     motion = cfg.motion
@@ -888,13 +891,15 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
         limit = motion.infeasible_max_lag_s if progress.waiting else -1.0  # -1: below any lag, no robot waits
         if limit < motion.max_lag_s:
             motion = replace(motion, max_lag_s=limit)
+    if broken and motion.enabled and cfg.drive.max_speed > motion.max_speed:
+        motion = replace(motion, max_speed=cfg.drive.max_speed)
     heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (N + M, 2)
     wheel = np.empty((world.n_robots, 2))
     if hl.staging:  # the certificate holds for relays that arrive together
         u_nom = in_step_velocity(xy[relays], hl.goal_xy[working], cfg.motion.max_speed, cfg.motion.k_goal,
                                  cfg.motion.arrive_tol)
     else:
-        u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], cfg.motion)
+        u_nom = nominal_velocity(xy[relays], hl.goal_xy[working], motion)
     u_nom += clearance_velocity(xy[relays], xy[:n], cfg.motion)
     vel = v[:, None] * heading  # (N + M, 2) measured velocities
     if cfg.motion.enabled:  # pass task robots and failed relays wide; each of two relays that meet does half
@@ -1244,7 +1249,7 @@ def summary(res: PatrolResult) -> str:
             + f" ({'a spare was left' if fb.spare_left else 'no spare was left'}"
             + ("" if math.isnan(fb.nearest_m) else
                f"; the nearest working relay stood {fb.nearest_m:.0f} m away, "
-               f"{fb.nearest_m / res.config.motion.max_speed:.1f} s at {res.config.motion.max_speed:g} m/s") + ")")
+               f"{fb.nearest_m / res.config.drive.max_speed:.1f} s at {res.config.drive.max_speed:g} m/s") + ")")
     for t, e in res.events[:MAX_EVENT_LINES]:
         lines.append(f"event t = {t:.1f} s: {e}")
     if len(res.events) > MAX_EVENT_LINES:

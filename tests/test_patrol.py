@@ -653,6 +653,33 @@ def test_relays_lead_a_team_that_drives_back_into_reach(tmp_path: Path) -> None:
     assert res.feasible_connected_share > 0.85, res.feasible_connected_share
 
 
+def test_relays_close_a_broken_teams_gap_at_the_drives_top_speed() -> None:
+    """A relay driving at the filter's 5 m/s toward its waypoint 100 m ahead, midway between two task
+    robots at rest 360 m apart: while the team is broken (nothing left to hold, and the break lasts
+    as long as the relay takes to close the gap) it speeds up toward the drive's 6 m/s, one step's
+    acceleration at a time; told the team is not broken, it stays within the filter's bound."""
+    from sim.world.routes import RouteProgress
+    from sim.world.scene import build_world
+
+    cfg = patrol.PatrolConfig(n_task=2, n_relay=1, power_dbm=21.0, progress=False)
+    world = build_world(2, 1)
+    tasks = np.array([[-180.0, 0.0], [180.0, 0.0]])
+    hl = HighLevelController(_Scripted([np.array([[0.0, 0.0]])]), 1, HighLevelConfig(robust=False, repair=False))
+    hl.start(tasks)
+    np.testing.assert_allclose(hl.goal_xy, [[0.0, 0.0]])
+    progress = RouteProgress.start(default_routes(2))
+    xy = np.vstack([tasks, [[-100.0, 0.0]]])  # 280 m from the second task robot: past d_c (203 m), broken
+    state = (xy, np.zeros(3), np.array([0.0, 0.0, cfg.motion.max_speed]))
+    speeds = {}
+    for broken in (True, False):
+        wheel, _ = patrol._drive(world, state, hl, progress, cfg, ChannelModel(21.0), feasible=True, broken=broken)
+        speeds[broken] = float(wheel[2].mean() * cfg.drive.wheel_radius)  # m/s, the two wheels' mean
+    step = cfg.drive.max_accel * cfg.ctrl_dt
+    assert speeds[True] == pytest.approx(cfg.motion.max_speed + step, abs=1e-6), speeds
+    assert speeds[False] <= cfg.motion.max_speed + 1e-6, speeds
+    assert cfg.drive.max_speed > cfg.motion.max_speed
+
+
 def test_too_few_relays_spread_over_the_msts_edges() -> None:
     """Two task robots 4 d_c apart need three relays; with two working, whatever the planner's
     capped answer, the relays' targets split the gap into three equal hops: no placement connects
