@@ -49,7 +49,9 @@ class MotionConfig:
     h_min: float = 4 * CONNECTED_TOL  # floor kept on the smooth λ2 bound; 4x the "connected" tolerance
     alpha: float = 0.5  # 1/s, how fast h may approach h_min (class-K gain of the barrier)
     beta: float = 3000.0  # soft-min sharpness over eigenvalues; the bound is within log(N)/beta of λ2
-    max_speed: float = 5.0  # m/s, relay speed bound in the filter (the drive's limit is 6)
+    # m/s, relay speed bound in the filter; the drive's limit is 6, at which a broken team's relays drive
+    # (`sim.patrol._drive`: no link left to hold)
+    max_speed: float = 5.0
     k_goal: float = 0.6  # 1/s, nominal approach speed per metre to the waypoint
     arrive_tol: float = 0.5  # m; closer than this the nominal velocity is zero
     clear_task_m: float = 6.0  # m; a relay closer than this to a task robot is pushed away from it
