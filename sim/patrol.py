@@ -436,7 +436,6 @@ class _PatrolLoop:
         # stages and the records share these arrays and never write into them. (Not flagged
         # read-only: numba compiles each kernel again for read-only arrays, a few seconds per run.)
         self.state: tuple[np.ndarray, np.ndarray, np.ndarray] = world.state()
-        self.broken = False  # λ2 at or below the tolerance at this control step
 
     def start(self) -> None:
         """t = 0: task robots on their routes, first plan, relays teleported onto it."""
@@ -514,11 +513,10 @@ class _PatrolLoop:
         # a connected team is its own proof that the relays can connect it (the MST count, a Steiner
         # bound's stand-in, can call such a moment infeasible), and needs no spanning tree
         ok = bool(lam > CONNECTED_TOL) or can_connect(xy[:n], int(working.sum()), self.channel)
-        self.broken = bool(lam <= CONNECTED_TOL)
         # the task robots wait for their relays where they stand, and the plan is for them there, unless no
         # placement connects them and the relays' waypoints would not either: then they drive on (`_drive`)
         # and the plan leads them on their routes, so that the relays are in place when they come within reach
-        self.progress.waiting = (self.broken and self.cfg.motion.enabled and self.cfg.motion.task_yield
+        self.progress.waiting = (lam <= CONNECTED_TOL and self.cfg.motion.enabled and self.cfg.motion.task_yield
                                  and (ok or self.hl.waypoints_connect(xy[:n])))
         self.ctrl_t.append(t)
         self.ctrl_lam.append(lam)
@@ -553,7 +551,7 @@ class _PatrolLoop:
         """Drive commands for every robot, then physics until the next control tick."""
         tc = time.perf_counter()
         wheel, scale = _drive(self.world, self.state, self.hl, self.progress, self.cfg, self.channel, self.ctrl_ok[-1],
-                              self.broken)
+                              self.ctrl_lam[-1] <= CONNECTED_TOL)
         self.world.set_wheel_speeds(wheel)
         self.progress.advance(self.cfg.ctrl_dt, scale)
         self.max_lag = max(self.max_lag, float(np.max(self.progress.lag(), initial=0.0)))
@@ -904,6 +902,7 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     vel = v[:, None] * heading  # (N + M, 2) measured velocities
     if cfg.motion.enabled:  # pass task robots and failed relays wide; each of two relays that meet does half
         keep = np.concatenate([np.arange(n), n + np.flatnonzero(~working)])  # robots that keep their own motion
+        # within reach of another robot a relay keeps the filter's bound, broken team or not
         u_nom = avoid(xy[relays], u_nom, vel[relays], xy[keep], vel[keep], cfg.motion.max_speed, cfg.motion.avoid)
     lag = progress.owed()
     carrots, pass_cap = _carrots(xy, n, n + np.flatnonzero(~working), progress, cfg.lookahead)
