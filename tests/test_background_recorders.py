@@ -51,6 +51,22 @@ def test_the_recorder_process_writes_what_recording_in_process_writes(tmp_path: 
     assert bg._child.proc.returncode == 0
 
 
+@pytest.mark.skipif(not hasattr(os, "getpriority"), reason="no os.getpriority on this OS")
+def test_the_recorder_process_yields_the_cpu_to_the_loop(tmp_path: Path) -> None:
+    """The recorder runs at a lower priority than the loop that spawned it (and its threads too:
+    rerun's encoder threads start after it lowered its own)."""
+    bg = BackgroundRecorders.spawn().open(tmp_path, "run", PATROL.buildings, PATROL.n_task, PATROL.n_relay)
+    with bg:
+        pid = bg._child.proc.pid
+        mine = os.getpriority(os.PRIO_PROCESS, 0)
+        want = min(19, mine + background.RECORDER_NICE)
+        assert os.getpriority(os.PRIO_PROCESS, pid) == want
+        threads = list((Path("/proc") / str(pid) / "task").iterdir()) if Path("/proc").is_dir() else []
+        for tid in threads:
+            assert os.getpriority(os.PRIO_PROCESS, int(tid.name)) == want
+    assert os.getpriority(os.PRIO_PROCESS, 0) == mine
+
+
 def test_open_errors_come_back_as_the_same_one_line_exception(tmp_path: Path) -> None:
     (tmp_path / "run.mcap").write_bytes(b"an earlier recording")
     with pytest.raises(FileExistsError, match="exists; pass --overwrite"):

@@ -41,6 +41,11 @@ CLOSE_TIMEOUT_S = 120.0  # finishing the files: the rerun footer and the MCAP in
 # outright leaves unsent is the last few poses of its run (0.4 s of simulated time, a few ms of wall).
 POSE_BATCH = 5
 
+# The child's niceness above the parent's: where the cores are fewer than the patrol's processes, the
+# loop and the planner, which the simulation waits for, run first; what the recorder defers waits
+# in the pipe (a plan or a few pose batches) and is written once a core frees up.
+RECORDER_NICE = 10
+
 # exceptions `open` re-raises by name, so that callers tell them apart as they do in process
 _ERRORS: dict[str, type[Exception]] = {e.__name__: e for e in (
     OSError, FileExistsError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, ValueError)}
@@ -168,8 +173,21 @@ class BackgroundRecorders:
                 c.close()
 
 
+def _yield_cpu() -> None:
+    """Lower this process's scheduling priority by `RECORDER_NICE` where the OS allows it: this
+    thread's and the threads it starts (`os.nice`), and on Linux those already running (each
+    thread has its own niceness there: numpy's, started at import)."""
+    with contextlib.suppress(AttributeError, OSError):  # no os.nice (Windows), or not permitted
+        nice = os.nice(RECORDER_NICE)
+        tasks = Path("/proc/self/task")
+        for tid in tasks.iterdir() if tasks.is_dir() else ():
+            with contextlib.suppress(OSError, ValueError):  # a thread that ended meanwhile
+                os.setpriority(os.PRIO_PROCESS, int(tid.name), nice)
+
+
 def serve(recv: Connection, send: Connection) -> int:
     """The child's loop: open on request, then write every frame until `close` or the parent's end."""
+    _yield_cpu()  # before rerun's import starts its threads
     from sim.recorders import open_recorders
     import sim.recorders.mcap_recorder  # noqa: F401 (imported now, while the parent loads its planner)
     import sim.recorders.rerun_recorder  # noqa: F401
