@@ -47,7 +47,7 @@ import tomllib
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
 import numpy as np
 
@@ -59,6 +59,9 @@ from sim.radio import check_power
 from sim.workers import (RayUnavailable, ignore_further_interrupts, interrupt_in, quiet_worker, ray_map,
                          sigterm_as_interrupt, stop_workers)
 from sim.version import add_version_flag
+
+if TYPE_CHECKING:  # sim.patrol imports torch and mujoco: a worker imports it when it runs a scenario
+    from sim.patrol import PatrolConfig
 
 DEFAULT_SCENARIOS = Path(__file__).resolve().parent / "scenarios" / "battery.toml"
 
@@ -242,21 +245,27 @@ def scenario_key(sc: Scenario) -> dict[str, Any]:
     return json.loads(json.dumps(asdict(sc)))
 
 
-def _measure(sc: Scenario, record_dir: str | None) -> Row:
-    """`run_scenario` without the error row."""
-    from sim.patrol import PatrolConfig, run_patrol
+def patrol_config(sc: Scenario, out_dir: Path) -> PatrolConfig:
+    """The patrol scenario `sc` describes, recorded under `out_dir`, in one process (a battery
+    worker takes a core already)."""
+    from sim.patrol import PatrolConfig
 
     failures = tuple(_failure(f, sc.relays, sc.name) for f in sc.failures)
+    return PatrolConfig(n_task=sc.agents, n_relay=sc.relays, power_dbm=sc.power, duration=sc.duration,
+                        seed=sc.seed, planner=sc.planner, plan_margin_db=sc.plan_margin, failures=failures,
+                        reinforce=sc.reinforce, reinforce_after_s=float(sc.reinforce_after), robust=sc.robust,
+                        repair=sc.repair,
+                        motion=MotionConfig(enabled=sc.filter, task_yield=sc.max_wait > 0, max_lag_s=sc.max_wait,
+                                            forgive_rate=sc.forgive_rate), progress=False, precision=sc.precision,
+                        out_dir=out_dir, name=sc.name, record_process=False, plan_process=False)
+
+
+def _measure(sc: Scenario, record_dir: str | None) -> Row:
+    """`run_scenario` without the error row."""
+    from sim.patrol import run_patrol
+
     with tempfile.TemporaryDirectory(prefix="battery-") as scratch:
-        cfg = PatrolConfig(n_task=sc.agents, n_relay=sc.relays, power_dbm=sc.power, duration=sc.duration,
-                           seed=sc.seed, planner=sc.planner, plan_margin_db=sc.plan_margin, failures=failures,
-                           reinforce=sc.reinforce, reinforce_after_s=float(sc.reinforce_after), robust=sc.robust,
-                           repair=sc.repair,
-                           motion=MotionConfig(enabled=sc.filter, task_yield=sc.max_wait > 0, max_lag_s=sc.max_wait,
-                                               forgive_rate=sc.forgive_rate), progress=False, precision=sc.precision,
-                           out_dir=Path(record_dir or scratch), name=sc.name,
-                           record_process=False, plan_process=False)  # each worker takes a core already
-        res = run_patrol(cfg)
+        res = run_patrol(patrol_config(sc, Path(record_dir or scratch)))
     if res.interrupted:  # a cut-short patrol is no result: the scenario reruns next time
         raise KeyboardInterrupt(res.interrupted)
     ok = res.counted  # feasible, and not a break after a failure that left no spare

@@ -212,6 +212,7 @@ class PatrolResult:
     robust_ticks: int = 0  # planning ticks whose targets survive the loss of any one relay (1-robust plans)
     # (T,) relays the plan itself used at each tick, without the relays 1-robust targets add (empty: relays_in_use)
     relays_planned: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    tick_robust: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (T,) targets 1-robust
     final_task_lag: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) s behind at the end
     interrupted: str = ""  # "SIGINT" / "SIGTERM" when a signal ended the run early (the files are complete)
 
@@ -416,6 +417,7 @@ class _PatrolLoop:
         self.needed: list[int] = []
         self.planned: list[int] = []
         self.available: list[int] = []
+        self.robust_at: list[bool] = []  # the targets were 1-robust, per planning tick
         self.task_rec: list[np.ndarray] = []  # (N, 2) per record tick
         self.relay_rec: list[np.ndarray] = []  # (M, 2) per record tick
         self.events: list[tuple[float, str]] = []
@@ -486,6 +488,7 @@ class _PatrolLoop:
         self.in_use.append(len(result.target_xy))
         self.needed.append(result.relays_needed)
         self.planned.append(result.relays_planned)
+        self.robust_at.append(self.hl.robust)
         self.available.append(int(self.hl.available.sum()))
         frame = PlanFrame(
             t=t, tick=len(self.ticks) - 1, power_dbm=self.cfg.power_dbm, task_xy=task_xy, relay_xy=relay_xy,
@@ -566,7 +569,7 @@ class _PatrolLoop:
         # A signal can land between two appends of one step: keep only the steps every series has.
         c = min(len(self.ctrl_t), len(self.ctrl_lam), len(self.ctrl_ok))
         p = min(len(self.ticks), len(self.lam), len(self.in_use), len(self.needed), len(self.planned),
-                len(self.available))
+                len(self.available), len(self.robust_at))
         r = min(len(self.task_rec), len(self.relay_rec))
         return PatrolResult(
             config=self.cfg, times=np.array(self.ticks[:p]), lambda2=np.array(self.lam[:p]),
@@ -581,7 +584,8 @@ class _PatrolLoop:
             max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag(),
             staged_ticks=self.hl.staged_ticks, reinforced_ticks=self.hl.reinforced_ticks,
             repaired_ticks=self.hl.repaired_ticks,
-            robust_ticks=self.hl.robust_ticks, relays_planned=np.array(self.planned[:p], dtype=int))
+            robust_ticks=self.hl.robust_ticks, relays_planned=np.array(self.planned[:p], dtype=int),
+            tick_robust=np.array(self.robust_at[:p], dtype=bool))
 
 
 def run_metadata(cfg: PatrolConfig) -> dict[str, str]:
