@@ -1179,6 +1179,8 @@ def config_from_args(argv: Sequence[str] | None = None) -> PatrolConfig:
 
 def _check_writable(out: Path) -> None:
     """Create `out` if needed and prove a file can be written there."""
+    if out.exists() and not out.is_dir():  # mkdir would say only "File exists"
+        raise InputError(f"--out {out}: not writable (a file, not a folder; pass a folder)")
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".patrol-write-test"

@@ -816,6 +816,9 @@ def test_unwritable_out_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert patrol.main(["--out", str(blocker / "sub"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not writable" in err[0]
+    assert patrol.main(["--out", str(blocker), "--no-progress"]) == 2  # the file itself: say what it is
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not writable (a file, not a folder" in err[0]
 
 
 def test_missing_model_file_is_input_error(tmp_path: Path) -> None:
