@@ -128,6 +128,7 @@ class TickResult:
     relays_needed: int  # planner's count before capping
     planner_ms: float
     relays_planned: int = 0  # relays the plan itself uses: the targets, less those 1-robust targets add
+    robust: bool = False  # the plan's targets survive the loss of any one relay (counted in robust_ticks)
     input_image: np.ndarray | None = None
     output_image: np.ndarray | None = None
     image_extent: tuple[float, float, float, float] | None = None  # (xmin, xmax, ymin, ymax) m the images cover
@@ -516,7 +517,7 @@ class HighLevelController:
         planned = min(needed, int(self.available.sum())) if self.robust else len(targets)
         return TickResult(target_xy=targets, target_relay=target_relay, relay_active=self.available.copy(),
                           spare_xy=posts, spare_relay=spare_relay, relays_needed=needed, planner_ms=ms,
-                          relays_planned=planned,
+                          relays_planned=planned, robust=self.robust,
                           input_image=plan.input_image, output_image=plan.output_image,
                           image_extent=plan.image_extent, events=events)
 

@@ -488,7 +488,7 @@ class _PatrolLoop:
         self.in_use.append(len(result.target_xy))
         self.needed.append(result.relays_needed)
         self.planned.append(result.relays_planned)
-        self.robust_at.append(self.hl.robust)
+        self.robust_at.append(result.robust)
         self.available.append(int(self.hl.available.sum()))
         frame = PlanFrame(
             t=t, tick=len(self.ticks) - 1, power_dbm=self.cfg.power_dbm, task_xy=task_xy, relay_xy=relay_xy,
@@ -584,7 +584,7 @@ class _PatrolLoop:
             max_lateral=self.max_lat, max_task_lag=self.max_lag, final_task_lag=self.progress.lag(),
             staged_ticks=self.hl.staged_ticks, reinforced_ticks=self.hl.reinforced_ticks,
             repaired_ticks=self.hl.repaired_ticks,
-            robust_ticks=self.hl.robust_ticks, relays_planned=np.array(self.planned[:p], dtype=int),
+            robust_ticks=int(sum(self.robust_at[:p])), relays_planned=np.array(self.planned[:p], dtype=int),
             tick_robust=np.array(self.robust_at[:p], dtype=bool))
 
 
