@@ -15,6 +15,10 @@ Runtime (this code) and on PyTorch eager (the code before), and in bf16, on one 
 
     .venv/bin/python benchmarks/bench_cpu.py                  # ~5 min on 2 cores
     .venv/bin/python benchmarks/bench_cpu.py --teams 10 --duration 30
+    .venv/bin/python benchmarks/bench_cpu.py --emulated-bf16   # bf16 patrols on a CPU without bf16 units too
+
+Rows print as each patrol ends. Where the CPU has no bf16 units the bf16 patrols are left out
+unless asked for: PyTorch emulates bf16 there, ~1 s a plan, and a 180 s patrol takes minutes.
 
 Quality is not re-measured here (`python -m controllers.evaluate testset --quick --model W`).
 Not a test: timings depend on the machine and on what else runs on it; the header says which
@@ -31,6 +35,7 @@ import tempfile
 import time
 import warnings
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -39,7 +44,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT))
 
-from bench_patrol import cpu_features, cpu_times, steal_share  # noqa: E402
+from bench_patrol import cpu_times, steal_share  # noqa: E402
+from sim.provenance import cpu_description  # noqa: E402
 from bench_planner import bench_model, teams_with_total  # noqa: E402
 from controllers.convae.model import cpu_has_bf16  # noqa: E402
 from controllers.planner import DEFAULT_WEIGHTS, FAST_WEIGHTS  # noqa: E402
@@ -99,25 +105,26 @@ def patrol_once(args: list[str], out: Path) -> dict:
     return json.loads(summary.read_text())
 
 
-def patrol_rows(duration: float) -> list[str]:
-    """One row per patrol of `PATROLS`, each a fresh process; `mj_step` alone in this one."""
-    rows = []
+def patrol_rows(duration: float, bf16: bool) -> Iterator[str]:
+    """One row per patrol of `PATROLS` (the bf16 ones only with `bf16`), each a fresh process, as
+    each ends; `mj_step` alone in this one."""
     with tempfile.TemporaryDirectory() as tmp:
         alone = mj_step_alone(PatrolConfig(duration=duration))
         for precision, runtime, weights, where in PATROLS:
+            if precision == "bf16" and not bf16:
+                continue
             s = patrol_once(["--duration", str(duration), "--precision", precision, "--runtime", runtime,
                              "--weights", str(weights), "--plan-thread" if where == "thread" else "--no-plan-thread",
                              "--plan-process" if where == "process" else "--no-plan-process"], Path(tmp))
             t = s["timing_s"]
             loop = s["wall_s"]  # the loop's own clock (tick 0's plan and the set-up are outside it)
             helpers = t["helper_cpu"].get("planner", 0.0), t["helper_cpu"].get("recorder", 0.0)
-            rows.append(f"| {precision} | {runtime} | {weights.name} | {WHERE[where]} | "
-                        f"{s['real_time_factor']:.1f}x | {loop:.2f} s | {t['physics']:.2f} s | {alone:.2f} s | "
-                        f"{loop / alone:.2f}x | {t['control']:.2f} / {t['planning']:.2f} / {t['recording']:.2f} s | "
-                        f"{t['loop_cpu']:.2f} / {helpers[0]:.2f} / {helpers[1]:.2f} s | "
-                        f"{cpu_floor(t['loop_cpu'], sum(helpers)) / alone:.2f}x | "
-                        f"{100 * s['connected_share_feasible']:.1f} % |")
-    return rows
+            yield (f"| {precision} | {runtime} | {weights.name} | {WHERE[where]} | "
+                   f"{s['real_time_factor']:.1f}x | {loop:.2f} s | {t['physics']:.2f} s | {alone:.2f} s | "
+                   f"{loop / alone:.2f}x | {t['control']:.2f} / {t['planning']:.2f} / {t['recording']:.2f} s | "
+                   f"{t['loop_cpu']:.2f} / {helpers[0]:.2f} / {helpers[1]:.2f} s | "
+                   f"{cpu_floor(t['loop_cpu'], sum(helpers)) / alone:.2f}x | "
+                   f"{100 * s['connected_share_feasible']:.1f} % |")
 
 
 def cpu_floor(loop_cpu: float, helper_cpu: float) -> float:
@@ -131,11 +138,14 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--teams", type=int, default=20, help="teams per size for the latency medians")
     p.add_argument("--duration", type=float, default=60.0, help="simulated seconds per patrol")
+    p.add_argument("--emulated-bf16", action="store_true",
+                   help="also run the bf16 patrols on a CPU without bf16 units (emulated there: ~1 s a plan, "
+                        "several minutes a patrol)")
     a = p.parse_args()
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore")
     cpu0 = cpu_times()
-    print(f"CPU: {cpu_features()}; bf16 path {'native' if cpu_has_bf16() else 'emulated (slow)'}; 1 torch thread")
+    print(f"CPU: {cpu_description()}; bf16 path {'native' if cpu_has_bf16() else 'emulated (slow)'}; 1 torch thread")
     print("\nplan() median, ms (raw / refined)\n")
     print("| model | precision | runtime | ~10 agents raw | ~10 refined | ~20 agents raw | ~20 refined |")
     print("|---|---|---|---|---|---|---|")
@@ -149,8 +159,11 @@ def main() -> int:
           "loop / mj_step alone | control / planning / recording | CPU: loop / planner / recorder | CPU floor | "
           "connected |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for row in patrol_rows(a.duration):
+    bf16 = cpu_has_bf16() or a.emulated_bf16
+    for row in patrol_rows(a.duration, bf16):
         print(row, flush=True)
+    if not bf16:
+        print("\n(bf16 patrols skipped: this CPU has no bf16 units and would emulate them; --emulated-bf16 runs them)")
     print(f"\nCPU time stolen by the hypervisor during the run: {steal_share(cpu0, cpu_times())}")
     return 0
 

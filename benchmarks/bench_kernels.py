@@ -34,7 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT))
 
-from bench_patrol import cpu_features, cpu_times, steal_share  # noqa: E402
+from bench_patrol import cpu_times, steal_share  # noqa: E402
+from sim.provenance import cpu_description  # noqa: E402
 from controllers import avoidance, drive, expert, motion, traffic  # noqa: E402
 from controllers.convae import extract  # noqa: E402
 from sim import jit, radio  # noqa: E402
@@ -166,7 +167,7 @@ def main() -> int:
 
     torch.set_num_threads(1)
     before = cpu_times()
-    print(f"CPU: {cpu_features()}; fp32, 1 torch thread\n")
+    print(f"CPU: {cpu_description()}; fp32, 1 torch thread\n")
     print("| kernel | robots | NumPy µs | compiled µs | speed-up |\n|---|---|---|---|---|")
     for row in kernel_rows(args.calls):
         print(row)

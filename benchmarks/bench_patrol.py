@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controllers.motion import MotionConfig  # noqa: E402
 from sim.patrol import InputError, PatrolConfig, run_patrol  # noqa: E402
+from sim.provenance import cpu_description  # noqa: E402
 
 
 class _SeedPlanner:
@@ -62,18 +63,6 @@ def steal_share(before: np.ndarray | None, after: np.ndarray | None) -> str:
         return "n/a"
     d = after - before
     return f"{100 * d[7] / d.sum():.0f}%"
-
-
-def cpu_features() -> str:
-    """"bf16 units" (AMX or AVX512-BF16 in /proc/cpuinfo) or "no bf16 units", and the model name."""
-    try:
-        text = open("/proc/cpuinfo").read()
-    except OSError:
-        return "unknown CPU"
-    flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
-    model = next((ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")), "?")
-    bf16 = {"amx_bf16", "avx512_bf16"} & set(flags)
-    return f"{model}, {'bf16 units (' + ', '.join(sorted(bf16)) + ')' if bf16 else 'no bf16 units'}"
 
 
 def main() -> int:
@@ -128,7 +117,7 @@ def main() -> int:
           f"margin {cfg.plan_margin_db:g} dB{'' if cfg.seed is None else f', seed {cfg.seed}'}, sim_dt {cfg.sim_dt:g} s, ctrl_dt {cfg.ctrl_dt:g} s, "
           f"plan_dt {cfg.plan_dt:g} s, record_dt {cfg.record_dt:g} s; cpus {os.cpu_count()}, "
           f"load {os.getloadavg()[0]:.1f}, CPU time stolen by the hypervisor {steal_share(cpu0, cpu1)}")
-    print(f"  CPU: {cpu_features()}; ConvAE precision {a.precision}, runtime {a.runtime}, 1 torch thread; "
+    print(f"  CPU: {cpu_description()}; ConvAE precision {a.precision}, runtime {a.runtime}, 1 torch thread; "
           f"filter {'off' if a.no_filter else 'on'}")
     print(f"  physics   {tm.physics:7.2f} s  ({cfg.duration / cfg.sim_dt / max(tm.physics, 1e-9):,.0f} mj_step/s)")
     print(f"  control   {tm.control:7.2f} s  ({1e6 * tm.control / (cfg.duration / cfg.ctrl_dt):.0f} µs per tick)")

@@ -22,12 +22,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_patrol import cpu_features  # noqa: E402
 from controllers.training.dataset import draw_team
 from controllers.convae.extract import extract_relays
 from controllers.convae.images import render, size_for_extent
 from controllers.expert import mst_seed
 from controllers.planner import REFERENCE, ConvAEPlanner, ExpertPlanner
+from sim.provenance import cpu_description
 from sim.radio import ChannelModel
 
 
@@ -92,7 +92,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     teams = teams_with_total(args.total, args.teams, rng)
     print(f"{args.teams} teams of ~{args.total} total agents (task + expert relays), 256-px test distribution; "
-          f"precision {args.precision}, {args.threads} torch thread(s); {cpu_features()}")
+          f"precision {args.precision}, {args.threads} torch thread(s); {cpu_description()}")
     for k, weights in enumerate(args.weights):
         reps = [bench_model(weights, args.precision, teams, expert=k == 0 and not args.no_expert, runtime=args.runtime)
                 for _ in range(max(1, args.repeat))]

@@ -19,9 +19,11 @@ layer), `max_wait`, `forgive_rate` and `reinforce_after` (as `--max-wait`, `--fo
 
 Scenarios run in parallel in local processes (`--workers`, default the core count) or on a
 Ray cluster (`--ray`, `--ray-address`). Each finished scenario is written at once to
-`<out>/rows/<name>.json`, so a rerun skips what is done (resumable; a scenario whose table changed
-or whose row holds an error runs again; `--force` reruns all);
-then `<out>/battery.json`, `battery.csv` and `battery.md` hold the table. Connectivity is
+`<out>/rows/<name>.json`, so a rerun skips what is done (resumable; a scenario whose table changed,
+a row from another commit or other library releases, or a row that holds an error runs again;
+`--force` reruns all); then `<out>/battery.json`, `battery.csv` and `battery.md` hold the table,
+the last naming the commit, libraries and CPU the rows ran with (`sim.provenance`: a patrol is
+deterministic only within one such environment). Connectivity is
 measured at every control step (10 Hz) over the task robots and the working relays, and
 counted only where the working relays can connect the team at all (`sim.patrol.can_connect`)
 and outside the break after a relay failure that left no spare (`PatrolResult.excused`; each
@@ -55,6 +57,7 @@ from controllers.drive import DriveConfig
 from controllers.limits import check_robot_count
 from controllers.motion import MotionConfig
 from controllers.planner import PRECISIONS
+from sim.provenance import describe, environment, same_environment
 from sim.radio import check_power
 from sim.workers import (RayUnavailable, ignore_further_interrupts, interrupt_in, quiet_worker, ray_map,
                          sigterm_as_interrupt, stop_workers)
@@ -226,7 +229,8 @@ def run_scenario(sc: Scenario, record_dir: str | None = None) -> Row:
 
     A scenario that raises becomes a row with `extra["error"]` (and 0 % connected), so one bad
     scenario never costs the others' results. Every row carries the scenario it measured
-    (`extra["scenario"]`), so that a resumed battery reruns a scenario whose table changed."""
+    (`extra["scenario"]`), so that a resumed battery reruns a scenario whose table changed, and
+    the environment it ran in (`extra["environment"]`: `sim.provenance.environment`)."""
     try:
         row = _measure(sc, record_dir)
     except Exception as exc:  # noqa: BLE001 (reported in the row and the table)
@@ -237,6 +241,7 @@ def run_scenario(sc: Scenario, record_dir: str | None = None) -> Row:
                    real_time_factor=float("nan"), robot_contacts=0,
                    extra={"error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"})
     row.extra["scenario"] = scenario_key(sc)
+    row.extra["environment"] = environment()
     return row
 
 
@@ -371,8 +376,23 @@ def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
               "The break after a failure without `*` (no spare was left) is not counted in the connected column; "
               "counted, it gives: " + (", ".join(f"{r.name} {r.connected_with_excused_pct:.2f} %" for r in rows
                                                   if r.excused_pct > 0) or "no change") + "."]
+    lines += ["", *_environment_lines(rows)]
     paths["md"].write_text("\n".join(lines) + "\n")
     return paths
+
+
+def _environment_lines(rows: list[Row]) -> list[str]:
+    """Where the rows ran (`sim.provenance.describe`), one line per environment with its row count:
+    rows compare like with like only within one."""
+    envs: dict[str, int] = {}
+    for r in rows:
+        env = r.extra.get("environment")
+        key = describe(env) if env else "an environment it did not record"
+        envs[key] = envs.get(key, 0) + 1
+    if len(envs) == 1:
+        return [f"Run with {next(iter(envs))}."]
+    return [f"Rows from {len(envs)} environments (rows compare only within one; `--force` reruns every row here):",
+            "", *(f"- {n} row{'s' if n > 1 else ''}: {key}" for key, n in envs.items())]
 
 
 def run_battery(scenarios: list[Scenario], out: Path, workers: int = 0, force: bool = False,
@@ -380,8 +400,10 @@ def run_battery(scenarios: list[Scenario], out: Path, workers: int = 0, force: b
                 progress: bool = True) -> list[Row]:
     """Run the scenarios not yet in `<out>/rows/` (all with `force`), then write the tables.
 
-    A row counts as done only for the scenario it measured, and never when it holds an error: a
-    scenario edited in its file, or one that failed (e.g. on a bug since fixed), runs again."""
+    A row counts as done only for the scenario it measured, with the code and libraries this
+    process has (`sim.provenance.same_environment`), and never when it holds an error: a scenario
+    edited in its file, a row from another commit or another MuJoCo, NumPy, ... release, or one
+    that failed (e.g. on a bug since fixed), runs again."""
     from sim.recorders import writable_dir
 
     rows_dir = out / "rows"
@@ -402,7 +424,9 @@ def run_battery(scenarios: list[Scenario], out: Path, workers: int = 0, force: b
         if row.name in wanted and not force and "error" not in row.extra:
             done[row.name] = row
     keys = {sc.name: scenario_key(sc) for sc in scenarios}
-    done = {name: row for name, row in done.items() if row.extra.get("scenario") == keys[name]}
+    here = environment()
+    done = {name: row for name, row in done.items()
+            if row.extra.get("scenario") == keys[name] and same_environment(row.extra.get("environment"), here)}
     todo = [sc for sc in scenarios if sc.name not in done]
     workers = workers or (os.cpu_count() or 1)
     bar = _bar(len(scenarios), len(done), progress)

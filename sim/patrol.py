@@ -52,6 +52,7 @@ from controllers.traffic import crossing_scale, headway_scale, passing_offset, r
 from controllers.transition import in_step_velocity
 from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
 from sim.frames import PlanFrame, PoseFrame
+from sim.provenance import describe, environment
 from sim.recorders import Recorders, open_recorders
 from sim.plan_worker import PlanWorker
 from sim.recorders.background import BackgroundRecorders
@@ -589,9 +590,11 @@ class _PatrolLoop:
 
 
 def run_metadata(cfg: PatrolConfig) -> dict[str, str]:
-    """What a recording records about its run: every setting, the code version and the model's checksum."""
+    """What a recording records about its run: every setting, the code version, the libraries and CPU it
+    ran with (`sim.provenance`) and the model's checksum."""
     meta = {f.name: repr(getattr(cfg, f.name)) for f in fields(cfg) if f.name not in ("progress",)}
-    meta.update(name=cfg.run_name(), relaynet_version=VERSION, git_commit=_git_commit())
+    env = environment()
+    meta.update(name=cfg.run_name(), relaynet_version=VERSION, git_commit=env["commit"], environment=describe(env))
     if cfg.planner == "convae":
         weights = patrol_weights(cfg)
         try:
@@ -600,23 +603,6 @@ def run_metadata(cfg: PatrolConfig) -> dict[str, str]:
         except OSError:
             meta["model_sha256"] = "unreadable"
     return meta
-
-
-def _git_commit() -> str:
-    """The checkout's commit (with "+dirty" when files changed), or "" outside a git checkout."""
-    import subprocess
-
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, timeout=5)
-        if head.returncode != 0:
-            return ""
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        return head.stdout.strip() + ("+dirty" if dirty else "")
-    except (OSError, subprocess.TimeoutExpired):
-        return ""
 
 
 def _check_robot_count(n_task: int, n_relay: int) -> None:
@@ -1282,6 +1268,7 @@ def summary_record(res: PatrolResult) -> dict:
     lam = res.ctrl_lambda2[res.counted]
     return {
         "version": VERSION,
+        "environment": environment(),  # the run repeats to the bit only with these (sim.provenance)
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in (
             ("n_task", cfg.n_task), ("n_relay", cfg.n_relay), ("power_dbm", cfg.power_dbm), ("duration_s", cfg.duration),
             ("seed", cfg.seed), ("planner", cfg.planner), ("raw", cfg.raw), ("weights", cfg.weights),

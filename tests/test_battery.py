@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from sim import battery
+from sim.provenance import describe, environment
 
 SHORT = """
 [[scenario]]
@@ -46,7 +47,12 @@ def test_a_short_battery_holds_and_writes_its_tables(tmp_path: Path, capsys: pyt
     assert all(r["connected_pct"] == 100.0 and r["feasible_steps"] > 0 and r["real_time_factor"] > 0 for r in rows)
     assert all(0.0 <= r["robust_pct"] <= 100.0 for r in rows)
     assert (out / "battery.csv").read_text().count("\n") == 4
-    assert "3 of 3 scenarios connected" in (out / "battery.md").read_text()
+    table = (out / "battery.md").read_text()
+    assert "3 of 3 scenarios connected" in table
+    # each row says what it ran with, and so does the table (a patrol repeats only there)
+    env = environment()
+    assert all(r["extra"]["environment"] == env for r in rows)
+    assert f"Run with {describe(env)}." in table and f"mujoco {env['mujoco']}" in table
     # resumable: a second run finds every row and runs nothing
     mtime = (out / "rows" / "fig8.json").stat().st_mtime_ns
     assert battery.main(["--scenarios", str(spec), "--out", str(out), "--no-progress"]) == 0
@@ -75,6 +81,23 @@ def test_a_resumed_battery_reruns_edited_and_failed_scenarios(tmp_path: Path, mo
     spec.write_text("[[scenario]]\nname = 'a'\npower = 18.0\n[[scenario]]\nname = 'bad'\n")
     assert battery.main(args) == 0 and ran[3:] == [("a", 18.0)]  # the edited one again
     assert battery.main(args) == 0 and len(ran) == 4  # nothing left to run
+    # a row made with another MuJoCo release, or one that does not say, is another run's: again
+    row_a, row_bad = out / "rows" / "a.json", out / "rows" / "bad.json"
+    edited = json.loads(row_a.read_text())
+    edited["extra"]["environment"]["mujoco"] = "0.0.1"
+    row_a.write_text(json.dumps(edited))
+    old = json.loads(row_bad.read_text())
+    del old["extra"]["environment"]
+    row_bad.write_text(json.dumps(old))
+    assert battery.main(args) == 0 and sorted(ran[4:]) == [("a", 18.0), ("bad", 21.0)]
+    assert battery.main(args) == 0 and len(ran) == 6
+    # the CPU is reported, not compared: a cluster's rows stay done
+    edited = json.loads(row_a.read_text())
+    edited["extra"]["environment"]["cpu"] = "another CPU (avx512f, bf16 units)"
+    row_a.write_text(json.dumps(edited))
+    assert battery.main(args) == 0 and len(ran) == 6
+    table = (out / "battery.md").read_text()
+    assert "Rows from 2 environments" in table and "1 row: " in table and "another CPU" in table
 
 
 def test_the_edge_case_set_runs_every_row(tmp_path: Path) -> None:

@@ -522,6 +522,8 @@ def test_summary_json_is_written_for_scripts(tmp_path: Path) -> None:
     assert rec["config"]["max_wait_s"] is None  # the default: no limit on waiting
     assert rec["control_steps"] == 21 and rec["config"]["planner"] == "expert"
     assert rec["staged_ticks"] == 0  # nobody waited on a 2 s patrol
+    from sim.provenance import environment
+    assert rec["environment"] == environment()  # what the run repeats with
     assert set(rec["recordings"]) == {"rrd", "mcap"} and rec["real_time_factor"] > 0
     one_line_error(run(*SHORT, "--out", str(tmp_path), "--overwrite", "--summary-json", str(tmp_path / "no" / "s.json")),
                    2, "--summary-json")
@@ -541,6 +543,8 @@ def test_mcap_says_what_run_it_is(tmp_path: Path) -> None:
             seqs.setdefault(ch.topic, []).append(msg.sequence)
     assert meta["n_relay"] == "4" and meta["planner"] == "'expert'" and meta["name"] == "m"
     assert meta["relaynet_version"] and "duration" in meta
+    from sim.provenance import describe, environment
+    assert meta["environment"] == describe(environment()) and meta["git_commit"] == environment()["commit"]
     for topic, seq in seqs.items():
         assert seq == list(range(1, len(seq) + 1)), topic
 

@@ -13,7 +13,6 @@ import hashlib
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 import warnings
@@ -25,6 +24,7 @@ import torch
 
 from controllers.convae.model import RETRAIN_HINT
 from controllers.planner import DEFAULT_WEIGHTS, ConvAEPlanner, DisconnectedPlanWarning, Plan
+from sim.provenance import environment
 from sim.radio import ChannelModel, algebraic_connectivity, power_to_connect
 
 REFERENCE = ChannelModel(0.0)  # the paper scores every configuration at 0 dBm
@@ -151,23 +151,13 @@ def load_planner(path: Path | None) -> LoadedModel:
 
 
 def machine_info() -> dict:
-    """CPU, cores, library versions and the load when the run ended: timings mean nothing without them."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit = ""
-    return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-            "numpy": np.__version__, "python": platform.python_version(), "platform": platform.platform(),
-            "git_commit": commit, "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+    """CPU (with its vector width and bf16 units), cores, library versions and the load when the run
+    ended: timings mean nothing without them."""
+    env = environment()
+    return {"cpu": env["cpu"], "cores": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "numpy": np.__version__, "python": platform.python_version(),
+            "platform": platform.platform(), "git_commit": env["commit"],
+            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
 
 def source_fingerprint() -> str:
