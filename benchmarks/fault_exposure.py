@@ -6,8 +6,10 @@ Each scenario of a battery file runs without its failures. At every planning tic
 are cut vertices of the team as it stands (λ2 without one at or below the connectivity
 tolerance) are counted, split by whether that tick's targets were 1-robust: there the cut
 vertices are relays on their way (a transition the motion does not keep robust), elsewhere no
-1-robust placement fitted the working relays. `benchmarks/fault_tolerance.py` gives the pooled
-share from recordings; this says which of the two a remedy has to address.
+1-robust placement fitted the working relays. The first kind is split further: relays still
+driving to their posts (to a post without a twin, to one of a twin pair whose other relay is
+elsewhere, or beside their twin) and relays at their posts. `benchmarks/fault_tolerance.py` gives
+the pooled share from recordings; this says which a remedy has to address.
 
     .venv/bin/python benchmarks/fault_exposure.py sim/scenarios/failures-tuning.toml [--only NAME ...] [--workers 2]
 
@@ -29,28 +31,65 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controllers.robust import removal_lambda2  # noqa: E402
 from sim.battery import Scenario, load_scenarios, patrol_config  # noqa: E402
-from sim.radio import CONNECTED_TOL  # noqa: E402
+from sim.radio import CONNECTED_TOL, algebraic_connectivity  # noqa: E402
 
 
-def exposure(sc: Scenario) -> tuple[str, np.ndarray]:
-    """(name, counts `(2, 2)`): rows robust targets / not, columns cut relay-ticks / relay-ticks."""
+AT_POST_M = 10.0  # m; a relay closer than this to its waypoint stands at its post
+TWIN_NEAR_M = 8.0  # m; posts (or relays) this close are twins (the pairs stand TWIN_M = 5.4 m apart)
+KINDS = ("driving, post without a twin", "driving, its twin's relay elsewhere", "driving beside its twin",
+         "at its post")
+
+
+def _kinds(relay_xy: np.ndarray, goal_xy: np.ndarray, cut: np.ndarray) -> np.ndarray:
+    """Counts `(4,)` of the cut relays `cut` `(W,)` bool by `KINDS`, from the working relays'
+    positions and waypoints `(W, 2)`."""
+    away = np.hypot(*(goal_xy - relay_xy).T)  # (W,)
+    post_gap = np.hypot(*(goal_xy[:, None] - goal_xy[None]).transpose(2, 0, 1)) + np.diag(np.full(len(away), np.inf))
+    out = np.zeros(len(KINDS), dtype=int)
+    for i in np.flatnonzero(cut):
+        twins = np.flatnonzero(post_gap[i] < TWIN_NEAR_M)
+        if away[i] <= AT_POST_M:
+            out[3] += 1
+        elif not len(twins):
+            out[0] += 1
+        else:
+            out[2 if np.hypot(*(relay_xy[twins] - relay_xy[i]).T).min() < TWIN_NEAR_M else 1] += 1
+    return out
+
+
+def exposure(sc: Scenario) -> tuple[str, np.ndarray, np.ndarray]:
+    """(name, counts `(2, 2)`, kinds `(4,)`): rows robust targets / not, columns cut relay-ticks /
+    relay-ticks; the cut relays at ticks with 1-robust targets by `KINDS`.
+
+    Read at each planning tick, after it set the waypoints, from the positions it was given (a
+    wrapper around `HighLevelController.tick`)."""
+    import controllers.high_level as high_level
     from sim.patrol import run_patrol
 
     counts = np.zeros((2, 2), dtype=int)
-    with tempfile.TemporaryDirectory(prefix="exposure-") as tmp:
-        res = run_patrol(patrol_config(replace(sc, failures=()), Path(tmp)))
-    cfg = res.config
-    n = cfg.n_task
-    for k, t in enumerate(res.times):
-        spare = int(res.relays_available[k]) - int(res.relays_planned[k])
-        if spare <= 0 or res.lambda2[k] <= CONNECTED_TOL or cfg.n_relay == 0:
-            continue
-        s = int(round(t / cfg.record_dt))  # the record sample at this tick (no failures: every relay works)
-        team = np.vstack([res.task_xy[s], res.relay_xy[s]])  # (N + M, 2)
-        lam = removal_lambda2(team, n + np.arange(cfg.n_relay), cfg.channel)  # (M,)
-        row = 0 if res.tick_robust[k] else 1
-        counts[row] += (int(np.sum(lam <= CONNECTED_TOL)), cfg.n_relay)
-    return sc.name, counts
+    kinds = np.zeros(len(KINDS), dtype=int)
+    tick = high_level.HighLevelController.tick
+
+    def counted(hl: high_level.HighLevelController, t: float, task_xy: np.ndarray, relay_xy: np.ndarray,
+                *args: object, **kwargs: object) -> high_level.TickResult:
+        res = tick(hl, t, task_xy, relay_xy, *args, **kwargs)
+        w = np.flatnonzero(hl.available)
+        team = np.vstack([task_xy, relay_xy[w]])  # (N + W, 2)
+        if len(w) - res.relays_planned <= 0 or algebraic_connectivity(team, hl.cfg.channel) <= CONNECTED_TOL:
+            return res
+        cut = removal_lambda2(team, len(task_xy) + np.arange(len(w)), hl.cfg.channel) <= CONNECTED_TOL  # (W,)
+        counts[0 if res.robust else 1] += (int(cut.sum()), len(w))
+        if res.robust:
+            kinds[:] += _kinds(relay_xy[w], hl.goal_xy[w], cut)
+        return res
+
+    high_level.HighLevelController.tick = counted  # this worker process runs one patrol at a time
+    try:
+        with tempfile.TemporaryDirectory(prefix="exposure-") as tmp:
+            run_patrol(patrol_config(replace(sc, failures=()), Path(tmp)))
+    finally:
+        high_level.HighLevelController.tick = tick
+    return sc.name, counts, kinds
 
 
 def _share(c: np.ndarray) -> str:
@@ -66,14 +105,21 @@ def main(argv: list[str] | None = None) -> int:
     scenarios = [s for s in load_scenarios(args.scenarios) if args.only is None or s.name in args.only]
     print("| scenario | robust targets: cut relay-ticks | not robust: cut relay-ticks |\n|---|---|---|")
     pooled = np.zeros((2, 2), dtype=int)
+    pooled_kinds = np.zeros(len(KINDS), dtype=int)
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
-        for name, c in pool.map(exposure, scenarios):
+        for name, c, k in pool.map(exposure, scenarios):
             pooled += c
+            pooled_kinds += k
             print(f"| {name} | {_share(c[0])} | {_share(c[1])} |", flush=True)
     cut = pooled[:, 0].sum()
     print(f"| pooled | {_share(pooled[0])} | {_share(pooled[1])} |")
     if cut:
         print(f"\ncut relay-ticks while the targets were 1-robust (relays in transit): {pooled[0, 0] / cut:.0%}")
+    if pooled[0, 0]:
+        print(f"\nthose {pooled[0, 0]} cut relays, by kind (driving: more than {AT_POST_M:g} m from the waypoint; "
+              f"twins: posts within {TWIN_NEAR_M:g} m):")
+        for kind, count in zip(KINDS, pooled_kinds):
+            print(f"  {kind}: {count}")
     return 0
 
 
