@@ -465,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run only these scenarios")
     p.add_argument("--duration", type=float, default=None, help="override every scenario's duration (s)")
     p.add_argument("--out", type=Path, default=Path("battery"), help="output folder (default battery/)")
-    p.add_argument("--workers", type=int, default=0, help="local worker processes (default: the core count)")
+    p.add_argument("--workers", type=int, default=0, help="local worker processes (default 0: the core count)")
     p.add_argument("--ray", action="store_true", help="run on a local Ray instance (needs the 'cluster' extra)")
     p.add_argument("--ray-address", default=None, help="run on this Ray cluster")
     p.add_argument("--force", action="store_true", help="rerun scenarios already in <out>/rows/ (without it, a row is reused only for "
