@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controllers.robust import removal_lambda2  # noqa: E402
 from sim.battery import Scenario, load_scenarios, patrol_config  # noqa: E402
-from sim.radio import CONNECTED_TOL, algebraic_connectivity  # noqa: E402
+from sim.radio import CONNECTED_TOL, algebraic_connectivity, pairwise_distances  # noqa: E402
 
 
 AT_POST_M = 10.0  # m; a relay closer than this to its waypoint stands at its post
@@ -44,13 +44,14 @@ def _kinds(relay_xy: np.ndarray, goal_xy: np.ndarray, cut: np.ndarray) -> np.nda
     """Counts `(4,)` of the cut relays `cut` `(W,)` bool by `KINDS`, from the working relays'
     positions and waypoints `(W, 2)`."""
     away = np.hypot(*(goal_xy - relay_xy).T)  # (W,)
-    post_gap = np.hypot(*(goal_xy[:, None] - goal_xy[None]).transpose(2, 0, 1)) + np.diag(np.full(len(away), np.inf))
+    post_gap = pairwise_distances(goal_xy)[1] + np.diag(np.full(len(away), np.inf))  # (W, W)
     out = np.zeros(len(KINDS), dtype=int)
     for i in np.flatnonzero(cut):
-        twins = np.flatnonzero(post_gap[i] < TWIN_NEAR_M)
         if away[i] <= AT_POST_M:
             out[3] += 1
-        elif not len(twins):
+            continue
+        twins = np.flatnonzero(post_gap[i] < TWIN_NEAR_M)
+        if not len(twins):
             out[0] += 1
         else:
             out[2 if np.hypot(*(relay_xy[twins] - relay_xy[i]).T).min() < TWIN_NEAR_M else 1] += 1

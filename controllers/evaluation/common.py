@@ -154,8 +154,8 @@ def machine_info() -> dict:
     """CPU (with its vector width and bf16 units), cores, library versions and the load when the run
     ended: timings mean nothing without them."""
     env = environment()
-    return {"cpu": env["cpu"], "cores": os.cpu_count(), "torch": torch.__version__,
-            "torch_threads": torch.get_num_threads(), "numpy": np.__version__, "python": platform.python_version(),
+    return {"cpu": env["cpu"], "cores": os.cpu_count(), "torch": env["torch"],
+            "torch_threads": torch.get_num_threads(), "numpy": env["numpy"], "python": env["python"],
             "platform": platform.platform(), "git_commit": env["commit"],
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
