@@ -53,7 +53,7 @@ class Plan:
     input_image: np.ndarray | None = None  # (S, S) ConvAE input
     output_image: np.ndarray | None = None  # (S, S) ConvAE output
     lambda2: float = 0.0  # of [task; relay] at the requested power
-    connected: bool = False
+    connected: bool = False  # a team of one is connected (it has no link to lose); λ2 is 0 there
     image_extent: tuple[float, float, float, float] | None = None  # (xmin, xmax, ymin, ymax) m the images cover
 
 
@@ -140,7 +140,7 @@ def _finish(task_xy: np.ndarray, relay_xy: np.ndarray, needed: int, channel: Cha
     team = np.vstack([task_xy, relay_xy])
     lam = algebraic_connectivity(team, channel) if len(team) >= 2 else 0.0
     inp, out, extent = images if images is not None else (None, None, None)
-    return Plan(relay_xy, needed, inp, out, lam, len(team) >= 2 and lam > CONNECTED_TOL, extent)  # = connected()
+    return Plan(relay_xy, needed, inp, out, lam, len(team) < 2 or lam > CONNECTED_TOL, extent)  # = connected()
 
 
 def _bf16_copy(model: "ConvAE") -> "ConvAE":

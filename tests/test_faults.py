@@ -105,6 +105,15 @@ def test_coincident_task_agents_get_one_chain_of_relays() -> None:
     assert len(relays) == 2 and np.all(relays[:, 0] > 1.0)  # on the 100 m edge, not the 0 m one
 
 
+@pytest.mark.parametrize("make", [ExpertPlanner, ConvAEPlanner.load])
+def test_a_team_of_one_needs_no_relay_and_is_connected(make) -> None:  # noqa: ANN001
+    """One agent has no link to keep: no relays, `connected`, and no warning that it is not."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DisconnectedPlanWarning)
+        plan = make().plan_detailed(np.array([[3.0, 4.0]]), 10.0)
+    assert plan.relay_xy.shape == (0, 2) and plan.connected
+
+
 @pytest.mark.parametrize("make", [lambda: optimize, lambda: ExpertPlanner().plan, lambda: ConvAEPlanner.load().plan])
 def test_a_team_too_wide_is_refused_up_front(make) -> None:  # noqa: ANN001
     t0 = time.perf_counter()
