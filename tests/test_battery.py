@@ -225,8 +225,11 @@ def test_the_failure_scenarios_are_routes_of_their_own_and_each_has_a_failure() 
     assert all(1 <= len(s.failures) <= 2 for s in tune)
 
 
-@pytest.mark.parametrize("name", ["mixed.toml", "mixed2.toml", "mixed3.toml", "mixed4.toml", "mixed5.toml",
-                                  "mixed6.toml", "fig8.toml"])
+FRESH_SETS = ("mixed.toml", "mixed2.toml", "mixed3.toml", "mixed4.toml", "mixed5.toml", "mixed6.toml", "fig8.toml",
+              "failures-wide.toml", "failures-wide-holdout.toml")
+
+
+@pytest.mark.parametrize("name", FRESH_SETS)
 def test_the_fresh_sets_are_routes_of_their_own_and_remade_from_their_headers(tmp_path: Path, name: str) -> None:
     """The sets made by `benchmarks/make_scenarios.py` are on route seeds (or, Fig. 8, names) no
     other set uses, and the script with the arguments a file's header names makes it again."""
@@ -237,13 +240,13 @@ def test_the_fresh_sets_are_routes_of_their_own_and_remade_from_their_headers(tm
     path = battery.DEFAULT_SCENARIOS.with_name(name)
     fresh = battery.load_scenarios(path)
     others = []
-    for other in ("battery.toml", "tuning.toml", "holdout.toml", "failures.toml", "failures-tuning.toml",
-                  "mixed.toml", "mixed2.toml", "mixed3.toml", "mixed4.toml", "mixed5.toml", "mixed6.toml", "fig8.toml"):
+    for other in ("battery.toml", "tuning.toml", "holdout.toml", "failures.toml", "failures-tuning.toml", *FRESH_SETS):
         if other != name:
             others += battery.load_scenarios(battery.DEFAULT_SCENARIOS.with_name(other))
     assert len(fresh) >= 20 and {s.seed for s in fresh if s.seed is not None}.isdisjoint({s.seed for s in others})
     assert {s.name for s in fresh}.isdisjoint({s.name for s in others})
-    assert 0 < sum(bool(s.failures) for s in fresh) < len(fresh)
+    failing = sum(bool(s.failures) for s in fresh)
+    assert failing == len(fresh) if name.startswith("failures-") else 0 < failing < len(fresh)
     args = re.search(r"make_scenarios.py (.*) --out", path.read_text()).group(1).split()
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "make_scenarios.py"
     subprocess.run([sys.executable, str(script), *args, "--out", str(tmp_path / "m.toml")], check=True,
