@@ -35,7 +35,7 @@ from controllers.convae.images import image_extent, render, size_for_extent
 from controllers.convae.lloyd import precompile
 from controllers.expert import FAST_METHOD, DisconnectedPlanWarning, ExpertConfig, Method, mst_seed, optimize
 from controllers.limits import check_image_size, check_team_size
-from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity, check_positions, check_power, connected, mst_edges, split_edges
+from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity, check_positions, check_power, connected, spread_on_mst
 
 DEFAULT_WEIGHTS = assets.path("models", "convae.pt")
 # The distilled student (controllers.training.distill): a narrower net for CPUs without bf16 units;
@@ -88,11 +88,7 @@ def allocate_relays(task_xy: np.ndarray, channel: ChannelModel, budget: int) -> 
     full = mst_seed(task_xy, channel)
     if len(full) <= budget or len(task_xy) < 2:
         return full
-    i, j, length = mst_edges(task_xy)  # (E,); coincident agents stay edges of length 0
-    count = np.zeros(len(length), int)
-    for _ in range(budget):
-        count[np.argmax(length / (count + 1))] += 1
-    return split_edges(task_xy, i, j, count)
+    return spread_on_mst(task_xy, budget)  # coincident agents stay edges of length 0
 
 
 def fill_gaps(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel) -> np.ndarray:

@@ -56,7 +56,7 @@ from sim.provenance import describe, environment
 from sim.recorders import Recorders, open_recorders
 from sim.plan_worker import PlanWorker
 from sim.recorders.background import BackgroundRecorders
-from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power, laplacian, mst_relays
+from sim.radio import CONNECTED_TOL, ChannelModel, adjacency, algebraic_connectivity, check_power, laplacian, mst_relays, spread_on_mst
 from sim.world.routes import PATROL_SPEED, RouteProgress, RouteSet, due_positions, off_street, routes_for
 from sim.world.scene import CITY_XML, DRIVABLE_BOX, ROBOT_XML, SceneConfig, World, build_world
 from sim.version import VERSION, add_version_flag
@@ -392,12 +392,21 @@ def team_links(xy: np.ndarray, channel: ChannelModel) -> tuple[float, np.ndarray
 
 
 def can_connect(task_xy: np.ndarray, n_relay: int, channel: ChannelModel) -> bool:
-    """Whether `n_relay` relays can connect the task team `(N, 2)`: the relays that split every
-    edge of its minimum spanning tree into hops shorter than d_c are no more than `n_relay`.
+    """Whether `n_relay` relays can connect the task team `(N, 2)`: spread over the edges of its
+    minimum spanning tree (`sim.radio.spread_on_mst`, the longest hops shortened first), they make
+    a team with λ2 above `CONNECTED_TOL`.
 
-    The MST count is what the patrol calls feasible; a Steiner placement may need fewer.
+    Why λ2 and not only the count of hops shorter than d_c: hops just under d_c have rates near 0,
+    and a chain of them stays at the tolerance (two robots closing to 3 d_c with two relays
+    between them have no connected placement until every hop is well inside d_c). This MST
+    placement is what the patrol calls feasible; a Steiner placement may need fewer relays.
     """
-    return mst_relays(task_xy, channel.cutoff_distance) <= n_relay
+    task_xy = np.asarray(task_xy, dtype=float)
+    if len(task_xy) < 2:
+        return True
+    if mst_relays(task_xy, channel.cutoff_distance) > n_relay:
+        return False  # some MST edge keeps a hop of d_c or more: no link there
+    return algebraic_connectivity(np.vstack([task_xy, spread_on_mst(task_xy, n_relay)]), channel) > CONNECTED_TOL
 
 
 class _PatrolLoop:
@@ -1089,8 +1098,8 @@ def build_parser() -> argparse.ArgumentParser:
                         f"`rerun` first; default URL {LIVE_URL}, the viewer's own)")
     p.add_argument("--assert-connected", action="store_true",
                    help="exit 1 if λ2 <= 5e-4 at any control step where the working relays can connect the team "
-                        "(moments where the task team's MST needs more relays than work, and the break after a "
-                        "--fail-relay that left no spare relay, are reported, not failed)")
+                        "(moments where the working relays spread over the task team's MST would not connect it, "
+                        "and the break after a --fail-relay that left no spare relay, are reported, not failed)")
     p.add_argument("--fail-relay", type=_failure, action="append", default=[], metavar="ID@T",
                    help="relay ID stops working at T seconds (repeatable)")
     p.add_argument("--summary-json", type=Path, default=None, metavar="PATH",
@@ -1201,7 +1210,7 @@ def summary(res: PatrolResult) -> str:
          f"control steps ({1 / cfg.ctrl_dt:g} Hz; min λ2 {_min_feasible(res):.4g})" if res.counted.any() else
          "no feasible control step to judge (the working relays could never connect the team, or every "
          "break followed a failure that left no spare)")
-        + f"; infeasible (the task team's MST needs more relays than work) at {100 * res.infeasible_share:.1f}% "
+        + f"; infeasible (the working relays spread over the task team's MST would not connect it) at {100 * res.infeasible_share:.1f}% "
         f"of {len(res.ctrl_times)} steps"
         + (f"; {100 * res.excused_share:.1f}% in breaks after failures that left no spare (not counted)"
            if res.excused.any() else ""),

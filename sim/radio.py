@@ -355,6 +355,17 @@ def split_edges(xy: np.ndarray, i: np.ndarray, j: np.ndarray, count: np.ndarray)
     return a + frac[:, None] * (b - a)
 
 
+def spread_on_mst(xy: np.ndarray, budget: int) -> np.ndarray:
+    """`budget` relays `(budget, 2)` on the MST edges of `xy` `(N, 2)`, each to the edge whose hops
+    are longest at the time (so the longest hop ends as short as `budget` relays make it); an edge
+    with k relays has k + 1 equal hops."""
+    i, j, length = mst_edges(xy)  # (E,)
+    count = np.zeros(len(length), int)
+    for _ in range(budget if len(length) else 0):
+        count[np.argmax(length / (count + 1))] += 1
+    return split_edges(xy, i, j, count)
+
+
 def mst_relays(xy: np.ndarray, hop_m: float) -> int:
     """Relays that split every MST edge of `xy` `(N, 2)` into hops of at most `hop_m`."""
     return int(relays_per_edge(mst_edges(xy)[2], hop_m).sum())

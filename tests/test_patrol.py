@@ -603,9 +603,26 @@ def test_too_few_relays_are_reported_as_infeasible_not_failed(tmp_path: Path,
                         "--no-progress"])
     out = capsys.readouterr().out
     assert code == 0, out
-    assert "infeasible (the task team's MST needs more relays than work) at 100.0% of 51 steps" in out
+    assert ("infeasible (the working relays spread over the task team's MST would not connect it) at 100.0% of 51 "
+            "steps") in out
     assert patrol.can_connect(np.array([[0.0, 0.0], [350.0, 0.0]]), 1, ChannelModel(21.0))
     assert not patrol.can_connect(np.array([[0.0, 0.0], [450.0, 0.0]]), 1, ChannelModel(21.0))
+
+
+@pytest.mark.parametrize("power", [9.0, 21.0])
+def test_hops_just_inside_the_cutoff_are_no_feasible_placement(power: float) -> None:
+    """Two robots 3 d_c apart less a centimetre: two relays split the gap into hops shorter than
+    d_c, so the MST count calls it feasible, but every hop's rate is ~0 and no placement connects
+    the pair at the tolerance; `can_connect` agrees with λ2 of the even split on both sides."""
+    ch = ChannelModel(power)
+    for gap, expect in ((3 * ch.cutoff_distance - 0.01, False), (3 * ch.comm_range, True)):
+        pair = np.array([[0.0, 0.0], [gap, 0.0]])
+        assert patrol.mst_relays(pair, ch.cutoff_distance) == 2
+        even = np.array([[gap / 3, 0.0], [2 * gap / 3, 0.0]])
+        assert (algebraic_connectivity(np.vstack([pair, even]), ch) > 5e-4) is expect
+        assert patrol.can_connect(pair, 2, ch) is expect
+        assert patrol.can_connect(pair[::-1] + 40.0, 2, ch) is expect  # order and translation
+    assert patrol.can_connect(np.array([[0.0, 0.0]]), 0, ch)  # one robot has no link to keep
 
 
 def test_task_robots_wait_only_so_long_for_a_team_no_placement_connects(tmp_path: Path,

@@ -106,8 +106,8 @@ TEAM_STATE_SCHEMA: dict[str, Any] = {
 TEAM_POSES_SCHEMA: dict[str, Any] = {
     "title": "relaynet.TeamPoses",
     "description": "Team state at one control step (10 Hz); positions in metres, world frame. λ2 is over the task "
-                   "robots and the active relays; feasible is false when the working relays cannot connect the "
-                   "task team by any placement (the task team's MST needs more relays than work).",
+                   "robots and the active relays; feasible is false when the team is broken and the working relays, "
+                   "spread over the task team's minimum spanning tree, would not connect it either (λ2 <= 5e-4).",
     "type": "object",
     "properties": {**_TEAM_FIELDS, "feasible": {"type": "boolean"}},
     "required": ["t", "task_xy", "relay_xy", "relay_active", "lambda2", "connected", "power_dbm"],
