@@ -7,6 +7,9 @@ a random moment leaves the team connected. It is read off every planning tick of
 so it measures fault tolerance on failure-free routes, with far less noise than a handful of
 scripted failures, whose outcome hangs on which relay happens to fail when.
 
+The battery's *loss-safe relays* column (`PatrolResult.loss_safe_share`) is the first figure below,
+counted in the patrol itself; this reads it back from the recordings and adds the others.
+
 Printed per scenario and pooled: that share over the ticks where the plan left a spare (where
 fault tolerance is the spares' job) and over all connected ticks; the cut vertices and spares
 per working relay; and how many relays stood within `--pair-m` of another one (a shadow at its

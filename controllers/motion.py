@@ -76,8 +76,8 @@ class MotionConfig:
     max_task_scale: float = 1.0
     # no limit: every scenario set held more of its rows, paid for in delay (docs/DESIGN.md "The yield budget")
     max_lag_s: float = math.inf
-    # ...but where the team is broken and no placement of the working relays connects it (the MST
-    # count, `sim.patrol.can_connect`) at most this long: a wait that cannot pay off must not stand
+    # ...but where the team is broken and no placement of the working relays connects it (spread over
+    # the MST, `sim.patrol.can_connect`) at most this long: a wait that cannot pay off must not stand
     # the patrol still for good (docs/DESIGN.md "The yield budget")
     infeasible_max_lag_s: float = 60.0
     forgive_rate: float = 0.5  # s of lag forgiven per s driven on schedule (0: lag is owed for good)

@@ -130,6 +130,9 @@ class Row:
     excused_pct: float = 0.0
     connected_with_excused_pct: float = 100.0  # % of feasible control steps connected, excused ones included
     robust_pct: float = 0.0  # % of planning ticks whose targets survived the loss of any one relay (1-robust)
+    # % of the working relays whose loss would have left the team as it stood connected, over the planning
+    # ticks with a spare and a connected team (`PatrolResult.loss_safe_share`; nan: no such tick)
+    loss_safe_pct: float = float("nan")
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -289,7 +292,7 @@ def _measure(sc: Scenario, record_dir: str | None) -> Row:
         relays_in_use=float(np.mean(res.relays_in_use)), relay_km=res.relay_distance / 1e3,
         real_time_factor=res.real_time_factor, robot_contacts=int(res.robot_contacts),
         max_task_lag_s=res.max_task_lag, final_task_lag_s=float(np.max(res.final_task_lag, initial=0.0)),
-        robust_pct=100.0 * res.robust_ticks / max(len(res.times), 1),
+        robust_pct=100.0 * res.robust_ticks / max(len(res.times), 1), loss_safe_pct=100.0 * res.loss_safe_share,
         failure_breaks=" ".join(f"{fb.relay}@{fb.t:g}:{fb.break_s:.1f}s{'*' if fb.spare_left else ''}"
                                 + ("" if fb.break_s == 0 or math.isnan(fb.nearest_m) else f"({fb.nearest_m:.0f}m)")
                                 for fb in res.failure_breaks),
@@ -357,19 +360,24 @@ def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
     lines = [f"{held} of {len(rows)} scenarios connected at 100 % of their feasible control steps (10 Hz)"
              + (f"; {vacuous} of them had no feasible step to judge (–)" if vacuous else "") + ".", "",
              "| scenario | task | dBm | relays | failures | connected (feasible steps) | infeasible | longest break | "
-             "min λ2 | relays in use | relay km | task delay (max / end) | real time | contacts | breaks after failures |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "min λ2 | relays in use | relay km | task delay (max / end) | real time | contacts | loss-safe relays | "
+             "breaks after failures |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if "error" in r.extra:
             lines.append(f"| {r.name} | {r.agents} | {r.power:g} | {r.relays} | {r.failures or '–'} | "
-                         f"error: {r.extra['error']} | | | | | | | | | |")
+                         f"error: {r.extra['error']} | | | | | | | | | | |")
             continue
         lines.append(f"| {r.name} | {r.agents} | {r.power:g} | {r.relays} | {r.failures or '–'} | "
                      f"{_pct(r)} | {r.infeasible_pct:.1f} % | {r.longest_break_s:.1f} s | {_min_lambda2(r)} | "
                      f"{r.relays_in_use:.2f} | {r.relay_km:.2f} | "
                      f"{r.max_task_lag_s:.1f} / {r.final_task_lag_s:.1f} s | {r.real_time_factor:.1f}x | {r.robot_contacts} | "
-                     f"{r.failure_breaks or '–'} |")
-    lines += ["", "Breaks after failures: `relay@t:s`, how long the team stayed disconnected after relay `relay` "
+                     f"{_loss_safe(r)} | {r.failure_breaks or '–'} |")
+    lines += ["", "Loss-safe relays: of the working relays at planning ticks with a spare (the team connected), "
+              "the share whose loss would have left the team as it stood connected, i.e. the chance that a relay "
+              "failing at a random such moment is no break (– where no tick had a spare); over the rows "
+              f"with such ticks, mean {_mean_loss_safe(rows)}.",
+              "", "Breaks after failures: `relay@t:s`, how long the team stayed disconnected after relay `relay` "
               "failed at `t` s (0.0s: it stayed connected); `*`: as many relays worked after it as the plan used; "
               f"`(Dm)`: the nearest working relay stood D m from the failed one (at {DriveConfig().max_speed:g} m/s, "
               f"the relays' top speed while the team is broken, D / {DriveConfig().max_speed:g} s away). "
@@ -379,6 +387,17 @@ def write_tables(rows: list[Row], out: Path) -> dict[str, Path]:
     lines += ["", *_environment_lines(rows)]
     paths["md"].write_text("\n".join(lines) + "\n")
     return paths
+
+
+def _loss_safe(r: Row) -> str:
+    """A row's loss-safe share for the table, or a dash where it had no tick with a spare."""
+    return "–" if math.isnan(r.loss_safe_pct) else f"{r.loss_safe_pct:.1f} %"
+
+
+def _mean_loss_safe(rows: list[Row]) -> str:
+    """The mean loss-safe share over the rows that have one (a dash where none has)."""
+    vals = [r.loss_safe_pct for r in rows if not math.isnan(r.loss_safe_pct) and "error" not in r.extra]
+    return f"{sum(vals) / len(vals):.1f} % ({len(vals)} rows)" if vals else "–"
 
 
 def _environment_lines(rows: list[Row]) -> list[str]:

@@ -48,6 +48,7 @@ from controllers.high_level import HighLevelConfig, HighLevelController, Planner
 from controllers.motion import (MotionConfig, clearance_velocity, filter_velocities, guard_commands,
                                 nominal_velocity, slide_velocity, slides_on)
 from controllers.precompile import precompile_with_notice
+from controllers.robust import removal_lambda2
 from controllers.traffic import crossing_scale, headway_scale, passing_offset, relay_gap_scale
 from controllers.transition import in_step_velocity
 from controllers.planner import PRECISIONS, RUNTIMES  # torch loads only with the ConvAE (make_planner)
@@ -190,7 +191,7 @@ class PatrolResult:
     lambda2: np.ndarray  # (T,) measured λ2 at each tick
     ctrl_times: np.ndarray  # (C,) control step times, s
     ctrl_lambda2: np.ndarray  # (C,) λ2 of task + working relays at every control step
-    ctrl_feasible: np.ndarray  # (C,) bool: the working relays could connect the task team (MST count)
+    ctrl_feasible: np.ndarray  # (C,) bool: the working relays could connect the task team (`can_connect`)
     relay_distance: float  # m driven by all relays together
     relays_in_use: np.ndarray  # (T,) K
     relays_needed: np.ndarray  # (T,) the planner's count before capping
@@ -214,8 +215,22 @@ class PatrolResult:
     # (T,) relays the plan itself used at each tick, without the relays 1-robust targets add (empty: relays_in_use)
     relays_planned: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     tick_robust: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (T,) targets 1-robust
+    # (T,) at each planning tick with the team connected, the working relays whose loss would have left the
+    # team as it stood connected (`loss_safe`), of how many worked; and whether the plan left a spare
+    tick_safe: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    tick_working: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    tick_spare: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     final_task_lag: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) s behind at the end
     interrupted: str = ""  # "SIGINT" / "SIGTERM" when a signal ended the run early (the files are complete)
+
+    @property
+    def loss_safe_share(self) -> float:
+        """Of the working relays at planning ticks with a spare and the team connected, the share
+        whose loss would have left the team as it stood connected: the chance that one relay
+        failing at a random such moment is no break (nan without such ticks). Steadier than
+        scripted failures, whose outcome hangs on which relay fails when."""
+        w = int(self.tick_working[self.tick_spare].sum()) if len(self.tick_spare) else 0
+        return float(self.tick_safe[self.tick_spare].sum()) / w if w else float("nan")
 
     @property
     def sim_time(self) -> float:
@@ -428,6 +443,10 @@ class _PatrolLoop:
         self.planned: list[int] = []
         self.available: list[int] = []
         self.robust_at: list[bool] = []  # the targets were 1-robust, per planning tick
+        # per planning tick: (task (N, 2), working relays (W, 2)) as measured if the team was connected,
+        # else None, and whether the plan left a spare; counted after the loop (`loss_safe`)
+        self.tick_team: list[tuple[np.ndarray, np.ndarray] | None] = []
+        self.spare_at: list[bool] = []
         self.task_rec: list[np.ndarray] = []  # (N, 2) per record tick
         self.relay_rec: list[np.ndarray] = []  # (M, 2) per record tick
         self.events: list[tuple[float, str]] = []
@@ -499,6 +518,8 @@ class _PatrolLoop:
         self.needed.append(result.relays_needed)
         self.planned.append(result.relays_planned)
         self.robust_at.append(result.robust)
+        self.tick_team.append((task_xy.copy(), relay_xy[active].copy()) if lam > CONNECTED_TOL else None)
+        self.spare_at.append(int(active.sum()) > len(result.target_xy))
         self.available.append(int(self.hl.available.sum()))
         frame = PlanFrame(
             t=t, tick=len(self.ticks) - 1, power_dbm=self.cfg.power_dbm, task_xy=task_xy, relay_xy=relay_xy,
@@ -579,7 +600,8 @@ class _PatrolLoop:
         # A signal can land between two appends of one step: keep only the steps every series has.
         c = min(len(self.ctrl_t), len(self.ctrl_lam), len(self.ctrl_ok))
         p = min(len(self.ticks), len(self.lam), len(self.in_use), len(self.needed), len(self.planned),
-                len(self.available), len(self.robust_at))
+                len(self.available), len(self.robust_at), len(self.tick_team), len(self.spare_at))
+        safe, working = loss_safe(self.tick_team[:p], self.channel)
         r = min(len(self.task_rec), len(self.relay_rec))
         return PatrolResult(
             config=self.cfg, times=np.array(self.ticks[:p]), lambda2=np.array(self.lam[:p]),
@@ -595,7 +617,25 @@ class _PatrolLoop:
             staged_ticks=self.hl.staged_ticks, reinforced_ticks=self.hl.reinforced_ticks,
             repaired_ticks=self.hl.repaired_ticks,
             robust_ticks=int(sum(self.robust_at[:p])), relays_planned=np.array(self.planned[:p], dtype=int),
-            tick_robust=np.array(self.robust_at[:p], dtype=bool))
+            tick_robust=np.array(self.robust_at[:p], dtype=bool), tick_safe=safe, tick_working=working,
+            tick_spare=np.array(self.spare_at[:p], dtype=bool))
+
+
+def loss_safe(teams: Sequence[tuple[np.ndarray, np.ndarray] | None], channel: ChannelModel
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Per team (task `(N, 2)`, working relays `(W, 2)`; None: not counted), the relays whose
+    removal keeps λ2 above `CONNECTED_TOL` and W, both `(T,)` int (0 for None).
+
+    A failure breaks the team exactly when the relay that fails is a cut vertex of the team as it
+    stands; counted after the loop, so the loop's clock does not pay for it."""
+    safe, working = np.zeros(len(teams), dtype=int), np.zeros(len(teams), dtype=int)
+    for k, team in enumerate(teams):
+        if team is None or not len(team[1]):
+            continue
+        task_xy, relay_xy = team
+        lam = removal_lambda2(np.vstack([task_xy, relay_xy]), len(task_xy) + np.arange(len(relay_xy)), channel)
+        safe[k], working[k] = int(np.sum(lam > CONNECTED_TOL)), len(relay_xy)
+    return safe, working
 
 
 def run_metadata(cfg: PatrolConfig) -> dict[str, str]:
@@ -869,8 +909,9 @@ def _drive(world: World, state: tuple[np.ndarray, np.ndarray, np.ndarray], hl: H
     rules, `controllers.traffic`); task robots then chase carrots on their routes at the scaled
     speed, failed relays brake. The braking guard then picks the first
     safe command set (`controllers.motion.guard_commands`), the relays' slide among them.
-    On a broken team that no placement of the working relays connects (`feasible` False, the
-    MST count of `can_connect`; `broken`: λ2 at or below the tolerance) the task robots wait at most
+    On a broken team that no placement of the working relays connects (`feasible` False: the
+    relays spread over the task team's MST would not, `can_connect`; `broken`: λ2 at or below the
+    tolerance) the task robots wait at most
     `infeasible_max_lag_s`: with no budget on waiting they would stand for good for a reconnection
     that may never come. Where the working relays' waypoints would not connect the task robots
     where they stand either (no relay works, or the plan has fewer relays than it needs;
@@ -1224,7 +1265,7 @@ def summary(res: PatrolResult) -> str:
         + (f"; relays closed a broken team's gap by the shortest moves at {res.repaired_ticks} planning ticks"
            if res.repaired_ticks else ""),
         f"targets survived the loss of any one relay (1-robust) at {res.robust_ticks} of {len(res.lambda2)} "
-        f"planning ticks" + ("" if cfg.robust else " (--no-robust)"),
+        f"planning ticks" + ("" if cfg.robust else " (--no-robust)") + _loss_safe_note(res),
         f"relays used {res.relays_in_use.min()}-{res.relays_in_use.max()} (mean {res.relays_in_use.mean():.2f}) "
         f"of {cfg.n_relay}; planner wanted more than were available at "
         f"{int(np.sum(res.relays_needed > res.relays_available))} ticks (most asked {res.relays_needed.max()})",
@@ -1255,6 +1296,15 @@ def summary(res: PatrolResult) -> str:
     if len(res.events) > MAX_EVENT_LINES:
         lines.append(f"... {len(res.events) - MAX_EVENT_LINES} more events in the recordings")
     return "\n".join(lines)
+
+
+def _loss_safe_note(res: PatrolResult) -> str:
+    """The summary's clause on `loss_safe_share` ('' where no tick had a spare)."""
+    share = res.loss_safe_share
+    if math.isnan(share):
+        return ""
+    return (f"; at the {int(np.sum(res.tick_spare & (res.tick_working > 0)))} ticks with a spare, {100 * share:.1f}% "
+            f"of the working relays could have failed without a break (the team as it stood)")
 
 
 def _cpu_note(tm: Timing) -> str:
@@ -1300,6 +1350,7 @@ def summary_record(res: PatrolResult) -> dict:
         "relay_km": res.relay_distance / 1e3, "staged_ticks": int(res.staged_ticks),
         "reinforced_ticks": int(res.reinforced_ticks), "repaired_ticks": int(res.repaired_ticks),
         "robust_ticks": int(res.robust_ticks),
+        "loss_safe_share": None if math.isnan(res.loss_safe_share) else res.loss_safe_share,
         "task_delay_s": {"max": res.max_task_lag, "end": float(np.max(res.final_task_lag, initial=0.0))},
         "real_time_factor": res.real_time_factor, "wall_s": res.wall,
         "timing_s": {**{k: getattr(res.timing, k) for k in ("physics", "control", "planning", "recording", "setup",

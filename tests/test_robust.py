@@ -233,3 +233,34 @@ def test_failures_with_a_spare_left_break_the_team_less_often_with_robust_target
                 fb = run_patrol(cfg).failure_breaks[0]
                 broke[robust] += fb.break_s > 0 and fb.spare_left
     assert broke[True] <= 4 and broke[False] >= broke[True] + 3, broke
+
+
+def test_loss_safe_counts_the_relays_a_team_can_lose() -> None:
+    """A relay alone between two task robots is a cut vertex (0 of 1 safe); a twin pair in its place
+    gives 2 of 2; a broken team is not counted; order and translation change nothing."""
+    from sim.patrol import loss_safe
+
+    ch = ChannelModel(0.0)
+    task, relay = _chain(ch)
+    twins = relay + np.array([[0.0, 0.5 * TWIN_M], [0.0, -0.5 * TWIN_M]])
+    moved = (task[::-1] + 17.0, twins[::-1] + 17.0)
+    safe, working = loss_safe([(task, relay), (task, twins), None, moved], ch)
+    assert safe.tolist() == [0, 2, 0, 2] and working.tolist() == [1, 2, 0, 2]
+
+
+def test_the_patrols_loss_safe_share_is_what_its_recording_gives(tmp_path) -> None:  # noqa: ANN001
+    """The summary's loss-safe share (ticks with a spare) equals the count `benchmarks/fault_tolerance.py`
+    reads back from the same run's MCAP, and lies in (0, 1] for the hard case's spare relays."""
+    import sys
+    from pathlib import Path
+
+    from sim.patrol import PatrolConfig, run_patrol
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from fault_tolerance import tally
+
+    res = run_patrol(PatrolConfig(n_relay=8, power_dbm=18.0, duration=20.0, precision="fp32", progress=False,
+                                  out_dir=tmp_path, overwrite=True, name="hard"))
+    counts = tally(res.paths["mcap"], 8.0)
+    assert res.tick_spare.any() and 0.0 < res.loss_safe_share <= 1.0
+    assert counts.relays > 0 and res.loss_safe_share == pytest.approx(counts.safe / counts.relays)
