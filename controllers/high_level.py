@@ -34,7 +34,7 @@ import numpy as np
 from controllers.assignment import AssignRule, assign_relays, check_assign_rule
 from controllers.expert import ExpertConfig, mst_seed, optimize
 from controllers.planner import allocate_relays
-from controllers.repair import reconnect
+from controllers.repair import fill_posts, reconnect
 from controllers.robust import ROBUST_FLOOR, TWIN_M, removal_lambda2, robust_targets, worst_loss_lambda2
 from controllers.transition import staging_goals, transition_certificate
 from sim.radio import (CONNECTED_TOL, POWER_RANGE_DBM, ChannelModel, algebraic_connectivity,
@@ -339,6 +339,7 @@ class HighLevelController:
         self.staged_ticks = 0  # ticks whose waypoints were replaced by a staging configuration
         self.reinforced_ticks = 0  # ticks whose spares went to the weakest links of the team as it stood
         self.repaired_ticks = 0  # ticks whose waypoints closed a broken team's gap by the shortest moves
+        self._repair_goals: np.ndarray | None = None  # (W, 2) the gap-closing waypoints last chosen
         self._transit_stuck = False  # a relay the team cannot lose was found stuck on its way (latched)
         self._stalled_s = 0.0  # s the task robots have waited in a row, at planning ticks
         self._reinforcing = False  # the spares reinforce the measured team (latched with _transit_stuck)
@@ -671,10 +672,20 @@ class HighLevelController:
         if team_lambda2 is None:
             team_lambda2 = algebraic_connectivity(np.vstack([task_xy, relay_xy[w]]), self._channel)
         if team_lambda2 > CONNECTED_TOL:
+            self._repair_goals = None
             return None
         fixed = reconnect(task_xy, relay_xy[w], self._channel, toward_xy=self.goal_xy[w])
-        if fixed is None:
+        # the relays each moving one place along the chain, and the gap-closing waypoints chosen last
+        # (while the relays drive there, their longest move shrinks), against the nearest equilibrium
+        cands = [c for c in (fixed, fill_posts(task_xy, relay_xy[w], relay_xy, self._channel, occupied=self.failed))
+                 if c is not None]
+        prev = self._repair_goals
+        if (prev is not None and len(prev) == len(w)
+                and algebraic_connectivity(np.vstack([task_xy, prev]), self._channel) >= 2 * CONNECTED_TOL):
+            cands.append(prev)
+        if not cands:
             return None
+        fixed = self._repair_goals = min(cands, key=lambda c: float(np.hypot(*(c - relay_xy[w]).T).max()))
         cleared = self._clear(fixed)  # off the lanes where that still connects: the task robots drive on
         if algebraic_connectivity(np.vstack([task_xy, cleared]), self._channel) > 2 * CONNECTED_TOL:
             fixed = cleared

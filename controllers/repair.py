@@ -110,3 +110,65 @@ def _descend(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel, c
         np.add.at(grad, j, pull)
         xy = xy + movable * grad
     return xy[n:]
+
+
+def _bottleneck_assignment(cost: np.ndarray) -> np.ndarray:
+    """Columns `(R,)` for the rows of `cost` `(R, C)`, R <= C: the assignment whose largest cost is
+    least (ties: the least total cost among those)."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import maximum_bipartite_matching
+
+    levels = np.unique(cost)
+    lo, hi = 0, len(levels) - 1
+    while lo < hi:  # the least level at which every row can be matched within it
+        mid = (lo + hi) // 2
+        match = maximum_bipartite_matching(csr_matrix(cost <= levels[mid]), perm_type="column")
+        lo, hi = (mid + 1, hi) if np.any(match < 0) else (lo, mid)
+    capped = np.where(cost <= levels[lo], cost, cost.max() * len(cost) + 1.0)
+    return linear_sum_assignment(capped)[1]
+
+
+def fill_posts(task_xy: np.ndarray, relay_xy: np.ndarray, post_xy: np.ndarray, channel: ChannelModel,
+               floor: float = 2 * CONNECTED_TOL, clear_m: float = 3.0,
+               occupied: np.ndarray | None = None) -> np.ndarray | None:
+    """The working relays `relay_xy` `(M, 2)` sent to M of the posts `post_xy` `(P, 2)`, P >= M (the
+    spots the team's relays stand on, failed relays' among them), by the assignment whose longest
+    move is shortest; the posts left out are, one at a time, those whose absence keeps λ2 of the
+    task robots `(N, 2)` and the other posts highest. A post where a failed relay stands
+    (`occupied` `(P,)` bool) is taken `clear_m` beside it, on the side where the team loses least
+    (across a chain: a hop of d grows by about clear_m² / 2d; 3 m is the width the relays pass
+    other robots by, `controllers.avoidance`).
+    Returns the relays' waypoints `(M, 2)`, or None where they do not connect the team (λ2 below
+    `floor`).
+
+    Why: a team broken by a failure stood connected a moment before, with the failed relay. The
+    relays on the way from the gap to a relay the team can spare each move one place along, so
+    the longest move is about one hop, where the nearest equilibrium of `reconnect` can ask one
+    relay to cross the map.
+    """
+    from controllers.robust import removal_lambda2
+
+    task_xy, relay_xy = check_positions(task_xy, "task_xy"), check_positions(relay_xy, "relay_xy")
+    posts, n, m = check_positions(post_xy, "post_xy"), len(task_xy), len(relay_xy)
+    occupied = np.zeros(len(posts), dtype=bool) if occupied is None else np.asarray(occupied, dtype=bool)
+    if m == 0 or len(posts) < m or n + m < 2:
+        return None
+    keep = np.arange(len(posts))
+    while len(keep) > m:  # drop the post the team misses least
+        lam = removal_lambda2(np.vstack([task_xy, posts[keep]]), n + np.arange(len(keep)), channel)
+        keep = np.delete(keep, int(np.argmax(lam)))
+    gap = relay_xy[:, None, :] - posts[keep][None, :, :]  # (M, M, 2)
+    col = _bottleneck_assignment(np.sqrt(np.einsum("mpk,mpk->mp", gap, gap)))
+    goal = posts[keep][col]  # (M, 2)
+    held = occupied[keep][col]
+    turn = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+    ring = clear_m * np.stack([np.cos(turn), np.sin(turn)], axis=1)  # (8, 2)
+    for k in np.flatnonzero(held):  # beside the failed relay, where the team loses least (across the chain)
+        tries = goal[k] + ring
+        lam = [algebraic_connectivity(np.vstack([task_xy, np.vstack([goal[:k], p[None], goal[k + 1:]])]), channel)
+               for p in tries]
+        goal[k] = tries[int(np.argmax(lam))]
+    if algebraic_connectivity(np.vstack([task_xy, goal]), channel) < floor:
+        return None
+    return goal

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from controllers.high_level import HighLevelConfig, HighLevelController
-from controllers.repair import RepairConfig, reconnect
+from controllers.repair import RepairConfig, fill_posts, reconnect
 from sim.radio import CONNECTED_TOL, ChannelModel, algebraic_connectivity
 
 
@@ -184,3 +184,28 @@ def test_a_failure_break_ends_sooner_with_the_repair(tmp_path) -> None:  # noqa:
         breaks[repair] = fb.break_s
         assert (res.repaired_ticks > 0) is repair
     assert breaks[True] <= 0.5 * breaks[False], breaks
+
+
+@pytest.mark.parametrize("power", [9.0, 15.0])
+def test_a_taut_chain_that_lost_a_relay_moves_each_relay_one_place_along(power: float) -> None:
+    """Two task robots 4 taut hops apart (hops at 0.97 d_c), relays on the three inner spots and a
+    spare beside the far robot; the relay next to the robot fails. No relay can close the gap by a
+    fraction of a hop, and the spare alone would cross three hops; moving each relay one place
+    along (the spare into the last) takes about one hop each, connects the team, and leaves the
+    failed relay's spot to a relay beside it, not on it."""
+    ch = ChannelModel(power)
+    hop = 0.97 * ch.cutoff_distance
+    task = np.array([[0.0, 0.0], [4 * hop, 0.0]])
+    spots = np.array([[hop, 0.0], [2 * hop, 0.0], [3 * hop, 0.0]])
+    spare = np.array([[4 * hop - 6.0, 4.0]])
+    relays = np.vstack([spots, spare])  # relay 0 fails
+    failed = np.array([True, False, False, False])
+    goal = fill_posts(task, relays[~failed], relays, ch, occupied=failed)
+    assert goal is not None and algebraic_connectivity(np.vstack([task, goal]), ch) >= 2 * CONNECTED_TOL
+    move = np.hypot(*(goal - relays[~failed]).T)
+    assert move.max() < 1.1 * hop < np.hypot(*(spots[0] - spare[0]))
+    assert 2.5 < np.hypot(*(goal - spots[0]).T).min() < 3.5  # beside the failed relay
+    mirrored = fill_posts(task[::-1] * [-1, 1], relays[~failed][::-1] * [-1, 1], relays[::-1] * [-1, 1], ch,
+                          occupied=failed[::-1])
+    assert mirrored is not None and np.allclose(np.sort(np.hypot(*(mirrored - relays[~failed][::-1] * [-1, 1]).T)),
+                                                np.sort(move))
