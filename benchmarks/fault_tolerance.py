@@ -31,8 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controllers.robust import removal_lambda2  # noqa: E402
-from sim.radio import CONNECTED_TOL, ChannelModel  # noqa: E402
+from sim.patrol import loss_safe  # noqa: E402
+from sim.radio import ChannelModel  # noqa: E402
 from sim.recorders.mcap_recorder import T_STATE  # noqa: E402
 from sim.recorders.readback import read_mcap  # noqa: E402
 
@@ -67,8 +67,7 @@ def tally(mcap: Path, pair_m: float) -> Tally:
         if not s["connected"] or not len(relay_xy):
             continue
         task_xy = np.asarray(s["task_xy"], dtype=float).reshape(-1, 2)  # (N, 2)
-        lam = removal_lambda2(np.vstack([task_xy, relay_xy]), len(task_xy) + np.arange(len(relay_xy)), channel)
-        safe = int(np.sum(lam > CONNECTED_TOL))
+        safe = int(loss_safe([(task_xy, relay_xy)], channel)[0][0])  # the patrol's own count
         out.safe_all += safe
         out.relays_all += len(relay_xy)
         spares = len(relay_xy) - int(s["relays_in_use"])

@@ -24,6 +24,8 @@ from typing import Literal, get_args
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import maximum_bipartite_matching
 
 from sim.radio import check_positions
 
@@ -67,6 +69,20 @@ def assign_relays(relay_xy: np.ndarray, available: np.ndarray, target_xy: np.nda
     out = np.empty(len(target_xy), dtype=int)
     out[cols] = avail[rows]
     return out
+
+
+def bottleneck_assignment(cost: np.ndarray) -> np.ndarray:
+    """Column for each row of `cost` `(R, C)`, R <= C, `(R,)` int: the assignment whose largest cost is
+    least, and of those the least total cost (a binary search over the cost levels, each a bipartite
+    matching of the entries within it)."""
+    levels = np.unique(cost)
+    lo, hi = 0, len(levels) - 1
+    while lo < hi:  # the least level at which every row can be matched within it
+        mid = (lo + hi) // 2
+        match = maximum_bipartite_matching(csr_matrix(cost <= levels[mid]), perm_type="column")
+        lo, hi = (mid + 1, hi) if np.any(match < 0) else (lo, mid)
+    capped = np.where(cost <= levels[lo], cost, cost.max() * len(cost) + 1.0)
+    return linear_sum_assignment(capped)[1]
 
 
 def total_travel(relay_xy: np.ndarray, target_xy: np.ndarray, target_relay: np.ndarray) -> float:

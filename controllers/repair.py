@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers.assignment import bottleneck_assignment, travel_cost
+from controllers.robust import removal_lambda2
 from sim.radio import (CONNECTED_TOL, ChannelModel, algebraic_connectivity, check_positions, dense_mst,
                        mst_relays, pairwise_distances)
 
@@ -112,23 +114,6 @@ def _descend(task_xy: np.ndarray, relay_xy: np.ndarray, channel: ChannelModel, c
     return xy[n:]
 
 
-def _bottleneck_assignment(cost: np.ndarray) -> np.ndarray:
-    """Columns `(R,)` for the rows of `cost` `(R, C)`, R <= C: the assignment whose largest cost is
-    least (ties: the least total cost among those)."""
-    from scipy.optimize import linear_sum_assignment
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import maximum_bipartite_matching
-
-    levels = np.unique(cost)
-    lo, hi = 0, len(levels) - 1
-    while lo < hi:  # the least level at which every row can be matched within it
-        mid = (lo + hi) // 2
-        match = maximum_bipartite_matching(csr_matrix(cost <= levels[mid]), perm_type="column")
-        lo, hi = (mid + 1, hi) if np.any(match < 0) else (lo, mid)
-    capped = np.where(cost <= levels[lo], cost, cost.max() * len(cost) + 1.0)
-    return linear_sum_assignment(capped)[1]
-
-
 def fill_posts(task_xy: np.ndarray, relay_xy: np.ndarray, post_xy: np.ndarray, channel: ChannelModel,
                floor: float = 2 * CONNECTED_TOL, clear_m: float = 3.0,
                occupied: np.ndarray | None = None) -> np.ndarray | None:
@@ -147,8 +132,6 @@ def fill_posts(task_xy: np.ndarray, relay_xy: np.ndarray, post_xy: np.ndarray, c
     the longest move is about one hop, where the nearest equilibrium of `reconnect` can ask one
     relay to cross the map.
     """
-    from controllers.robust import removal_lambda2
-
     task_xy, relay_xy = check_positions(task_xy, "task_xy"), check_positions(relay_xy, "relay_xy")
     posts, n, m = check_positions(post_xy, "post_xy"), len(task_xy), len(relay_xy)
     occupied = np.zeros(len(posts), dtype=bool) if occupied is None else np.asarray(occupied, dtype=bool)
@@ -158,8 +141,7 @@ def fill_posts(task_xy: np.ndarray, relay_xy: np.ndarray, post_xy: np.ndarray, c
     while len(keep) > m:  # drop the post the team misses least
         lam = removal_lambda2(np.vstack([task_xy, posts[keep]]), n + np.arange(len(keep)), channel)
         keep = np.delete(keep, int(np.argmax(lam)))
-    gap = relay_xy[:, None, :] - posts[keep][None, :, :]  # (M, M, 2)
-    col = _bottleneck_assignment(np.sqrt(np.einsum("mpk,mpk->mp", gap, gap)))
+    col = bottleneck_assignment(travel_cost(relay_xy, posts[keep]))  # (M,) post of each relay
     goal = posts[keep][col]  # (M, 2)
     held = occupied[keep][col]
     turn = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)

@@ -20,7 +20,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from controllers.assignment import assign_relays, crossing_pairs, total_travel
+from controllers.assignment import assign_relays, bottleneck_assignment, crossing_pairs, total_travel, travel_cost
 from controllers.motion import MotionConfig
 from controllers.high_level import HighLevelConfig, HighLevelController, separate, spare_posts, weak_link_posts
 from controllers.robust import removal_lambda2
@@ -150,6 +150,22 @@ def test_squared_assignment_is_optimal_and_shares_the_move() -> None:
     assert longest(assign_relays(relay, np.ones(4, bool), target, "squared")) == pytest.approx(50.0)
     with pytest.raises(ValueError, match="assignment rule"):
         assign_relays(relay, np.ones(4, bool), target, "nearest")  # type: ignore[arg-type]
+
+
+def test_bottleneck_assignment_has_the_least_longest_move_then_the_least_total() -> None:
+    """Against every assignment of 4 relays to 5 posts: the longest move is the least there is, and
+    of the assignments with that longest move the total is the least."""
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        relay = rng.uniform(-100, 100, (4, 2))
+        post = rng.uniform(-100, 100, (5, 2))
+        cost = travel_cost(relay, post)
+        got = bottleneck_assignment(cost)
+        every = [np.array(p) for p in itertools.permutations(range(5), 4)]
+        worst = min(cost[np.arange(4), p].max() for p in every)
+        assert cost[np.arange(4), got].max() == pytest.approx(worst) and len(set(got.tolist())) == 4
+        least = min(cost[np.arange(4), p].sum() for p in every if cost[np.arange(4), p].max() <= worst + 1e-9)
+        assert cost[np.arange(4), got].sum() == pytest.approx(least)
 
 
 def test_failed_relays_are_never_assigned() -> None:
